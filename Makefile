@@ -1,0 +1,29 @@
+# Two commands on a fresh clone:  `make demo`  and  `make test`.  Both set up .venv first.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+
+.PHONY: setup demo demo-headless test bench clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@
+
+setup: $(BIN)/.installed
+
+demo: setup            ## the console with the bundled simulator (needs a display)
+	$(BIN)/bronchoconsole demo
+
+demo-headless: setup   ## the scripted touch tour offscreen; screenshots + report in tour-out/
+	$(BIN)/bronchoconsole demo --headless --out tour-out
+
+test: setup            ## unit, ui (offscreen) and system (real simulator over zenoh) tests
+	$(BIN)/python -m pytest
+
+bench: setup           ## latency, jitter and CPU figures as JSON
+	$(BIN)/bronchoconsole bench
+
+clean:
+	rm -rf $(VENV) tour-out build dist *.egg-info

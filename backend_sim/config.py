@@ -1,0 +1,72 @@
+"""Typed simulator configuration, read from resources/sim.toml (plus an optional override file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import resources
+from console.protocol import AXES, AxisInfo
+from resources import ConfigError
+
+
+@dataclass(frozen=True)
+class AxisConfig:
+    name: str
+    unit: str
+    min: float
+    max: float
+    max_speed: float
+    max_accel: float
+    resolution: float
+    home: float
+    start: float
+    tracking_tau_ms: float
+
+    def info(self) -> AxisInfo:
+        return AxisInfo(
+            name=self.name, unit=self.unit, min=self.min, max=self.max, max_speed=self.max_speed,
+            max_accel=self.max_accel, resolution=self.resolution, home=self.home,
+        )
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    robot_id: str
+    listen: str
+    loop_hz: float
+    telemetry_hz: float
+    status_hz: float
+    watchdog_ms: float
+    command_latency_ms: float
+    estop_decel_factor: float
+    homing_speed_fraction: float
+    following_error_fault: float
+    coil_turns_at_max: float
+    axes: dict[str, AxisConfig]
+
+    @classmethod
+    def load(cls, override_file: str | Path | None = None, **overrides) -> "SimConfig":
+        raw = resources.load_config("sim.toml", override_file)
+        raw = resources.merge_strict(raw, {k: v for k, v in overrides.items() if v is not None})
+        axes = {}
+        for name in AXES:
+            a = raw["axes"][name]
+            axis = AxisConfig(name=name, **a)
+            if not axis.min < axis.max:
+                raise ConfigError(f"axes.{name}: min {axis.min} must be below max {axis.max}")
+            if not axis.min <= axis.start <= axis.max or not axis.min <= axis.home <= axis.max:
+                raise ConfigError(f"axes.{name}: start and home must lie within [min, max]")
+            for key in ("max_speed", "max_accel", "resolution", "tracking_tau_ms"):
+                if getattr(axis, key) <= 0:
+                    raise ConfigError(f"axes.{name}.{key} must be > 0")
+            axes[name] = axis
+        raw["axes"] = axes
+        for key in ("loop_hz", "telemetry_hz", "status_hz", "watchdog_ms", "estop_decel_factor"):
+            if raw[key] <= 0:
+                raise ConfigError(f"{key} must be > 0")
+        if raw["command_latency_ms"] < 0:
+            raise ConfigError("command_latency_ms must be >= 0")
+        if not 0 < raw["homing_speed_fraction"] <= 1:
+            raise ConfigError("homing_speed_fraction must be in (0, 1]")
+        return cls(**raw)

@@ -1,0 +1,301 @@
+"""The slave controller: state machine, safety authority and axes, stepped by the server's loop.
+
+Pure logic with an explicit clock (`now`, monotonic seconds), so tests can drive it in simulated
+time. The server feeds it decoded commands and liveliness events and publishes its snapshots.
+
+States (console.protocol.State):
+    DISABLED --enable--> READY --home--> HOMING --(axes at home)--> READY <-> MOVING
+    READY/MOVING/HOMING --heartbeat silence or holder lost--> PROTECTIVE_STOP (latched; enable clears)
+    any --estop--> ESTOP (controlled stop, then drives off; latched; reset -> DISABLED)
+    enabled --following error--> FAULT (drives off; reset -> DISABLED)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+from backend_sim.axes import Axis
+from backend_sim.config import SimConfig
+from console.protocol import (
+    AXES, PROTOCOL_VERSION, Action, ActionName, ActionReply, AxisState, Fault, Heartbeat, Jog,
+    JointState, MoveTo, Refusal, State, Status,
+)
+
+log = logging.getLogger("backend_sim.controller")
+
+ENABLED = (State.READY, State.MOVING, State.HOMING)
+ReplyFn = Callable[[ActionReply], None]
+
+
+@dataclass
+class _Pending:
+    due: float
+    msg: object
+    reply: ReplyFn | None = None
+
+
+@dataclass
+class _MasterTrack:
+    epoch: int = -1
+    seq: int = -1
+    last_seen: float = 0.0
+
+
+@dataclass
+class Counters:
+    rejected: dict[str, int] = field(default_factory=dict)  # malformed, per key
+    stale: int = 0  # out-of-order or repeated sequence numbers dropped
+    refused: int = 0  # well-formed commands refused by the safety rules
+
+
+class Controller:
+    def __init__(self, cfg: SimConfig, now: float = 0.0):
+        self.cfg = cfg
+        self.axes = {name: Axis(cfg.axes[name]) for name in AXES}
+        self.state = State.DISABLED
+        self.reason = "powered up: enable, then home"
+        self.homed = False
+        self.drives_on = False
+        self.holder = ""
+        self.faults: list[Fault] = []
+        self.last_refusal: Refusal | None = None
+        self.counters = Counters()
+        self.echo_master = ""
+        self.echo_seq = -1
+        self.last_heartbeat = now
+        self.status_changed = True
+        self.telemetry_due = False  # a command was applied since the last joint-state snapshot
+        self._inbox: deque[_Pending] = deque()
+        self._streams: dict[tuple[str, type], _MasterTrack] = {}
+        self._alive: set[str] = set()
+        self._latency = cfg.command_latency_ms * 1e-3
+        self._dt = 1.0 / cfg.loop_hz
+
+    # -- inputs (called from the server's loop thread) ---------------------------------------
+    def submit(self, now: float, msg, reply: ReplyFn | None = None) -> None:
+        """A decoded, validated command that arrived at `now`; it acts after the command latency."""
+        self._inbox.append(_Pending(now + self._latency, msg, reply))
+
+    def master_alive(self, master: str, alive: bool) -> None:
+        if alive:
+            self._alive.add(master)
+            return
+        self._alive.discard(master)
+        if master == self.holder:
+            self.holder = ""
+            self.status_changed = True
+            if self.state in ENABLED:
+                self._protective_stop(f"control holder {master} disappeared")
+
+    def reject(self, key: str) -> None:
+        self.counters.rejected[key] = self.counters.rejected.get(key, 0) + 1
+        self.status_changed = True
+
+    # -- the loop ------------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """Advance one loop period: apply due commands, run the watchdog, move the axes."""
+        while self._inbox and self._inbox[0].due <= now:
+            p = self._inbox.popleft()
+            self._apply(now, p.msg, p.reply)
+
+        if self.state in ENABLED and now - self.last_heartbeat > self.cfg.watchdog_ms * 1e-3:
+            silent = (now - self.last_heartbeat) * 1e3
+            self._protective_stop(f"no heartbeat from {self.holder or 'any master'} for {silent:.0f} ms")
+
+        for axis in self.axes.values():
+            axis.step(self._dt, now, self.drives_on)
+
+        if self.state == State.ESTOP and self.drives_on and not any(a.moving for a in self.axes.values()):
+            self.drives_on = False  # category 1: controlled stop, then drives off
+            self.status_changed = True
+        if self.drives_on and self.state in ENABLED:
+            for name, axis in self.axes.items():
+                if abs(axis.cmd_pos - axis.actual) > self.cfg.following_error_fault:
+                    self._fault("following_error", f"{name} following error exceeds limit", name)
+                    break
+        if self.state == State.HOMING and not any(a.moving for a in self.axes.values()):
+            self.homed = True
+            self._set(State.READY, "homed")
+        elif self.state in (State.READY, State.MOVING):
+            moving = any(a.moving for a in self.axes.values())
+            idle = "ready" if self.homed else "ready: home the axes"
+            self._set(State.MOVING if moving else State.READY, "moving" if moving else idle)
+
+    # -- snapshots ---------------------------------------------------------------------------
+    def joint_state(self, seq: int, stamp: float) -> JointState:
+        self.telemetry_due = False
+        forceps = self.axes["forceps"]
+        turns = self.cfg.coil_turns_at_max * (forceps.measured - forceps.cfg.min) / (forceps.cfg.max - forceps.cfg.min)
+        return JointState(
+            v=PROTOCOL_VERSION, seq=seq, stamp=stamp,
+            axes=[
+                AxisState(name=n, commanded=a.cmd_pos, measured=a.measured, velocity=a.actual_vel,
+                          at_min=a.at_min, at_max=a.at_max)
+                for n, a in self.axes.items()
+            ],
+            echo_master=self.echo_master, echo_seq=self.echo_seq, coil_turns=turns,
+        )
+
+    def status(self, seq: int, stamp: float, loop_p99_us: float) -> Status:
+        self.status_changed = False
+        return Status(
+            v=PROTOCOL_VERSION, seq=seq, stamp=stamp, state=self.state.value, homed=self.homed,
+            holder=self.holder, reason=self.reason, faults=list(self.faults),
+            last_refusal=self.last_refusal, rejected=dict(self.counters.rejected),
+            loop_period_p99_us=loop_p99_us,
+        )
+
+    # -- internals -----------------------------------------------------------------------------
+    def _set(self, state: State, reason: str) -> None:
+        if state != self.state or reason != self.reason:
+            if state != self.state:
+                log.info("state %s -> %s (%s)", self.state.value, state.value, reason)
+            self.state, self.reason = state, reason
+            self.status_changed = True
+
+    def _stop_all(self, decel_factor: float = 1.0) -> None:
+        for axis in self.axes.values():
+            axis.stop(decel_factor)
+
+    def _protective_stop(self, reason: str) -> None:
+        self._stop_all()
+        self._set(State.PROTECTIVE_STOP, reason)
+
+    def _fault(self, code: str, message: str, axis: str = "") -> None:
+        self.faults.append(Fault(code=code, message=message, axis=axis))
+        self._stop_all()
+        self.drives_on = False
+        self._set(State.FAULT, message)
+
+    def _refuse(self, master: str, seq: int, reason: str) -> None:
+        self.counters.refused += 1
+        self.last_refusal = Refusal(master=master, seq=seq, reason=reason)
+        self.status_changed = True
+
+    def _fresh(self, msg, now: float) -> bool:
+        """Drop out-of-order and repeated commands, per master and message type (jogs, moves,
+        heartbeats and actions travel separately); a new epoch (console restart) starts afresh."""
+        h = msg.header
+        track = self._streams.setdefault((h.master, type(msg)), _MasterTrack())
+        if h.epoch == track.epoch and h.seq <= track.seq:
+            self.counters.stale += 1
+            return False
+        if h.epoch < track.epoch:
+            self.counters.stale += 1
+            return False
+        track.epoch, track.seq, track.last_seen = h.epoch, h.seq, now
+        return True
+
+    def _motion_refusal(self, master: str) -> str:
+        if self.holder != master:
+            return f"control is held by {self.holder}" if self.holder else "take control first"
+        if self.state not in (State.READY, State.MOVING):
+            return {
+                State.DISABLED: "robot is disabled: enable it",
+                State.HOMING: "homing in progress",
+                State.PROTECTIVE_STOP: f"protective stop ({self.reason}): re-enable",
+                State.FAULT: f"fault ({self.reason}): reset",
+                State.ESTOP: "e-stop latched: reset",
+            }.get(self.state, f"not allowed in {self.state.value}")
+        if not self.homed:
+            return "not homed: home first"
+        return ""
+
+    def _apply(self, now: float, msg, reply: ReplyFn | None) -> None:
+        h = msg.header
+        if not self._fresh(msg, now):
+            if reply:
+                reply(self._reply(msg.action, False, "stale sequence number"))
+            return
+        expires = now + h.validity_ms * 1e-3
+        if isinstance(msg, Heartbeat):
+            if h.master == self.holder:
+                self.last_heartbeat = now
+        elif isinstance(msg, Jog):
+            refusal = self._motion_refusal(h.master)
+            if refusal:
+                if any(v != 0.0 for v in msg.velocity.values()):
+                    self._refuse(h.master, h.seq, refusal)
+                return
+            for name, axis in self.axes.items():
+                if name in msg.velocity:
+                    axis.jog(msg.velocity[name], expires)
+                elif axis.mode == "jog":
+                    axis.stop()
+        elif isinstance(msg, MoveTo):
+            refusal = self._motion_refusal(h.master)
+            if refusal:
+                self._refuse(h.master, h.seq, refusal)
+                return
+            for name, target in msg.target.items():
+                self.axes[name].move_to(target, msg.speed)
+        elif isinstance(msg, Action):
+            ok, reason = self._action(now, h.master, ActionName(msg.action))
+            if not ok:
+                self._refuse(h.master, h.seq, reason)
+            if reply:
+                reply(self._reply(msg.action, ok, reason))
+        self.echo_master, self.echo_seq = h.master, h.seq
+        self.telemetry_due = True
+
+    def _reply(self, action: str, ok: bool, reason: str) -> ActionReply:
+        return ActionReply(v=PROTOCOL_VERSION, action=action, ok=ok, reason=reason, state=self.state.value)
+
+    def _action(self, now: float, master: str, action: ActionName) -> tuple[bool, str]:
+        s = self.state
+        if action is ActionName.ESTOP:  # anyone, any time
+            self._stop_all(self.cfg.estop_decel_factor)
+            self._set(State.ESTOP, f"e-stop by {master}")
+            return True, ""
+        if action is ActionName.TAKE_CONTROL:
+            if self.holder in ("", master) or self.holder not in self._alive:
+                if self.holder != master:
+                    self.holder = master
+                    self.last_heartbeat = now
+                    self.status_changed = True
+                return True, ""
+            return False, f"control is held by {self.holder}"
+        if self.holder != master:
+            return False, f"control is held by {self.holder}" if self.holder else "take control first"
+        if action is ActionName.RELEASE_CONTROL:
+            if s in ENABLED or s == State.PROTECTIVE_STOP:
+                self._stop_all()
+                self.drives_on = False
+                self._set(State.DISABLED, "control released")
+            self.holder = ""
+            self.status_changed = True
+            return True, ""
+        if action is ActionName.ENABLE:
+            if s not in (State.DISABLED, State.PROTECTIVE_STOP):
+                return False, f"cannot enable in {s.value}"
+            self.drives_on = True
+            self.last_heartbeat = now
+            self._set(State.READY, "ready" if self.homed else "ready: home the axes")
+            return True, ""
+        if action is ActionName.DISABLE:
+            if s not in ENABLED and s != State.PROTECTIVE_STOP:
+                return False, f"cannot disable in {s.value}"
+            self._stop_all()
+            self.drives_on = False
+            self._set(State.DISABLED, "disabled by operator")
+            return True, ""
+        if action is ActionName.HOME:
+            if s not in (State.READY, State.MOVING):
+                return False, "enable before homing" if s == State.DISABLED else f"cannot home in {s.value}"
+            speed = self.cfg.homing_speed_fraction
+            for axis in self.axes.values():
+                axis.move_to(axis.cfg.home, speed)
+            self._set(State.HOMING, "homing")
+            return True, ""
+        if action is ActionName.RESET:
+            if s not in (State.ESTOP, State.FAULT):
+                return False, f"nothing to reset in {s.value}"
+            self.faults.clear()
+            self._stop_all()
+            self.drives_on = False
+            self._set(State.DISABLED, "reset: enable to continue")
+            return True, ""
+        return False, f"unknown action {action}"

@@ -1,0 +1,202 @@
+"""The simulated slave's process: zenoh wiring around the controller, and its 1 kHz loop.
+
+zenoh callbacks only decode and hand messages to the loop thread through a deque; the loop thread
+alone touches the controller, publishes telemetry and replies to action queries.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import deque
+
+import numpy as np
+import zenoh
+
+from backend_sim.config import SimConfig
+from backend_sim.controller import Controller
+from console import protocol as p
+from console.zenoh_config import session_config
+
+log = logging.getLogger("backend_sim.server")
+
+SOFTWARE = "bronchoconsole-sim 0.1.0"
+_LOG_EVERY_S = 1.0  # rate limit for "rejected message" warnings
+
+
+class SimServer:
+    def __init__(self, cfg: SimConfig):
+        self.cfg = cfg
+        self.keys = p.Keys(cfg.robot_id)
+        self.limits = {name: a.info() for name, a in cfg.axes.items()}
+        self.info = p.RobotInfo(
+            v=p.PROTOCOL_VERSION, robot_id=cfg.robot_id, software=SOFTWARE,
+            axes=[self.limits[n] for n in p.AXES], telemetry_hz=cfg.telemetry_hz,
+            watchdog_ms=cfg.watchdog_ms, max_validity_ms=p.MAX_JOG_VALIDITY_MS,
+            coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop"],
+        )
+        self._info_bytes = p.encode(self.info)
+        self._events: deque = deque()  # (kind, arrival, payload...) from zenoh threads
+        self._stop = threading.Event()
+        self._last_warn = 0.0
+        self._suppressed = 0
+        self.controller = Controller(cfg, time.monotonic())
+
+    # -- zenoh callbacks: decode and hand on, nothing else -------------------------------------
+    def _on_command(self, kind: type, key: str):
+        def callback(sample: zenoh.Sample) -> None:
+            now = time.monotonic()
+            try:
+                msg = p.decode(kind, sample.payload.to_bytes(), self.limits)
+            except p.ProtocolError as exc:
+                self._events.append(("reject", now, key, str(exc)))
+                return
+            self._events.append(("cmd", now, msg, None))
+        return callback
+
+    def _on_action_query(self, query: zenoh.Query) -> None:
+        now = time.monotonic()
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            msg = p.decode(p.Action, payload, self.limits)
+        except p.ProtocolError as exc:
+            self._events.append(("reject", now, self.keys.action, str(exc)))
+            self._events.append(("bad_query", now, query, str(exc)))
+            return
+        self._events.append(("cmd", now, msg, query))
+
+    def _on_info_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.info, self._info_bytes)  # immutable and precomputed
+
+    def _on_master_liveliness(self, sample: zenoh.Sample) -> None:
+        master = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._events.append(("alive", time.monotonic(), master, sample.kind == zenoh.SampleKind.PUT))
+
+    # -- loop ----------------------------------------------------------------------------------
+    def _warn_rejected(self, key: str, reason: str) -> None:
+        now = time.monotonic()
+        if now - self._last_warn >= _LOG_EVERY_S:
+            more = f" (+{self._suppressed} more)" if self._suppressed else ""
+            log.warning("rejected message on %s: %s%s", key, reason, more)
+            self._last_warn, self._suppressed = now, 0
+        else:
+            self._suppressed += 1
+
+    def _drain(self) -> None:
+        c = self.controller
+        while self._events:
+            kind, arrival, a, b = self._events.popleft()
+            if kind == "cmd":
+                reply = None
+                if b is not None:
+                    query = b
+
+                    def reply(r: p.ActionReply, q=query) -> None:
+                        q.reply(self.keys.action, p.encode(r))
+                        q.drop()
+                c.submit(arrival, a, reply)
+            elif kind == "reject":
+                c.reject(a)
+                self._warn_rejected(a, b)
+            elif kind == "bad_query":
+                a.reply_err(p.encode(p.ActionReply(v=p.PROTOCOL_VERSION, action="", ok=False,
+                                                   reason=f"rejected: {b}", state=c.state.value)))
+                a.drop()
+            elif kind == "alive":
+                c.master_alive(a, b)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, session: zenoh.Session) -> None:
+        k = self.keys
+        c = self.controller
+        joints_pub = session.declare_publisher(k.joints, congestion_control=zenoh.CongestionControl.DROP, express=True)
+        status_pub = session.declare_publisher(k.status, express=True)
+        declared = [
+            session.declare_subscriber(k.jog, self._on_command(p.Jog, k.jog)),
+            session.declare_subscriber(k.move, self._on_command(p.MoveTo, k.move)),
+            session.declare_subscriber(k.heartbeat, self._on_command(p.Heartbeat, k.heartbeat)),
+            session.declare_queryable(k.action, self._on_action_query),
+            session.declare_queryable(k.info, self._on_info_query),
+            session.liveliness().declare_subscriber(k.masters_alive, self._on_master_liveliness, history=True),
+        ]
+        token = session.liveliness().declare_token(k.slave_alive)
+        log.info("simulated robot %r ready", self.cfg.robot_id)
+
+        dt = 1.0 / self.cfg.loop_hz
+        tel_period = 1.0 / self.cfg.telemetry_hz
+        status_period = 1.0 / self.cfg.status_hz
+        periods = np.zeros(1000)
+        n_periods = 0
+        tel_seq = status_seq = 0
+        next_tick = last_wake = time.monotonic()
+        next_tel = next_status = next_tick
+        loop_p99_us = 0.0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                periods[n_periods % len(periods)] = now - last_wake
+                n_periods += 1
+                last_wake = now
+                self._drain()
+                catch_up = 0
+                while next_tick <= now and catch_up < 50:
+                    c.tick(next_tick)
+                    next_tick += dt
+                    catch_up += 1
+                if next_tick <= now:  # hopelessly late (process stalled): resynchronise
+                    next_tick = now + dt
+                if now >= next_tel or c.telemetry_due:
+                    tel_seq += 1
+                    joints_pub.put(p.encode(c.joint_state(tel_seq, time.time())))
+                    next_tel = max(next_tel + tel_period, now)
+                if now >= next_status or c.status_changed:
+                    if n_periods > 10:
+                        loop_p99_us = float(np.percentile(periods[: min(n_periods, len(periods))], 99)) * 1e6
+                    status_seq += 1
+                    status_pub.put(p.encode(c.status(status_seq, time.time(), loop_p99_us)))
+                    next_status = max(next_status + status_period, now)
+                delay = next_tick - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            token.undeclare()
+            for d in declared:
+                d.undeclare()
+            joints_pub.undeclare()
+            status_pub.undeclare()
+            log.info("simulated robot %r stopped", self.cfg.robot_id)
+
+
+def _watch_parent(server: SimServer) -> None:
+    """Stop when stdin reaches EOF: the parent console holds the pipe's other end, so its exit
+    (clean, crash or kill -9) closes it. Works the same on Windows."""
+    try:
+        while sys.stdin.buffer.read(1024):
+            pass
+    except (OSError, ValueError):
+        pass
+    log.info("parent console is gone: stopping")
+    server.stop()
+
+
+def serve(cfg: SimConfig, exit_with_parent: bool = False) -> int:
+    server = SimServer(cfg)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: server.stop())
+    if exit_with_parent:
+        threading.Thread(target=_watch_parent, args=(server,), daemon=True, name="parent-watch").start()
+    try:
+        session = zenoh.open(session_config(listen=[cfg.listen]))
+    except zenoh.ZError as exc:
+        log.error("cannot listen on %s: %s", cfg.listen, exc)
+        return 2
+    try:
+        server.run(session)
+    finally:
+        session.close()
+    return 0

@@ -1,0 +1,108 @@
+"""`bronchoconsole` command line: parses, validates and dispatches.
+
+This is the composition root. It stays Qt-free: the GUI (`ui.app`), the benchmark (`ui.bench`)
+and the simulator (`backend_sim.server`) are imported only inside the subcommand that runs them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from console import __version__, logs
+from console.zenoh_config import check_endpoint
+from resources import ConfigError
+
+log = logging.getLogger("bronchoconsole")
+
+
+def _endpoint(text: str) -> str:
+    try:
+        return check_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _existing_file(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"config file {text!r} does not exist")
+    return path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bronchoconsole",
+        description="Touch master console for a transbronchial diagnostic robot, with a simulated slave.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    def gui_options(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--config", type=_existing_file, metavar="FILE", help="console config overrides (TOML)")
+        sp.add_argument("--robot-id", help="robot id (key prefix tbr/<id>/)")
+        sp.add_argument("--fullscreen", action="store_true", help="full screen (tablet mode)")
+        sp.add_argument("--headless", action="store_true",
+                        help="run offscreen and drive a scripted tour through the widgets by simulated touch")
+        sp.add_argument("--out", type=Path, metavar="DIR", help="with --headless: screenshots and report.json here")
+        sp.add_argument("--scenario", default="tour", choices=["tour"], help="with --headless: which script")
+
+    demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
+    gui_options(demo)
+    demo.add_argument("--sim-config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
+
+    connect = sub.add_parser("connect", help="the console against a slave at ENDPOINT")
+    connect.add_argument("endpoint", type=_endpoint, metavar="ENDPOINT", help="e.g. tcp/192.168.1.20:7447")
+    gui_options(connect)
+
+    sim = sub.add_parser("sim", help="the simulated slave robot alone")
+    sim.add_argument("--listen", type=_endpoint, metavar="ENDPOINT", help="default tcp/127.0.0.1:7447")
+    sim.add_argument("--robot-id", help="robot id (key prefix tbr/<id>/)")
+    sim.add_argument("--config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
+    sim.add_argument("--exit-with-parent", action="store_true",
+                     help="exit when standard input closes (used by `demo` for its child simulator)")
+
+    bench = sub.add_parser("bench", help="measure latency, jitter and CPU; print JSON")
+    bench.add_argument("--samples", type=int, default=2000, help="round trips to time (default 2000)")
+    bench.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "out", None) is not None and args.command in ("demo", "connect") and not args.headless:
+        parser.error("--out needs --headless")
+    role = "sim" if args.command == "sim" else "console"
+    logs.setup(role, args.log_level)
+    try:
+        if args.command == "sim":
+            from backend_sim.config import SimConfig
+            from backend_sim.server import serve
+
+            cfg = SimConfig.load(args.config, robot_id=args.robot_id, listen=args.listen)
+            return serve(cfg, exit_with_parent=args.exit_with_parent)
+        if args.command in ("demo", "connect"):
+            from ui.app import run
+
+            return run(args)
+        if args.command == "bench":
+            if args.samples < 100:
+                parser.error("--samples must be at least 100")
+            from ui.bench import run as run_bench
+
+            return run_bench(args)
+    except ConfigError as exc:
+        print(f"bronchoconsole: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""Typed commands the views hand to the console model (one per operator intent)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from console.protocol import ActionName
+
+
+@dataclass(frozen=True)
+class JogPress:
+    axis: str
+    direction: int  # +1 or -1
+
+
+@dataclass(frozen=True)
+class JogRelease:
+    axis: str
+    direction: int
+
+
+@dataclass(frozen=True)
+class ReleaseAllJogs:
+    """Every finger is off (window lost focus, touch cancelled)."""
+
+
+@dataclass(frozen=True)
+class SetSpeed:
+    preset: str  # a key of the config's speed_presets
+
+
+@dataclass(frozen=True)
+class SetStepMode:
+    enabled: bool
+
+
+@dataclass(frozen=True)
+class RequestAction:
+    action: ActionName
+
+
+Command = JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction

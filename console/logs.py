@@ -1,0 +1,46 @@
+"""Logging to stderr and to a per-user log folder."""
+
+from __future__ import annotations
+
+import logging
+import logging.handlers
+import os
+import sys
+from pathlib import Path
+
+APP = "BronchoConsole"
+
+
+def user_log_dir() -> Path:
+    """Per-user log folder: BRONCHOCONSOLE_LOG_DIR, else the platform's usual place."""
+    override = os.environ.get("BRONCHOCONSOLE_LOG_DIR")
+    if override:
+        return Path(override)
+    if sys.platform == "win32":
+        return Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local")) / APP / "Logs"
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Logs" / APP
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / APP.lower() / "log"
+
+
+def setup(role: str, level: str = "INFO") -> Path | None:
+    """Log to stderr and to <log dir>/<role>.log (rotated). Returns the file, or None if unwritable."""
+    root = logging.getLogger()
+    root.setLevel(level)
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stderr = logging.StreamHandler(sys.stderr)
+    stderr.setFormatter(fmt)
+    root.addHandler(stderr)
+    logfile = user_log_dir() / f"{role}.log"
+    try:
+        logfile.parent.mkdir(parents=True, exist_ok=True)
+        handler = logging.handlers.RotatingFileHandler(logfile, maxBytes=5_000_000, backupCount=3)
+    except OSError as exc:
+        logging.getLogger(__name__).warning("no log file (%s): logging to stderr only", exc)
+        return None
+    handler.setFormatter(fmt)
+    root.addHandler(handler)
+    return logfile

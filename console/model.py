@@ -1,0 +1,386 @@
+"""The console model: what the operator sees of the robot, and what the operator may ask of it.
+
+Thread model: link callbacks decode and append to `_inbox`; `poll()` runs on the GUI thread,
+drains it, updates state and emits `changed`. A ticker thread sends heartbeats and refreshes held
+jogs at `heartbeat_hz`, but only while the GUI thread keeps polling: a frozen console goes silent
+and the slave's watchdog stops the robot.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+
+from console import commands as c
+from console import protocol as p
+from console.config import ConsoleConfig
+from console.events import Signal
+from console.link import Link
+
+log = logging.getLogger(__name__)
+
+_MOTION_STATES = (p.State.READY.value, p.State.MOVING.value)
+_LATENCY_WINDOW = 100
+
+
+@dataclass(frozen=True)
+class Permission:
+    allowed: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.allowed
+
+
+class ConsoleModel:
+    def __init__(self, cfg: ConsoleConfig, link: Link, clock=time.monotonic):
+        self.cfg = cfg
+        self.link = link
+        self.keys = p.Keys(cfg.robot_id)
+        self.master_id = cfg.master_id
+        self.epoch = int(time.time() * 1000)
+        self._clock = clock
+
+        # What we know of the robot (GUI thread only).
+        self.slave_alive = False
+        self.info: p.RobotInfo | None = None
+        self.limits: dict[str, p.AxisInfo] = {}
+        self.joints: p.JointState | None = None
+        self.axes: dict[str, p.AxisState] = {}
+        self.status: p.Status | None = None
+        self.last_telemetry = -1e9
+        self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
+        self.rejected_incoming = 0
+        self.masters_seen: set[str] = set()
+        self.speed_preset = "normal" if "normal" in cfg.speed_presets else next(iter(cfg.speed_presets))
+        self.step_mode = False
+
+        self.changed = Signal()  # emitted by poll() when anything shown may have changed
+        self.notice = Signal()  # (text, level) for the operator: refusals, errors
+
+        self._inbox: deque = deque()
+        self._lock = threading.Lock()  # _sent and _held are shared with the ticker thread
+        self._send_lock = threading.Lock()  # sequence numbers leave in the order they are given
+        self._seq = 0
+        self._sent: OrderedDict[int, float] = OrderedDict()
+        self._held: dict[tuple[str, int], None] = {}
+        self._last_poll = clock()
+        self._stalled = False
+        self._asked_control = False
+        self._last_refusal_seen: p.Refusal | None = None
+        self._stop = threading.Event()
+        self._ticker: threading.Thread | None = None
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> None:
+        k = self.keys
+        self.link.subscribe(k.joints, self._on_joints)
+        self.link.subscribe(k.status, self._on_status)
+        self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
+        self.link.watch_liveliness(k.masters_alive, self._on_master_alive)
+        self.link.declare_token(k.master_alive(self.master_id))
+        self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
+        self._ticker.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._ticker:
+            self._ticker.join(timeout=1.0)
+        self.link.close()
+
+    # -- link callbacks (link threads): decode, timestamp and hand on -----------------------------
+    def _on_joints(self, key: str, payload: bytes) -> None:
+        try:
+            self._inbox.append(("joints", self._clock(), p.decode(p.JointState, payload)))
+        except p.ProtocolError as exc:
+            self._inbox.append(("bad", self._clock(), f"{key}: {exc}"))
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        try:
+            self._inbox.append(("status", self._clock(), p.decode(p.Status, payload)))
+        except p.ProtocolError as exc:
+            self._inbox.append(("bad", self._clock(), f"{key}: {exc}"))
+
+    def _on_slave_alive(self, key: str, alive: bool) -> None:
+        self._inbox.append(("slave_alive", self._clock(), alive))
+
+    def _on_master_alive(self, key: str, alive: bool) -> None:
+        self._inbox.append(("master_alive", self._clock(), (key.rsplit("/", 1)[-1], alive)))
+
+    def _on_info(self, payload: bytes | None, error: str) -> None:
+        if payload is None:
+            self._inbox.append(("error", self._clock(), f"robot info: {error}"))
+            return
+        try:
+            self._inbox.append(("info", self._clock(), p.decode(p.RobotInfo, payload)))
+        except p.ProtocolError as exc:
+            self._inbox.append(("bad", self._clock(), f"robot info: {exc}"))
+
+    def _on_reply(self, action: str):
+        def callback(payload: bytes | None, error: str) -> None:
+            if payload is None:
+                self._inbox.append(("error", self._clock(), f"{action}: {error}"))
+                return
+            try:
+                self._inbox.append(("reply", self._clock(), p.decode(p.ActionReply, payload)))
+            except p.ProtocolError as exc:
+                self._inbox.append(("bad", self._clock(), f"{action} reply: {exc}"))
+        return callback
+
+    # -- GUI thread ----------------------------------------------------------------------------
+    def poll(self) -> None:
+        """Drain what the link delivered; emit `changed`. Call it often (e.g. 60 Hz) on one thread."""
+        now = self._clock()
+        self._last_poll = now
+        was_connected = self.connected
+        dirty = False
+        while self._inbox:
+            kind, t, item = self._inbox.popleft()
+            dirty = True
+            if kind == "joints":
+                self._take_joints(t, item)
+            elif kind == "status":
+                self._take_status(item)
+            elif kind == "slave_alive":
+                self.slave_alive = item
+                if item:
+                    self._asked_control = False
+                    self.link.request(self.keys.info, None, self.cfg.request_timeout_s, self._on_info)
+                else:
+                    log.warning("robot %s disappeared", self.cfg.robot_id)
+            elif kind == "master_alive":
+                master, alive = item
+                (self.masters_seen.add if alive else self.masters_seen.discard)(master)
+            elif kind == "info":
+                self.info = item
+                self.limits = {a.name: a for a in item.axes}
+                log.info("robot %s: %s", item.robot_id, item.software)
+            elif kind == "reply":
+                if not item.ok:
+                    self.notice.emit(f"{item.action} refused: {item.reason}", "warning")
+            elif kind == "error":
+                self.notice.emit(item, "error")
+            elif kind == "bad":
+                self.rejected_incoming += 1
+                log.warning("rejected incoming message %s", item)
+        if self.connected != was_connected:
+            dirty = True
+            log.info("link to robot %s", "up" if self.connected else "down")
+        self._maybe_take_control()
+        if self._held and not self.permission("jog"):
+            with self._lock:
+                self._held.clear()
+            dirty = True
+        if dirty:
+            self.changed.emit()
+
+    def _take_joints(self, arrival: float, js: p.JointState) -> None:
+        self.joints = js
+        self.axes = {a.name: a for a in js.axes}
+        self.last_telemetry = arrival
+        if js.echo_master == self.master_id:
+            with self._lock:
+                sent = self._sent.pop(js.echo_seq, None)
+            if sent is not None:
+                self.latency_ms.append((arrival - sent) * 1e3)
+
+    def _take_status(self, st: p.Status) -> None:
+        self.status = st
+        r = st.last_refusal
+        if r is not None and r.master == self.master_id and r != self._last_refusal_seen:
+            self._last_refusal_seen = r
+            self.notice.emit(f"refused: {r.reason}", "warning")
+
+    def _maybe_take_control(self) -> None:
+        """Once per connection: ask for control if nobody holds it (config take_control_on_connect)."""
+        if self._asked_control or not self.connected or self.status is None:
+            return
+        self._asked_control = True
+        if self.cfg.take_control_on_connect and self.status.holder == "":
+            self._send_action(p.ActionName.TAKE_CONTROL)
+
+    # -- what the operator may do ----------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return (self.slave_alive and self.info is not None
+                and self._clock() - self.last_telemetry < self.cfg.telemetry_stale_ms * 1e-3)
+
+    @property
+    def state(self) -> str:
+        return self.status.state if (self.status and self.connected) else "OFFLINE"
+
+    @property
+    def holder(self) -> str:
+        return self.status.holder if self.status else ""
+
+    @property
+    def has_control(self) -> bool:
+        return self.connected and self.holder == self.master_id
+
+    @property
+    def round_trip_ms(self) -> float | None:
+        if not self.latency_ms:
+            return None
+        ordered = sorted(self.latency_ms)
+        return ordered[len(ordered) // 2]
+
+    def permission(self, what: str) -> Permission:
+        """May the operator do `what` now? `what` is "jog", "move" or an ActionName value."""
+        if what == p.ActionName.ESTOP.value:
+            return Permission(True)  # always offered; delivery is reported if the link is down
+        if not self.connected:
+            return Permission(False, "no connection to the robot")
+        st = self.status
+        if st is None:
+            return Permission(False, "waiting for robot status")
+        if what == p.ActionName.TAKE_CONTROL.value:
+            return Permission(self.holder != self.master_id, "you hold control")
+        if self.holder != self.master_id:
+            return Permission(False, f"observer: control is held by {self.holder}" if self.holder else "take control first")
+        s = st.state
+        if what == p.ActionName.RELEASE_CONTROL.value:
+            return Permission(True)
+        if what in ("jog", "move"):
+            if s not in _MOTION_STATES:
+                return Permission(False, {"DISABLED": "enable the robot", "HOMING": "homing in progress",
+                                          "PROTECTIVE_STOP": "protective stop: re-enable",
+                                          "ESTOP": "e-stop latched: reset", "FAULT": "fault: reset"}.get(s, s))
+            return Permission(st.homed, "home the robot first")
+        if what == p.ActionName.ENABLE.value:
+            return Permission(s in ("DISABLED", "PROTECTIVE_STOP"), f"already {s}")
+        if what == p.ActionName.DISABLE.value:
+            return Permission(s in ("READY", "MOVING", "HOMING", "PROTECTIVE_STOP"), f"not enabled ({s})")
+        if what == p.ActionName.HOME.value:
+            return Permission(s == "READY", "enable first" if s == "DISABLED" else f"cannot home in {s}")
+        if what == p.ActionName.RESET.value:
+            return Permission(s in ("ESTOP", "FAULT"), "nothing to reset")
+        return Permission(False, f"unknown command {what}")
+
+    def held(self) -> set[tuple[str, int]]:
+        with self._lock:
+            return set(self._held)
+
+    # -- commands from the view ------------------------------------------------------------------
+    def submit(self, cmd: c.Command) -> None:
+        if isinstance(cmd, c.JogPress):
+            self._jog_press(cmd.axis, cmd.direction)
+        elif isinstance(cmd, c.JogRelease):
+            self._jog_release(cmd.axis, cmd.direction)
+        elif isinstance(cmd, c.ReleaseAllJogs):
+            with self._lock:
+                had = bool(self._held)
+                self._held.clear()
+            if had:
+                self._send_jog()
+        elif isinstance(cmd, c.SetSpeed):
+            if cmd.preset not in self.cfg.speed_presets:
+                raise ValueError(f"unknown speed preset {cmd.preset!r}")
+            self.speed_preset = cmd.preset
+            self._send_jog()  # held axes take the new speed at once
+        elif isinstance(cmd, c.SetStepMode):
+            self.step_mode = cmd.enabled
+        elif isinstance(cmd, c.RequestAction):
+            if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
+                self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
+            perm = self.permission(cmd.action.value)
+            if not perm:
+                self.notice.emit(f"{cmd.action.value}: {perm.reason}", "warning")
+                return
+            self._send_action(cmd.action)
+        else:
+            raise TypeError(f"not a console command: {cmd!r}")
+        self.changed.emit()
+
+    def _jog_press(self, axis: str, direction: int) -> None:
+        if axis not in p.AXES or direction not in (-1, 1):
+            raise ValueError(f"bad jog {axis} {direction}")
+        perm = self.permission("jog")
+        if not perm:
+            self.notice.emit(f"jog: {perm.reason}", "warning")
+            return
+        if self.step_mode:
+            self._step(axis, direction)
+            return
+        with self._lock:
+            self._held[(axis, direction)] = None
+        self._send_jog()
+
+    def _jog_release(self, axis: str, direction: int) -> None:
+        with self._lock:
+            if (axis, direction) not in self._held:
+                return
+            del self._held[(axis, direction)]
+        self._send_jog()
+
+    def _step(self, axis: str, direction: int) -> None:
+        limit = self.limits[axis]
+        start = self.axes[axis].commanded if axis in self.axes else limit.home
+        target = min(limit.max, max(limit.min, start + direction * self.cfg.step[axis]))
+        speed = self.cfg.speed_presets[self.speed_preset]
+        self._publish(self.keys.move, lambda: p.MoveTo(
+            v=p.PROTOCOL_VERSION, header=self._header(10_000.0), target={axis: target}, speed=speed))
+
+    # -- sending ---------------------------------------------------------------------------------
+    def _header(self, validity_ms: float, remember: bool = False) -> p.Header:
+        """The next header. Call with _send_lock held when the message is published right after."""
+        with self._lock:
+            self._seq += 1
+            if remember:
+                self._sent[self._seq] = self._clock()
+                while len(self._sent) > 512:
+                    self._sent.popitem(last=False)
+            return p.Header(master=self.master_id, epoch=self.epoch, seq=self._seq,
+                            sent=time.time(), validity_ms=validity_ms)
+
+    def _publish(self, key: str, make) -> None:
+        """Build a message around a fresh header and publish it, atomically with respect to order."""
+        with self._send_lock:
+            self.link.publish(key, p.encode(make()))
+
+    def jog_velocities(self) -> dict[str, float]:
+        frac = self.cfg.speed_presets[self.speed_preset]
+        vel: dict[str, float] = {}
+        with self._lock:
+            held = list(self._held)
+        for axis, direction in held:
+            if axis in self.limits:
+                vel[axis] = vel.get(axis, 0.0) + direction * self.limits[axis].max_speed * frac
+        return vel
+
+    def _send_jog(self) -> None:
+        if not self.slave_alive:
+            return
+        # The velocities are read under the send lock, so the newest held set leaves last.
+        self._publish(self.keys.jog, lambda: p.Jog(
+            v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True),
+            velocity=self.jog_velocities()))
+
+    def _send_action(self, action: p.ActionName) -> None:
+        msg = p.Action(v=p.PROTOCOL_VERSION, header=self._header(1000.0), action=action.value)
+        log.info("action %s", action.value)
+        self.link.request(self.keys.action, p.encode(msg), self.cfg.request_timeout_s, self._on_reply(action.value))
+
+    def _tick_loop(self) -> None:
+        period = 1.0 / self.cfg.heartbeat_hz
+        next_t = self._clock()
+        while not self._stop.wait(max(0.0, next_t - self._clock())):
+            next_t += period
+            if self._clock() - next_t > 1.0:
+                next_t = self._clock()
+            stalled = self._clock() - self._last_poll > self.cfg.gui_stall_ms * 1e-3
+            if stalled != self._stalled:
+                self._stalled = stalled
+                (log.warning if stalled else log.info)("GUI thread %s: heartbeats %s",
+                                                       "stalled" if stalled else "responsive",
+                                                       "stopped" if stalled else "resumed")
+            if stalled or not self.slave_alive:
+                continue
+            self._publish(self.keys.heartbeat, lambda: p.Heartbeat(
+                v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True)))
+            with self._lock:
+                holding = bool(self._held)
+            if holding:
+                self._send_jog()

@@ -1,0 +1,321 @@
+"""Wire protocol v1 between the master console and the slave robot.
+
+This module is the single definition of the wire: key expressions, message schemas, and the
+validating decoder. The simulator imports it; a real embedded slave implements docs/protocol.md,
+which describes exactly what is here. Messages are msgpack maps with the field names below.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+import msgspec
+
+PROTOCOL_VERSION = 1
+
+# Wire names of the five axes, in the order the slave reports them.
+AXES: tuple[str, ...] = ("axial", "rotation", "bend", "forceps", "jaw")
+
+# A jog may act for at most this long after it was sent (DESIGN.md §3).
+MAX_JOG_VALIDITY_MS = 150.0
+
+
+class State(str, Enum):
+    """Controller states, as shown to the operator."""
+
+    DISABLED = "DISABLED"
+    HOMING = "HOMING"
+    READY = "READY"
+    MOVING = "MOVING"
+    PROTECTIVE_STOP = "PROTECTIVE_STOP"
+    FAULT = "FAULT"
+    ESTOP = "ESTOP"
+
+
+class ActionName(str, Enum):
+    ENABLE = "enable"
+    DISABLE = "disable"
+    HOME = "home"
+    ESTOP = "estop"
+    RESET = "reset"
+    TAKE_CONTROL = "take_control"
+    RELEASE_CONTROL = "release_control"
+
+
+# ---------------------------------------------------------------------------------------------
+# Key expressions
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of one robot, under the prefix `tbr/<robot_id>/`."""
+
+    robot_id: str
+    prefix: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not self.robot_id or any(c in self.robot_id for c in "/*$?#"):
+            raise ValueError(f"robot id {self.robot_id!r} must be non-empty without / * $ ? #")
+        object.__setattr__(self, "prefix", f"tbr/{self.robot_id}")
+
+    @property
+    def jog(self) -> str:
+        return f"{self.prefix}/cmd/jog"
+
+    @property
+    def move(self) -> str:
+        return f"{self.prefix}/cmd/move"
+
+    @property
+    def heartbeat(self) -> str:
+        return f"{self.prefix}/cmd/heartbeat"
+
+    @property
+    def action(self) -> str:  # queryable: request/reply
+        return f"{self.prefix}/cmd/action"
+
+    @property
+    def joints(self) -> str:
+        return f"{self.prefix}/state/joints"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/state/status"
+
+    @property
+    def info(self) -> str:  # queryable: request/reply
+        return f"{self.prefix}/info"
+
+    @property
+    def slave_alive(self) -> str:
+        return f"{self.prefix}/alive/slave"
+
+    def master_alive(self, master_id: str) -> str:
+        return f"{self.prefix}/alive/master/{master_id}"
+
+    @property
+    def masters_alive(self) -> str:
+        return f"{self.prefix}/alive/master/*"
+
+    @property
+    def published_commands(self) -> tuple[str, ...]:
+        """The pub/sub command keys (the action key is a queryable)."""
+        return (self.jog, self.move, self.heartbeat)
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages
+
+
+class Header(msgspec.Struct, forbid_unknown_fields=False):
+    """Carried by every command."""
+
+    master: str  # id of the sending console
+    epoch: int  # the console's session epoch (changes every start)
+    seq: int  # per-console sequence number, strictly increasing over all its commands
+    sent: float  # send time, UNIX seconds
+    validity_ms: float  # how long after `sent` the command may act
+
+
+class Jog(msgspec.Struct):
+    """Velocity request. Axes not named are asked to stop. Refresh before validity expires."""
+
+    v: int
+    header: Header
+    velocity: dict[str, float]  # axis -> velocity in axis units per second
+
+
+class MoveTo(msgspec.Struct):
+    """Position request: each named axis moves to its absolute target."""
+
+    v: int
+    header: Header
+    target: dict[str, float]  # axis -> absolute position in axis units
+    speed: float = 1.0  # fraction of each axis's max speed, (0, 1]
+
+
+class Action(msgspec.Struct):
+    v: int
+    header: Header
+    action: str  # an ActionName value
+
+
+class Heartbeat(msgspec.Struct):
+    v: int
+    header: Header
+
+
+class ActionReply(msgspec.Struct):
+    v: int
+    action: str
+    ok: bool
+    reason: str  # why refused, or "" when ok
+    state: str  # controller state after the action
+
+
+class AxisState(msgspec.Struct):
+    name: str
+    commanded: float  # position the trajectory asks for
+    measured: float  # encoder position (quantized)
+    velocity: float  # measured velocity
+    at_min: bool
+    at_max: bool
+
+
+class JointState(msgspec.Struct):
+    v: int
+    seq: int  # slave's telemetry counter
+    stamp: float  # slave time, UNIX seconds
+    axes: list[AxisState]
+    echo_master: str  # master whose command was applied last
+    echo_seq: int  # sequence number of that command (-1 before any)
+    coil_turns: float  # passive coiling of the forceps (6.5 turns at full delivery)
+
+
+class Fault(msgspec.Struct):
+    code: str
+    message: str
+    axis: str = ""
+
+
+class Refusal(msgspec.Struct):
+    master: str
+    seq: int
+    reason: str
+
+
+class Status(msgspec.Struct):
+    v: int
+    seq: int
+    stamp: float
+    state: str  # a State value
+    homed: bool
+    holder: str  # master id holding control, "" when free
+    reason: str  # why the controller is in this state (e.g. what tripped a stop)
+    faults: list[Fault]
+    last_refusal: Refusal | None
+    rejected: dict[str, int]  # key -> count of malformed messages rejected
+    loop_period_p99_us: float
+
+
+class AxisInfo(msgspec.Struct):
+    name: str
+    unit: str  # "mm" or "deg"
+    min: float
+    max: float
+    max_speed: float  # units/s
+    max_accel: float  # units/s^2
+    resolution: float  # encoder quantum, units
+    home: float
+
+
+class RobotInfo(msgspec.Struct):
+    v: int
+    robot_id: str
+    software: str
+    axes: list[AxisInfo]
+    telemetry_hz: float
+    watchdog_ms: float
+    max_validity_ms: float
+    coil_turns_at_max: float
+    capabilities: list[str]
+
+
+Command = Jog | MoveTo | Action | Heartbeat
+
+# ---------------------------------------------------------------------------------------------
+# Encoding and validating decoding
+
+
+class ProtocolError(ValueError):
+    """A message that must be rejected. The text says what was wrong."""
+
+
+_encoder = msgspec.msgpack.Encoder()
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    return _encoder.encode(msg)
+
+
+class _Envelope(msgspec.Struct):
+    v: int
+
+
+_envelope = msgspec.msgpack.Decoder(_Envelope)
+_decoders: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def decode(kind: type, payload: bytes, limits: dict[str, AxisInfo] | None = None):
+    """Decode and validate one message of type `kind`; raise ProtocolError when it is bad.
+
+    With `limits` (the slave's axis table) command values are range-checked as well.
+    """
+    try:
+        version = _envelope.decode(payload).v
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise ProtocolError(f"malformed {kind.__name__}: {exc}") from None
+    if version != PROTOCOL_VERSION:
+        raise ProtocolError(f"{kind.__name__} has unsupported version {version} (speaks {PROTOCOL_VERSION})")
+    decoder = _decoders.get(kind)
+    if decoder is None:
+        decoder = _decoders[kind] = msgspec.msgpack.Decoder(kind)
+    try:
+        msg = decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise ProtocolError(f"malformed {kind.__name__}: {exc}") from None
+    header = getattr(msg, "header", None)
+    if header is not None:
+        _check_header(header, kind)
+    if isinstance(msg, Action) and msg.action not in _ACTION_NAMES:
+        raise ProtocolError(f"unknown action {msg.action!r}")
+    if limits is not None:
+        _check_ranges(msg, limits)
+    return msg
+
+
+def _finite(value: float, what: str) -> None:
+    if not math.isfinite(value):
+        raise ProtocolError(f"{what} is not a finite number ({value})")
+
+
+def _check_header(h: Header, kind: type) -> None:
+    if not h.master or len(h.master) > 64:
+        raise ProtocolError("header.master must be 1-64 characters")
+    if h.seq < 0 or h.epoch < 0:
+        raise ProtocolError("header.seq and header.epoch must be >= 0")
+    _finite(h.sent, "header.sent")
+    _finite(h.validity_ms, "header.validity_ms")
+    if h.validity_ms <= 0:
+        raise ProtocolError(f"header.validity_ms must be > 0 (got {h.validity_ms})")
+    if kind is Jog and h.validity_ms > MAX_JOG_VALIDITY_MS:
+        raise ProtocolError(f"jog validity {h.validity_ms} ms exceeds {MAX_JOG_VALIDITY_MS} ms")
+
+
+def _check_ranges(msg, limits: dict[str, AxisInfo]) -> None:
+    if isinstance(msg, Jog):
+        for axis, vel in msg.velocity.items():
+            info = _axis(limits, axis)
+            _finite(vel, f"jog velocity of {axis}")
+            if abs(vel) > info.max_speed * (1 + 1e-9):
+                raise ProtocolError(f"jog velocity {vel} {info.unit}/s of {axis} exceeds max {info.max_speed}")
+    elif isinstance(msg, MoveTo):
+        _finite(msg.speed, "move speed")
+        if not 0 < msg.speed <= 1:
+            raise ProtocolError(f"move speed {msg.speed} must be in (0, 1]")
+        for axis, target in msg.target.items():
+            info = _axis(limits, axis)
+            _finite(target, f"move target of {axis}")
+            if not info.min <= target <= info.max:
+                raise ProtocolError(f"move target {target} of {axis} outside [{info.min}, {info.max}] {info.unit}")
+
+
+_ACTION_NAMES = frozenset(a.value for a in ActionName)
+
+
+def _axis(limits: dict[str, AxisInfo], axis: str) -> AxisInfo:
+    try:
+        return limits[axis]
+    except KeyError:
+        raise ProtocolError(f"unknown axis {axis!r}") from None

@@ -1,0 +1,169 @@
+"""Test helpers: the simulator as a real process, a console model on real zenoh, a raw peer."""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+from typing import Callable
+
+import zenoh
+
+from console import protocol as p
+from console.config import ConsoleConfig
+from console.link import ZenohLink
+from console.model import ConsoleModel
+from console.simproc import free_port, start_simulator, stop_simulator
+from console.zenoh_config import session_config
+
+
+class SimProcess:
+    """`bronchoconsole sim` as a child process on a free 127.0.0.1 port."""
+
+    def __init__(self, robot_id: str, port: int | None = None, config=None):
+        self.robot_id = robot_id
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.config = config
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.proc = start_simulator(self.endpoint, self.robot_id, self.config, log_level="WARNING")
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            stop_simulator(self.proc)
+
+
+def make_model(sim: SimProcess, **overrides) -> ConsoleModel:
+    cfg = ConsoleConfig.load(robot_id=sim.robot_id, connect=sim.endpoint, **overrides)
+    model = ConsoleModel(cfg, ZenohLink(sim.endpoint))
+    model.start()
+    return model
+
+
+def wait_for(model: ConsoleModel | tuple | None, cond: Callable[[], bool], timeout: float = 5.0,
+             what: str = "condition") -> float:
+    """Poll the model(s) (as the GUI timer would) until `cond()`; return the seconds it took."""
+    models = model if isinstance(model, tuple) else (() if model is None else (model,))
+    t0 = time.monotonic()
+    while True:
+        for m in models:
+            m.poll()
+        if cond():
+            return time.monotonic() - t0
+        if time.monotonic() - t0 > timeout:
+            states = ", ".join(m.state for m in models) or "?"
+            raise AssertionError(f"timed out after {timeout} s waiting for {what} (state {states})")
+        time.sleep(0.005)
+
+
+def run_for(model: ConsoleModel | tuple, seconds: float) -> None:
+    """Keep polling, as a live GUI does, for `seconds`."""
+    end = time.monotonic() + seconds
+    wait_for(model, lambda: time.monotonic() >= end, seconds + 1.0)
+
+
+def ready_model(sim: SimProcess, **overrides) -> ConsoleModel:
+    """A console holding control of an enabled, homed robot."""
+    from console import commands as c
+
+    model = make_model(sim, **overrides)
+    wait_for(model, lambda: model.has_control, 10, "control")
+    model.submit(c.RequestAction(p.ActionName.ENABLE))
+    wait_for(model, lambda: model.state == "READY", 5, "READY")
+    model.submit(c.RequestAction(p.ActionName.HOME))
+    wait_for(model, lambda: model.status.homed and model.state == "READY", 10, "homed")
+    return model
+
+
+class RawPeer:
+    """A bare zenoh peer speaking the wire directly: a second master, a fuzzer or an observer."""
+
+    def __init__(self, sim: SimProcess, master: str = "raw-peer"):
+        self.keys = p.Keys(sim.robot_id)
+        self.master = master
+        self.epoch = int(time.time() * 1000)
+        self.seq = 0
+        self._lock = threading.Lock()  # one heartbeat leaves at a time, in sequence order
+        self._seq_lock = threading.Lock()
+        self.session = zenoh.open(session_config(connect=[sim.endpoint]))
+        self.status: list[tuple[float, p.Status]] = []
+        self.joints: list[tuple[float, p.JointState]] = []
+        self._declared = [
+            self.session.declare_subscriber(self.keys.status, lambda s: self.status.append(
+                (time.monotonic(), p.decode(p.Status, s.payload.to_bytes())))),
+            self.session.declare_subscriber(self.keys.joints, lambda s: self.joints.append(
+                (time.monotonic(), p.decode(p.JointState, s.payload.to_bytes())))),
+        ]
+        self.token = None
+        self._beating = threading.Event()
+        self._beat_thread: threading.Thread | None = None
+
+    def start_heartbeats(self, hz: float = 50.0) -> None:
+        """Keep this master's heartbeat going from a thread, as a console's ticker does."""
+        def beat() -> None:
+            while not self._beating.wait(1.0 / hz):
+                self.heartbeat()
+        self._beat_thread = threading.Thread(target=beat, daemon=True)
+        self._beat_thread.start()
+
+    def announce(self) -> None:
+        self.token = self.session.liveliness().declare_token(self.keys.master_alive(self.master))
+
+    def header(self, validity_ms: float = 150.0) -> p.Header:
+        with self._seq_lock:
+            self.seq += 1
+            return p.Header(master=self.master, epoch=self.epoch, seq=self.seq, sent=time.time(),
+                            validity_ms=validity_ms)
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
+
+    def action(self, name: p.ActionName, timeout: float = 2.0) -> p.ActionReply:
+        msg = p.Action(v=p.PROTOCOL_VERSION, header=self.header(1000.0), action=name.value)
+        return self.ask_raw(p.encode(msg), timeout)
+
+    def ask_raw(self, payload: bytes, timeout: float = 2.0) -> p.ActionReply | None:
+        for reply in self.session.get(self.keys.action, payload=payload, timeout=timeout):
+            body = reply.ok.payload.to_bytes() if reply.ok is not None else reply.err.payload.to_bytes()
+            return p.decode(p.ActionReply, body)
+        return None
+
+    def heartbeat(self) -> None:
+        with self._lock:
+            msg = p.Heartbeat(v=p.PROTOCOL_VERSION, header=self.header())
+            self.put(self.keys.heartbeat, p.encode(msg))
+
+    def jog(self, **velocity: float) -> None:
+        self.put(self.keys.jog, p.encode(p.Jog(v=p.PROTOCOL_VERSION, header=self.header(), velocity=velocity)))
+
+    def latest_status(self) -> p.Status | None:
+        return self.status[-1][1] if self.status else None
+
+    def latest_joints(self) -> p.JointState | None:
+        return self.joints[-1][1] if self.joints else None
+
+    def wait(self, cond: Callable[[], bool], timeout: float = 5.0, what: str = "condition") -> None:
+        wait_for(None, cond, timeout, what)
+
+    def close(self) -> None:
+        self._beating.set()
+        if self._beat_thread is not None:
+            self._beat_thread.join()
+        if self.token is not None:
+            self.token.undeclare()
+        for d in self._declared:
+            d.undeclare()
+        self.session.close()
+
+
+def positions(js: p.JointState) -> dict[str, float]:
+    return {a.name: a.measured for a in js.axes}

@@ -1,0 +1,173 @@
+"""The console model and the simulator as a real process, over real zenoh on loopback."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from console import commands as c
+from console import protocol as p
+from tests.helpers import RawPeer, SimProcess, make_model, ready_model, run_for, wait_for
+
+pytestmark = pytest.mark.system
+
+
+def test_hold_to_jog_moves_and_release_stops(sim):
+    m = ready_model(sim)
+    try:
+        start = m.axes["axial"].measured
+        m.submit(c.JogPress("axial", 1))
+        run_for(m, 1.0)  # the finger stays down for a second
+        m.submit(c.JogRelease("axial", 1))
+        wait_for(m, lambda: m.state == "READY" and abs(m.axes["axial"].velocity) < 1e-9, 3, "stopped")
+        moved = m.axes["axial"].measured - start
+        expected = m.limits["axial"].max_speed * m.cfg.speed_presets["normal"]
+        assert 0.7 * expected < moved < 1.2 * expected
+        at_rest = m.axes["axial"].measured
+        run_for(m, 0.3)
+        assert m.axes["axial"].measured == at_rest
+        assert m.round_trip_ms is not None and m.round_trip_ms < 50
+    finally:
+        m.close()
+
+
+def test_two_axes_jog_together(sim):
+    m = ready_model(sim)
+    try:
+        m.submit(c.JogPress("axial", 1))
+        m.submit(c.JogPress("forceps", 1))
+        wait_for(m, lambda: m.axes["axial"].measured > 3 and m.axes["forceps"].measured > 3, 3, "both moving")
+        m.submit(c.JogRelease("forceps", 1))
+        wait_for(m, lambda: abs(m.axes["forceps"].velocity) < 1e-9, 2, "forceps stopped")
+        assert abs(m.axes["axial"].velocity) > 1.0, "the other finger still jogs"
+        m.submit(c.JogRelease("axial", 1))
+        wait_for(m, lambda: m.state == "READY", 2)
+    finally:
+        m.close()
+
+
+def test_estop_latches_and_reset_clears(sim):
+    m = ready_model(sim)
+    try:
+        m.submit(c.JogPress("rotation", 1))
+        wait_for(m, lambda: m.state == "MOVING", 2)
+        m.submit(c.RequestAction(p.ActionName.ESTOP))
+        wait_for(m, lambda: m.state == "ESTOP", 1, "ESTOP")
+        assert not m.permission("jog") and m.held() == set()
+        wait_for(m, lambda: abs(m.axes["rotation"].velocity) < 1e-9, 2, "stopped")
+        held = m.axes["rotation"].measured
+        m.submit(c.JogPress("rotation", 1))  # refused by the model
+        run_for(m, 0.3)
+        assert m.axes["rotation"].measured == held and m.state == "ESTOP"
+        assert not m.permission("enable")
+        m.submit(c.RequestAction(p.ActionName.RESET))
+        wait_for(m, lambda: m.state == "DISABLED", 2, "DISABLED after reset")
+        m.submit(c.RequestAction(p.ActionName.ENABLE))
+        wait_for(m, lambda: m.state == "READY", 2, "READY")
+    finally:
+        m.close()
+
+
+def test_heartbeat_loss_trips_protective_stop_within_150_ms(sim):
+    peer = RawPeer(sim, "hb-master")
+    peer.announce()
+    try:
+        peer.wait(lambda: peer.latest_status() is not None, 10, "status")
+        assert peer.action(p.ActionName.TAKE_CONTROL).ok
+        assert peer.action(p.ActionName.ENABLE).ok
+        last_hb = 0.0
+        for _ in range(25):  # 0.5 s of heartbeats at 50 Hz
+            peer.heartbeat()
+            last_hb = time.monotonic()
+            time.sleep(0.02)
+        assert peer.latest_status().state == "READY"
+        peer.wait(lambda: peer.latest_status().state == "PROTECTIVE_STOP", 2, "protective stop")
+        tripped = next(t for t, s in peer.status if s.state == "PROTECTIVE_STOP")
+        assert tripped - last_hb <= 0.150, f"protective stop {1e3 * (tripped - last_hb):.0f} ms after last heartbeat"
+        assert "no heartbeat from hb-master" in peer.latest_status().reason
+    finally:
+        peer.close()
+
+
+def test_frozen_console_stops_its_heartbeats_and_the_robot(sim):
+    m = ready_model(sim, gui_stall_ms=150.0)
+    try:
+        time.sleep(0.6)  # the GUI thread stops polling: the ticker goes silent, the slave stops
+        wait_for(m, lambda: m.state == "PROTECTIVE_STOP", 2)
+        assert "no heartbeat" in m.status.reason
+    finally:
+        m.close()
+
+
+def test_killed_simulator_shows_disconnected_and_reconnects(sim):
+    m = ready_model(sim)
+    observer = RawPeer(sim, "observer")
+    try:
+        m.submit(c.JogPress("axial", 1))
+        sim.kill()
+        seen = wait_for(m, lambda: not m.connected, 0.5, "disconnected")
+        assert not m.permission("jog") and m.held() == set(), "jogging disabled"
+        assert m.state == "OFFLINE" and seen < 0.5
+        restarted = SimProcess(sim.robot_id, port=sim.port)
+        restarted.start()
+        try:
+            observer.status.clear()
+            observer.wait(lambda: observer.latest_status() is not None, 10, "restarted slave publishing")
+            slave_up = observer.status[0][0]
+            wait_for(m, lambda: m.connected and m.has_control, 5, "reconnected")
+            assert time.monotonic() - slave_up < 1.0, "reconnected within 1 s of the slave coming back"
+            assert m.state == "DISABLED", "a restarted robot starts disabled"
+        finally:
+            restarted.stop()
+    finally:
+        observer.close()
+        m.close()
+
+
+def test_second_console_is_an_observer(sim):
+    first = ready_model(sim, master_id="first")
+    second = make_model(sim, master_id="second")
+    try:
+        both = (first, second)
+        wait_for(both, lambda: second.connected and second.status is not None, 5)
+        assert second.holder == "first" and not second.has_control
+        perm = second.permission("jog")
+        assert not perm and perm.reason == "observer: control is held by first"
+        # Even bypassing the model, the slave refuses it, and says why.
+        second._held[("axial", 1)] = None
+        second._send_jog()
+        run_for(both, 0.4)
+        wait_for(both, lambda: second.status.last_refusal is not None, 2)
+        assert second.status.last_refusal.reason == "control is held by first"
+        assert second.axes["axial"].measured == 0.0
+        second._held.clear()
+        first.submit(c.RequestAction(p.ActionName.RELEASE_CONTROL))
+        wait_for(both, lambda: second.holder == "", 2)
+        second.submit(c.RequestAction(p.ActionName.TAKE_CONTROL))
+        wait_for(both, lambda: second.has_control, 2, "second takes control")
+    finally:
+        second.close()
+        first.close()
+
+
+def test_demo_child_simulator_dies_with_its_parent(tmp_path):
+    script = (
+        "import time\n"
+        "from console.simproc import start_simulator, free_port\n"
+        f"p = start_simulator('tcp/127.0.0.1:' + str(free_port()), 'orphan', log_level='WARNING')\n"
+        "print(p.pid, flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child_pid = int(parent.stdout.readline())
+    child = psutil.Process(child_pid)
+    time.sleep(1.0)
+    assert child.is_running()
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    child.wait(timeout=5)  # raises if the child outlives its parent
+    assert not psutil.pid_exists(child_pid) or child.status() == psutil.STATUS_ZOMBIE

@@ -1,0 +1,128 @@
+"""The real window on the real simulator, driven by simulated touch (offscreen)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from PySide6 import QtCore
+from PySide6.QtTest import QTest
+
+from console.protocol import ActionName
+from tests.helpers import make_model
+from ui.app import build_window, make_app
+from ui.tour import Touch
+
+
+@pytest.fixture
+def window(sim, qapp):
+    make_app(headless=True)  # the theme
+    model = make_model(sim)
+    win = build_window(model)
+    win.resize(1280, 800)
+    win.show()
+    try:
+        yield win
+    finally:
+        win.close()
+        model.close()
+
+
+def wait(qtbot, cond, timeout_ms=5000):
+    qtbot.waitUntil(cond, timeout=timeout_ms)
+
+
+def ready(qtbot, win):
+    m = win.model
+    wait(qtbot, lambda: win.action_buttons[ActionName.ENABLE].isEnabled(), 10000)
+    assert not win.jog_buttons[("axial", 1)].isEnabled(), "no jogging before enable and home"
+    assert not win.action_buttons[ActionName.HOME].isEnabled(), "no homing before enable"
+    touch = Touch(win)
+    touch.tap(win.action_buttons[ActionName.ENABLE])
+    wait(qtbot, lambda: m.state == "READY")
+    assert not win.jog_buttons[("axial", 1)].isEnabled(), "no jogging before homing"
+    touch.tap(win.action_buttons[ActionName.HOME])
+    wait(qtbot, lambda: m.status.homed and m.state == "READY", 10000)
+    wait(qtbot, lambda: win.jog_buttons[("axial", 1)].isEnabled())
+    return touch
+
+
+def settled(m):
+    return m.state == "READY" and all(abs(a.velocity) < 1e-9 for a in m.axes.values())
+
+
+def test_touch_hold_jogs_and_release_stops(qtbot, window):
+    m = window.model
+    touch = ready(qtbot, window)
+    advance = window.jog_buttons[("axial", 1)]
+    touch.press(advance)
+    wait(qtbot, lambda: m.axes["axial"].measured > 2.0)
+    assert advance.property("held") is True
+    touch.release(advance)
+    wait(qtbot, lambda: settled(m))
+    at = m.axes["axial"].measured
+    QTest.qWait(300)
+    assert m.axes["axial"].measured == at
+    assert window.axis_rows["axial"].value.text() == f"{at:.2f}"
+
+
+def test_two_fingers_jog_two_axes(qtbot, window):
+    m = window.model
+    touch = ready(qtbot, window)
+    rot, bend = window.jog_buttons[("rotation", -1)], window.jog_buttons[("bend", 1)]
+    touch.press(rot, bend)
+    wait(qtbot, lambda: m.axes["rotation"].measured < -3.0 and m.axes["bend"].measured > 3.0)
+    touch.release(rot, bend)
+    wait(qtbot, lambda: settled(m))
+
+
+def test_estop_button_latches_and_reset_clears(qtbot, window):
+    m = window.model
+    touch = ready(qtbot, window)
+    touch.tap(window.estop)
+    wait(qtbot, lambda: m.state == "ESTOP")
+    assert window.state_badge.text() == "ESTOP"
+    assert not any(b.isEnabled() for b in window.jog_buttons.values())
+    assert window.action_buttons[ActionName.RESET].isEnabled()
+    assert not window.action_buttons[ActionName.ENABLE].isEnabled()
+    touch.tap(window.action_buttons[ActionName.RESET])
+    wait(qtbot, lambda: m.state == "DISABLED")
+    assert window.action_buttons[ActionName.ENABLE].isEnabled()
+
+
+def test_keyboard_jog_for_desktop_use(qtbot, window):
+    m = window.model
+    ready(qtbot, window)
+    QTest.keyPress(window, QtCore.Qt.Key_Up)
+    wait(qtbot, lambda: m.axes["axial"].measured > 2.0)
+    QTest.keyRelease(window, QtCore.Qt.Key_Up)
+    wait(qtbot, lambda: settled(m))
+    QTest.keyPress(window, QtCore.Qt.Key_Escape)
+    wait(qtbot, lambda: m.state == "ESTOP")
+
+
+def test_killed_robot_shows_disconnected_and_disables_jogging(qtbot, window, sim):
+    touch = ready(qtbot, window)
+    advance = window.jog_buttons[("axial", 1)]
+    touch.press(advance)
+    sim.kill()
+    wait(qtbot, lambda: "DISCONNECTED" in window.link_label.text(), 500)
+    assert not advance.isEnabled() and not advance.is_held
+    assert window.state_badge.text() == "OFFLINE"
+    touch.release(advance)
+
+
+def test_headless_tour_passes(tmp_path):
+    out = tmp_path / "tour"
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "demo", "--headless",
+                          "--out", str(out)], env=env, capture_output=True, text=True, timeout=150)
+    assert run.returncode == 0, run.stdout + run.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["passed"] and len(report["steps"]) == 17
+    names = [s["name"] for s in report["steps"]]
+    for step in ("advance", "retract", "rotate_cw", "rotate_ccw", "bend_up", "bend_down", "forceps_deliver",
+                 "forceps_withdraw", "jaw_open", "jaw_close", "two_axes", "estop", "reset"):
+        assert step in names
+    assert all((out / s["screenshot"]).stat().st_size > 10_000 for s in report["steps"])

@@ -1,0 +1,60 @@
+import pytest
+
+from backend_sim.config import SimConfig
+from console.cli import main
+from console.config import ConsoleConfig
+from resources import ConfigError
+
+
+def write(tmp_path, text):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    return f
+
+
+def test_defaults_carry_the_seed_strokes():
+    axes = SimConfig.load().axes
+    assert (axes["axial"].min, axes["axial"].max) == (0.0, 600.0)
+    assert (axes["rotation"].min, axes["rotation"].max) == (-180.0, 180.0)
+    assert (axes["bend"].min, axes["bend"].max) == (-130.0, 160.0)
+    assert (axes["forceps"].min, axes["forceps"].max) == (0.0, 2300.0)
+    assert (axes["jaw"].min, axes["jaw"].max) == (0.0, 15.0)
+
+
+def test_unknown_key_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="'heartbeat_hzz'"):
+        ConsoleConfig.load(write(tmp_path, "heartbeat_hzz = 10\n"))
+    with pytest.raises(ConfigError, match="'axes.bend.maxx'"):
+        SimConfig.load(write(tmp_path, "[axes.bend]\nmaxx = 10\n"))
+
+
+def test_wrong_type_and_bad_values_are_named(tmp_path):
+    with pytest.raises(ConfigError, match="'heartbeat_hz' must be float"):
+        ConsoleConfig.load(write(tmp_path, 'heartbeat_hz = "fast"\n'))
+    with pytest.raises(ConfigError, match="jog_validity_ms"):
+        ConsoleConfig.load(write(tmp_path, "jog_validity_ms = 400\n"))
+    with pytest.raises(ConfigError, match="axes.jaw: min"):
+        SimConfig.load(write(tmp_path, "[axes.jaw]\nmin = 20.0\n"))
+    with pytest.raises(ConfigError, match="not of the form"):
+        ConsoleConfig.load(write(tmp_path, 'connect = "localhost:7447"\n'))
+
+
+def test_cli_typo_prints_usage(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["dmeo"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: bronchoconsole" in err and "invalid choice: 'dmeo'" in err
+
+
+def test_cli_bad_endpoint_is_one_line(capsys):
+    with pytest.raises(SystemExit):
+        main(["connect", "192.168.1.2"])
+    assert "endpoint '192.168.1.2' is not of the form tcp/HOST:PORT" in capsys.readouterr().err
+
+
+def test_cli_bad_config_value_is_one_line(tmp_path, capsys):
+    f = write(tmp_path, "[axes.axial]\nmax_speed = -1.0\n")
+    assert main(["sim", "--config", str(f)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "bronchoconsole: config error: axes.axial.max_speed must be > 0"

@@ -1,0 +1,1 @@
+"""Qt views of the console models. No logic of their own."""

@@ -1,0 +1,330 @@
+"""The console's main window: status strip, axis readouts, robot controls and the jog pad.
+
+A view only: it shows the ConsoleModel and turns touches, clicks and keys into commands.
+Whether a button is enabled is the model's `permission()`; the slave has the final word.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from console import commands as c
+from console.model import ConsoleModel
+from console.protocol import AXES, ActionName
+from ui.widgets import HoldButton, StrokeBar
+
+
+@dataclass(frozen=True)
+class JogSpec:
+    axis: str
+    direction: int
+    label: str
+    key: QtCore.Qt.Key
+
+
+# The jog pad, row by row: (minus button, plus button). Keys are for desktop use.
+JOG_ROWS: tuple[tuple[JogSpec, JogSpec], ...] = (
+    (JogSpec("axial", -1, "◀  Retract", QtCore.Qt.Key_Down), JogSpec("axial", 1, "Advance  ▶", QtCore.Qt.Key_Up)),
+    (JogSpec("rotation", -1, "↺  Rotate CCW", QtCore.Qt.Key_Left), JogSpec("rotation", 1, "Rotate CW  ↻", QtCore.Qt.Key_Right)),
+    (JogSpec("bend", -1, "▼  Bend down", QtCore.Qt.Key_S), JogSpec("bend", 1, "Bend up  ▲", QtCore.Qt.Key_W)),
+    (JogSpec("forceps", -1, "◀  Withdraw", QtCore.Qt.Key_A), JogSpec("forceps", 1, "Deliver  ▶", QtCore.Qt.Key_D)),
+    (JogSpec("jaw", -1, "▶◀  Close jaw", QtCore.Qt.Key_C), JogSpec("jaw", 1, "Open jaw  ◀▶", QtCore.Qt.Key_O)),
+)
+AXIS_TITLES = {
+    "axial": "Scope advance", "rotation": "Scope rotation", "bend": "Scope bending",
+    "forceps": "Forceps delivery", "jaw": "Forceps jaw",
+}
+ACTION_KEYS = {QtCore.Qt.Key_E: ActionName.ENABLE, QtCore.Qt.Key_H: ActionName.HOME, QtCore.Qt.Key_R: ActionName.RESET}
+ESTOP_KEYS = (QtCore.Qt.Key_Escape, QtCore.Qt.Key_Space)
+
+_STATE_LEVEL = {
+    "READY": "ok", "MOVING": "busy", "HOMING": "busy", "DISABLED": "off",
+    "PROTECTIVE_STOP": "warn", "FAULT": "danger", "ESTOP": "danger", "OFFLINE": "danger",
+}
+
+
+def _panel(title: str) -> tuple[QtWidgets.QFrame, QtWidgets.QVBoxLayout]:
+    frame = QtWidgets.QFrame(objectName="panel")
+    box = QtWidgets.QVBoxLayout(frame)
+    box.setContentsMargins(14, 10, 14, 14)
+    box.setSpacing(8)
+    box.addWidget(QtWidgets.QLabel(title, objectName="panelTitle"))
+    return frame, box
+
+
+def _restyle(w: QtWidgets.QWidget, **props) -> None:
+    changed = False
+    for k, v in props.items():
+        if w.property(k) != v:
+            w.setProperty(k, v)
+            changed = True
+    if changed:
+        w.style().unpolish(w)
+        w.style().polish(w)
+
+
+class AxisRow:
+    """One axis's readout: title, measured value and unit, then a full-width stroke bar, then the
+    commanded position and range."""
+
+    def __init__(self, axis: str, grid: QtWidgets.QGridLayout, row: int):
+        self.axis = axis
+        self.title = QtWidgets.QLabel(AXIS_TITLES[axis], objectName="axisName")
+        self.value = QtWidgets.QLabel("—", objectName="axisValue")
+        self.value.setAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
+        self.unit = QtWidgets.QLabel("", objectName="axisUnit")
+        self.unit.setMinimumWidth(34)
+        self.bar = StrokeBar()
+        self.detail = QtWidgets.QLabel("", objectName="axisDetail")
+        self.flag = QtWidgets.QLabel("", objectName="axisFlag")
+        self.flag.setAlignment(QtCore.Qt.AlignCenter)
+        self.flag.setMinimumWidth(64)
+        grid.addWidget(self.title, row, 0, QtCore.Qt.AlignBottom)
+        grid.addWidget(self.flag, row, 1, QtCore.Qt.AlignBottom)
+        grid.addWidget(self.value, row, 2)
+        grid.addWidget(self.unit, row, 3)
+        grid.addWidget(self.bar, row + 1, 0, 1, 4)
+        grid.addWidget(self.detail, row + 2, 0, 1, 4)
+
+    def show(self, model: ConsoleModel) -> None:
+        info = model.limits.get(self.axis)
+        state = model.axes.get(self.axis) if model.connected else None
+        if info is not None:
+            self.unit.setText(info.unit)
+            self.bar.set_range(info.min, info.max)
+        if state is None or info is None:
+            self.value.setText("—")
+            self.detail.setText("no telemetry")
+            self.bar.set_values(None, None, False)
+            self.flag.setText("")
+            return
+        self.value.setText(f"{state.measured:.2f}")
+        extra = f"    passive coil {model.joints.coil_turns:.2f} turns" if self.axis == "forceps" else ""
+        self.detail.setText(f"commanded {state.commanded:.2f}    stroke {info.min:g} … {info.max:g} {info.unit}{extra}")
+        at_limit = state.at_min or state.at_max
+        self.bar.set_values(state.measured, state.commanded, at_limit)
+        self.flag.setText("◀ MIN" if state.at_min else "MAX ▶" if state.at_max else "")
+        _restyle(self.flag, active=at_limit)
+
+
+class MainWindow(QtWidgets.QMainWindow):
+    def __init__(self, model: ConsoleModel):
+        super().__init__()
+        self.model = model
+        self.setWindowTitle(f"BronchoConsole — robot {model.cfg.robot_id}")
+        central = QtWidgets.QWidget(objectName="central")
+        self.setCentralWidget(central)
+        root = QtWidgets.QVBoxLayout(central)
+        root.setContentsMargins(0, 0, 0, 12)
+        root.setSpacing(12)
+        root.addWidget(self._build_status_strip())
+        body = QtWidgets.QHBoxLayout()
+        body.setContentsMargins(12, 0, 12, 0)
+        body.setSpacing(12)
+        left = QtWidgets.QVBoxLayout()
+        left.setSpacing(12)
+        left.addWidget(self._build_axes(), 1)
+        left.addWidget(self._build_robot_controls())
+        body.addLayout(left, 11)
+        body.addWidget(self._build_jog_pad(), 9)
+        root.addLayout(body, 1)
+
+        self._notice_timer = QtCore.QTimer(self, singleShot=True, interval=5000)
+        self._notice_timer.timeout.connect(lambda: self.notice.setText(""))
+        model.changed.connect(self.refresh)
+        model.notice.connect(self.show_notice)
+        QtWidgets.QApplication.instance().installEventFilter(self)
+        self.refresh()
+
+    # -- construction ----------------------------------------------------------------------------
+    def _build_status_strip(self) -> QtWidgets.QFrame:
+        strip = QtWidgets.QFrame(objectName="statusStrip")
+        outer = QtWidgets.QVBoxLayout(strip)
+        outer.setContentsMargins(12, 8, 12, 6)
+        outer.setSpacing(4)
+        row = QtWidgets.QHBoxLayout()
+        row.setSpacing(10)
+        self.link_label = QtWidgets.QLabel("", objectName="statusValue")
+        self.state_badge = QtWidgets.QLabel("OFFLINE", objectName="stateBadge")
+        self.control_label = QtWidgets.QLabel("", objectName="statusValue")
+        self.latency_label = QtWidgets.QLabel("", objectName="statusValue")
+        self.estop = QtWidgets.QPushButton("E-STOP", objectName="estop")
+        self.estop.setFocusPolicy(QtCore.Qt.NoFocus)
+        self.estop.pressed.connect(lambda: self.model.submit(c.RequestAction(ActionName.ESTOP)))
+        row.addWidget(self.link_label, 0, QtCore.Qt.AlignVCenter)
+        row.addWidget(self.state_badge, 0, QtCore.Qt.AlignVCenter)
+        row.addStretch(1)
+        row.addWidget(self.control_label, 0, QtCore.Qt.AlignVCenter)
+        row.addWidget(self.latency_label, 0, QtCore.Qt.AlignVCenter)
+        row.addWidget(self.estop)
+        outer.addLayout(row)
+        # Second line: why the robot is in its state, and the latest notice (refusals, errors).
+        messages = QtWidgets.QHBoxLayout()
+        self.reason = QtWidgets.QLabel("", objectName="reason")
+        self.notice = QtWidgets.QLabel("", objectName="notice")
+        self.notice.setAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
+        for label in (self.reason, self.notice):  # long texts must not widen the window
+            label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Preferred)
+        messages.addWidget(self.reason, 1)
+        messages.addWidget(self.notice, 1)
+        outer.addLayout(messages)
+        return strip
+
+    def _build_axes(self) -> QtWidgets.QFrame:
+        frame, box = _panel("AXES")
+        grid = QtWidgets.QGridLayout()
+        grid.setHorizontalSpacing(10)
+        grid.setVerticalSpacing(2)
+        grid.setColumnStretch(0, 1)
+        self.axis_rows = {}
+        for i, axis in enumerate(AXES):
+            self.axis_rows[axis] = AxisRow(axis, grid, 4 * i)
+            grid.setRowMinimumHeight(4 * i + 3, 14)  # gap between axes
+        box.addLayout(grid)
+        box.addStretch(1)
+        return frame
+
+    def _build_robot_controls(self) -> QtWidgets.QFrame:
+        frame, box = _panel("ROBOT")
+        row = QtWidgets.QHBoxLayout()
+        self.action_buttons: dict[ActionName, QtWidgets.QPushButton] = {}
+        for action, text in ((ActionName.TAKE_CONTROL, "Take control"), (ActionName.ENABLE, "Enable"),
+                             (ActionName.DISABLE, "Disable"), (ActionName.HOME, "Home"), (ActionName.RESET, "Reset")):
+            b = QtWidgets.QPushButton(text)
+            b.setFocusPolicy(QtCore.Qt.NoFocus)
+            b.clicked.connect(lambda _=False, a=action: self._on_action(a))
+            self.action_buttons[action] = b
+            row.addWidget(b)
+        box.addLayout(row)
+        return frame
+
+    def _build_jog_pad(self) -> QtWidgets.QFrame:
+        frame, box = _panel("JOG — press and hold")
+        grid = QtWidgets.QGridLayout()
+        grid.setSpacing(10)
+        self.jog_buttons: dict[tuple[str, int], HoldButton] = {}
+        self._jog_keys: dict[int, HoldButton] = {}
+        r = 0
+        for i, pair in enumerate(JOG_ROWS):
+            if i in (0, 3):
+                grid.addWidget(QtWidgets.QLabel("BRONCHOSCOPE" if i == 0 else "BIOPSY FORCEPS",
+                                                objectName="panelTitle"), r, 0, 1, 2)
+                r += 1
+            for col, spec in enumerate(pair):
+                b = HoldButton(spec.label)
+                b.setObjectName("jog")
+                b.setToolTip(f"key: {QtGui.QKeySequence(spec.key).toString()}")
+                b.held.connect(lambda s=spec: self.model.submit(c.JogPress(s.axis, s.direction)))
+                b.released.connect(lambda s=spec: self.model.submit(c.JogRelease(s.axis, s.direction)))
+                self.jog_buttons[(spec.axis, spec.direction)] = b
+                self._jog_keys[int(spec.key)] = b
+                grid.addWidget(b, r, col)
+            r += 1
+        box.addLayout(grid)
+        box.addStretch(1)
+
+        box.addWidget(QtWidgets.QLabel("SPEED", objectName="panelTitle"))
+        speeds = QtWidgets.QHBoxLayout()
+        self.speed_group = QtWidgets.QButtonGroup(frame)
+        self.speed_buttons: dict[str, QtWidgets.QPushButton] = {}
+        for name in self.model.cfg.speed_presets:
+            b = QtWidgets.QPushButton(name.capitalize(), objectName="preset", checkable=True)
+            b.setFocusPolicy(QtCore.Qt.NoFocus)
+            b.clicked.connect(lambda _=False, n=name: self.model.submit(c.SetSpeed(n)))
+            self.speed_group.addButton(b)
+            self.speed_buttons[name] = b
+            speeds.addWidget(b)
+        self.step_button = QtWidgets.QPushButton("Step mode", objectName="preset", checkable=True)
+        self.step_button.setFocusPolicy(QtCore.Qt.NoFocus)
+        self.step_button.toggled.connect(lambda on: self.model.submit(c.SetStepMode(on)))
+        speeds.addSpacing(16)
+        speeds.addWidget(self.step_button)
+        box.addLayout(speeds)
+        return frame
+
+    # -- model -> view ------------------------------------------------------------------------
+    def refresh(self) -> None:
+        m = self.model
+        state = m.state
+        if m.connected:
+            self.link_label.setText(f"● {m.cfg.robot_id} connected")
+            _restyle(self.link_label, level="ok")
+        else:
+            why = "robot not seen" if not m.slave_alive else "no telemetry"
+            self.link_label.setText(f"○ {m.cfg.robot_id} DISCONNECTED ({why})")
+            _restyle(self.link_label, level="danger")
+        self.state_badge.setText(state.replace("_", " "))
+        _restyle(self.state_badge, level=_STATE_LEVEL.get(state, "off"))
+        self.reason.setText(m.status.reason.capitalize() if (m.status and m.connected)
+                            else f"Connecting to {m.cfg.connect}…")
+        if m.has_control:
+            self.control_label.setText("Control: you")
+            _restyle(self.control_label, level="ok")
+        elif m.holder:
+            self.control_label.setText(f"Observer — {m.holder} has control")
+            _restyle(self.control_label, level="warn")
+        else:
+            self.control_label.setText("Control: free")
+            _restyle(self.control_label, level="warn")
+        rtt = m.round_trip_ms
+        self.latency_label.setText("Round trip —" if rtt is None or not m.connected else f"Round trip {rtt:.1f} ms")
+        _restyle(self.estop, latched=(state == "ESTOP"))
+
+        for row in self.axis_rows.values():
+            row.show(m)
+        jog = m.permission("jog")
+        held = m.held()
+        for key, b in self.jog_buttons.items():
+            b.setEnabled(bool(jog))
+            b.setToolTip(jog.reason if not jog else "")
+            if b.is_held and key not in held and not m.step_mode:
+                b.let_go()
+        for action, b in self.action_buttons.items():
+            perm = m.permission(action.value)
+            b.setEnabled(bool(perm))
+        self.action_buttons[ActionName.TAKE_CONTROL].setText(
+            "Release control" if m.has_control else "Take control")
+        self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected)
+        self.speed_buttons[m.speed_preset].setChecked(True)
+
+    def show_notice(self, text: str, level: str) -> None:
+        self.notice.setText(text)
+        _restyle(self.notice, level="danger" if level == "error" else "warn")
+        self._notice_timer.start()
+
+    def _on_action(self, action: ActionName) -> None:
+        if action is ActionName.TAKE_CONTROL and self.model.has_control:
+            action = ActionName.RELEASE_CONTROL
+        self.model.submit(c.RequestAction(action))
+
+    # -- keys and focus ----------------------------------------------------------------------------
+    def eventFilter(self, obj: QtCore.QObject, e: QtCore.QEvent) -> bool:
+        t = e.type()
+        if t in (QtCore.QEvent.KeyPress, QtCore.QEvent.KeyRelease) and not e.isAutoRepeat():
+            key = e.key()
+            if key in ESTOP_KEYS:
+                if t == QtCore.QEvent.KeyPress:
+                    self.model.submit(c.RequestAction(ActionName.ESTOP))
+                return True
+            button = self._jog_keys.get(key)
+            if button is not None:
+                button.hold("key") if t == QtCore.QEvent.KeyPress else button.let_go("key")
+                return True
+            if key in ACTION_KEYS and t == QtCore.QEvent.KeyPress:
+                self._on_action(ACTION_KEYS[key])
+                return True
+        elif t == QtCore.QEvent.ApplicationDeactivate:
+            self.release_all()
+        return False
+
+    def release_all(self) -> None:
+        for b in self.jog_buttons.values():
+            b.let_go()
+        self.model.submit(c.ReleaseAllJogs())
+
+    def closeEvent(self, e: QtGui.QCloseEvent) -> None:
+        self.release_all()
+        QtWidgets.QApplication.instance().removeEventFilter(self)
+        super().closeEvent(e)

@@ -1,0 +1,204 @@
+"""Headless scenarios: drive the real window by simulated touch, screenshot each step, report JSON.
+
+`bronchoconsole demo --headless --out DIR` runs the tour against the bundled simulator and exits
+non-zero if any step fails. Every step acts only through the widgets, as an operator would.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from PySide6 import QtCore, QtWidgets
+from PySide6.QtTest import QTest
+
+from console.model import ConsoleModel
+from console.protocol import ActionName
+
+log = logging.getLogger(__name__)
+
+
+class Touch:
+    """Simulated fingers on one top-level window."""
+
+    def __init__(self, window: QtWidgets.QWidget):
+        self.window = window
+        self.device = QTest.createTouchDevice()
+
+    def _point(self, widget: QtWidgets.QWidget) -> QtCore.QPoint:
+        return widget.mapTo(self.window, widget.rect().center())
+
+    def press(self, *widgets: QtWidgets.QWidget) -> None:
+        seq = QTest.touchEvent(self.window, self.device)
+        for i, w in enumerate(widgets):
+            seq.press(i, self._point(w), self.window)
+        seq.commit()
+
+    def release(self, *widgets: QtWidgets.QWidget) -> None:
+        seq = QTest.touchEvent(self.window, self.device)
+        for i, w in enumerate(widgets):
+            seq.release(i, self._point(w), self.window)
+        seq.commit()
+
+    def hold(self, seconds: float, *widgets: QtWidgets.QWidget) -> None:
+        self.press(*widgets)
+        pump(int(seconds * 1000))
+        self.release(*widgets)
+
+    def tap(self, widget: QtWidgets.QWidget) -> None:
+        self.press(widget)
+        pump(40)
+        self.release(widget)
+
+
+def pump(ms: int) -> None:
+    """Run the event loop for `ms`. Unlike QTest.qWait, QEventLoop.exec releases the GIL, so the
+    link's threads are not held up (qWait here added ~10 ms to every telemetry delivery)."""
+    loop = QtCore.QEventLoop()
+    QtCore.QTimer.singleShot(ms, loop.quit)
+    loop.exec()
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        pump(10)
+    return cond()
+
+
+@dataclass
+class StepResult:
+    name: str
+    passed: bool
+    detail: str
+    positions: dict[str, float] = field(default_factory=dict)
+    state: str = ""
+    screenshot: str = ""
+    seconds: float = 0.0
+
+
+class Tour:
+    def __init__(self, window, model: ConsoleModel, out: Path):
+        self.window, self.model, self.out = window, model, out
+        self.touch = Touch(window)
+        self.results: list[StepResult] = []
+
+    def pos(self, axis: str) -> float:
+        a = self.model.axes.get(axis)
+        return a.measured if a else float("nan")
+
+    def positions(self) -> dict[str, float]:
+        return {n: round(a.measured, 4) for n, a in self.model.axes.items()}
+
+    def settled(self) -> bool:
+        return self.model.state == "READY" and all(abs(a.velocity) < 1e-6 for a in self.model.axes.values())
+
+    def step(self, name: str, action: Callable[[], tuple[bool, str]]) -> bool:
+        t0 = time.monotonic()
+        try:
+            ok, detail = action()
+        except Exception as exc:  # a scripted step that crashes is a failed step, with its reason
+            log.exception("step %s crashed", name)
+            ok, detail = False, f"{type(exc).__name__}: {exc}"
+        pump(120)  # let the last telemetry reach the screen before the screenshot
+        shot = f"{len(self.results) + 1:02d}_{name}.png"
+        self.window.grab().save(str(self.out / shot))
+        result = StepResult(name, ok, detail, self.positions(), self.model.state, shot, round(time.monotonic() - t0, 3))
+        self.results.append(result)
+        log.info("tour step %-16s %s  %s", name, "PASS" if ok else "FAIL", detail)
+        return ok
+
+    # -- steps ---------------------------------------------------------------------------------------
+    def tap_action(self, action: ActionName, until: Callable[[], bool], what: str) -> tuple[bool, str]:
+        button = self.window.action_buttons[action]
+        if not wait_until(button.isEnabled, 3.0):
+            return False, f"{button.text()} button stayed disabled"
+        self.touch.tap(button)
+        ok = wait_until(until, 15.0)
+        return ok, what if ok else f"{what} not reached (state {self.model.state})"
+
+    def jog(self, axis: str, direction: int, seconds: float = 1.0) -> tuple[bool, str]:
+        button = self.window.jog_buttons[(axis, direction)]
+        if not button.isEnabled():
+            return False, f"jog button {button.text()} disabled: {self.model.permission('jog').reason}"
+        before = self.pos(axis)
+        self.touch.hold(seconds, button)
+        if not wait_until(self.settled, 3.0):
+            return False, f"{axis} did not stop after release"
+        moved = self.pos(axis) - before
+        ok = moved * direction > 0.5
+        unit = self.model.limits[axis].unit
+        return ok, f"{axis} moved {moved:+.2f} {unit} in {seconds:.1f} s hold, stopped on release"
+
+    def two_axes(self) -> tuple[bool, str]:
+        a = self.window.jog_buttons[("axial", 1)]
+        f = self.window.jog_buttons[("forceps", 1)]
+        before = (self.pos("axial"), self.pos("forceps"))
+        self.touch.hold(1.0, a, f)
+        wait_until(self.settled, 3.0)
+        da, df = self.pos("axial") - before[0], self.pos("forceps") - before[1]
+        return da > 0.5 and df > 0.5, f"two fingers: axial {da:+.2f} mm and forceps {df:+.2f} mm together"
+
+    def estop(self) -> tuple[bool, str]:
+        advance = self.window.jog_buttons[("axial", 1)]
+        self.touch.press(advance)
+        pump(400)
+        self.touch.tap(self.window.estop)
+        latched = wait_until(lambda: self.model.state == "ESTOP", 2.0)
+        self.touch.release(advance)
+        if not latched:
+            return False, f"state {self.model.state} after E-STOP"
+        wait_until(lambda: all(abs(x.velocity) < 1e-6 for x in self.model.axes.values()), 3.0)
+        before = self.pos("axial")
+        refused = not advance.isEnabled()
+        self.touch.hold(0.5, advance)
+        pump(200)
+        still = abs(self.pos("axial") - before) < 1e-9
+        return latched and refused and still, (
+            f"E-STOP latched while advancing; jog disabled={refused}, no motion after={still}")
+
+    def run(self) -> bool:
+        self.step("connect", lambda: (wait_until(lambda: self.model.has_control, 15.0),
+                                      f"connected to {self.model.cfg.connect}, holder {self.model.holder}"))
+        self.step("enable", lambda: self.tap_action(ActionName.ENABLE, lambda: self.model.state == "READY", "READY"))
+        self.step("home", lambda: self.tap_action(
+            ActionName.HOME, lambda: self.model.status.homed and self.settled(), "homed, READY"))
+        for name, axis, direction in (
+            ("advance", "axial", 1), ("retract", "axial", -1), ("rotate_cw", "rotation", 1),
+            ("rotate_ccw", "rotation", -1), ("bend_up", "bend", 1), ("bend_down", "bend", -1),
+            ("forceps_deliver", "forceps", 1), ("forceps_withdraw", "forceps", -1),
+            ("jaw_open", "jaw", 1), ("jaw_close", "jaw", -1),
+        ):
+            self.step(name, lambda a=axis, d=direction: self.jog(a, d))
+        self.step("two_axes", self.two_axes)
+        self.step("estop", self.estop)
+        self.step("reset", lambda: self.tap_action(ActionName.RESET, lambda: self.model.state == "DISABLED",
+                                                   "reset to DISABLED"))
+        self.step("re_enable", lambda: self.tap_action(ActionName.ENABLE, lambda: self.model.state == "READY",
+                                                       "READY again after reset"))
+        return all(r.passed for r in self.results)
+
+
+def run_scenario(name: str, window, model: ConsoleModel, out: Path | None) -> int:
+    out = Path(out or "tour-out")
+    out.mkdir(parents=True, exist_ok=True)
+    pump(200)
+    tour = Tour(window, model, out)
+    passed = tour.run()
+    report = {
+        "scenario": name, "passed": passed, "robot": model.cfg.robot_id, "endpoint": model.cfg.connect,
+        "round_trip_ms_median": model.round_trip_ms,
+        "steps": [asdict(r) for r in tour.results],
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    failed = [r.name for r in tour.results if not r.passed]
+    print(f"headless {name}: {len(tour.results) - len(failed)}/{len(tour.results)} steps passed"
+          + (f"; failed: {', '.join(failed)}" if failed else "") + f"; report {out / 'report.json'}")
+    window.close()
+    return 0 if passed else 1

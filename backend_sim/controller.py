@@ -95,11 +95,15 @@ class Controller:
         self.status_changed = True
 
     # -- the loop ------------------------------------------------------------------------------
-    def tick(self, now: float) -> None:
-        """Advance one loop period: apply due commands, run the watchdog, move the axes."""
+    def apply_due(self, now: float) -> None:
+        """Apply the commands whose latency has elapsed (also between ticks, so they act at once)."""
         while self._inbox and self._inbox[0].due <= now:
             p = self._inbox.popleft()
             self._apply(now, p.msg, p.reply)
+
+    def tick(self, now: float) -> None:
+        """Advance one loop period: apply due commands, run the watchdog, move the axes."""
+        self.apply_due(now)
 
         if self.state in ENABLED and now - self.last_heartbeat > self.cfg.watchdog_ms * 1e-3:
             silent = (now - self.last_heartbeat) * 1e3
@@ -210,6 +214,13 @@ class Controller:
             if reply:
                 reply(self._reply(msg.action, False, "stale sequence number"))
             return
+        self._act(now, msg, reply)
+        # Every processed command is echoed (refused ones too), so any master can time its link.
+        self.echo_master, self.echo_seq = h.master, h.seq
+        self.telemetry_due = True
+
+    def _act(self, now: float, msg, reply: ReplyFn | None) -> None:
+        h = msg.header
         expires = now + h.validity_ms * 1e-3
         if isinstance(msg, Heartbeat):
             if h.master == self.holder:
@@ -238,8 +249,6 @@ class Controller:
                 self._refuse(h.master, h.seq, reason)
             if reply:
                 reply(self._reply(msg.action, ok, reason))
-        self.echo_master, self.echo_seq = h.master, h.seq
-        self.telemetry_due = True
 
     def _reply(self, action: str, ok: bool, reason: str) -> ActionReply:
         return ActionReply(v=PROTOCOL_VERSION, action=action, ok=ok, reason=reason, state=self.state.value)

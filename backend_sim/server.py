@@ -41,6 +41,7 @@ class SimServer:
         self._info_bytes = p.encode(self.info)
         self._events: deque = deque()  # (kind, arrival, payload...) from zenoh threads
         self._stop = threading.Event()
+        self._wake = threading.Event()  # set by callbacks: a command need not wait for the next tick
         self._last_warn = 0.0
         self._suppressed = 0
         self.controller = Controller(cfg, time.monotonic())
@@ -55,6 +56,7 @@ class SimServer:
                 self._events.append(("reject", now, key, str(exc)))
                 return
             self._events.append(("cmd", now, msg, None))
+            self._wake.set()
         return callback
 
     def _on_action_query(self, query: zenoh.Query) -> None:
@@ -67,6 +69,7 @@ class SimServer:
             self._events.append(("bad_query", now, query, str(exc)))
             return
         self._events.append(("cmd", now, msg, query))
+        self._wake.set()
 
     def _on_info_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.info, self._info_bytes)  # immutable and precomputed
@@ -110,6 +113,7 @@ class SimServer:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
 
     def run(self, session: zenoh.Session) -> None:
         k = self.keys
@@ -133,36 +137,45 @@ class SimServer:
         periods = np.zeros(1000)
         n_periods = 0
         tel_seq = status_seq = 0
-        next_tick = last_wake = time.monotonic()
+        next_tick = last_tick = time.monotonic()
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         try:
             while not self._stop.is_set():
+                self._wake.clear()
                 now = time.monotonic()
-                periods[n_periods % len(periods)] = now - last_wake
-                n_periods += 1
-                last_wake = now
                 self._drain()
+                c.apply_due(now)
                 catch_up = 0
                 while next_tick <= now and catch_up < 50:
                     c.tick(next_tick)
                     next_tick += dt
                     catch_up += 1
+                if catch_up:
+                    periods[n_periods % len(periods)] = now - last_tick
+                    n_periods += 1
+                    last_tick = now
                 if next_tick <= now:  # hopelessly late (process stalled): resynchronise
                     next_tick = now + dt
-                if now >= next_tel or c.telemetry_due:
+                # Fixed-rate samples, plus extra ones right after a command or a change; the
+                # extra ones do not shift the fixed schedule.
+                tel_due = now >= next_tel
+                if tel_due or c.telemetry_due:
                     tel_seq += 1
                     joints_pub.put(p.encode(c.joint_state(tel_seq, time.time())))
-                    next_tel = max(next_tel + tel_period, now)
-                if now >= next_status or c.status_changed:
+                    if tel_due:
+                        next_tel = max(next_tel + tel_period, now)
+                status_due = now >= next_status
+                if status_due or c.status_changed:
                     if n_periods > 10:
                         loop_p99_us = float(np.percentile(periods[: min(n_periods, len(periods))], 99)) * 1e6
                     status_seq += 1
                     status_pub.put(p.encode(c.status(status_seq, time.time(), loop_p99_us)))
-                    next_status = max(next_status + status_period, now)
+                    if status_due:
+                        next_status = max(next_status + status_period, now)
                 delay = next_tick - time.monotonic()
                 if delay > 0:
-                    time.sleep(delay)
+                    self._wake.wait(delay)
         finally:
             token.undeclare()
             for d in declared:

@@ -48,11 +48,12 @@ class Link(abc.ABC):
 
 
 class ZenohLink(Link):
-    """A zenoh peer session that connects to the slave's endpoint and keeps reconnecting."""
+    """A zenoh peer session that connects to the slave's endpoint (and any further endpoints,
+    e.g. a recorder or a benchmark's tap) and keeps reconnecting."""
 
-    def __init__(self, connect: str):
+    def __init__(self, connect: str, *more: str):
         self.endpoint = connect
-        self._session = zenoh.open(session_config(connect=[connect]))
+        self._session = zenoh.open(session_config(connect=[connect, *more]))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list = []
         self._lock = threading.Lock()

@@ -54,6 +54,7 @@ class ConsoleModel:
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
+        self.telemetry_count = 0  # joint-state samples received
         self.masters_seen: set[str] = set()
         self.speed_preset = "normal" if "normal" in cfg.speed_presets else next(iter(cfg.speed_presets))
         self.step_mode = False
@@ -179,6 +180,7 @@ class ConsoleModel:
 
     def _take_joints(self, arrival: float, js: p.JointState) -> None:
         self.joints = js
+        self.telemetry_count += 1
         self.axes = {a.name: a for a in js.axes}
         self.last_telemetry = arrival
         if js.echo_master == self.master_id:

@@ -14,7 +14,8 @@ from console.simproc import free_port, start_simulator, stop_simulator
 
 log = logging.getLogger(__name__)
 
-POLL_HZ = 60
+POLL_HZ = 60  # draining the link: input and safety state reach the model within ~16 ms
+VIEW_HZ = 30  # repainting: the window redraws at most this often, whatever the telemetry rate
 
 
 def make_app(headless: bool):
@@ -43,7 +44,7 @@ def build_window(model: ConsoleModel):
 
     from ui.main_window import MainWindow
 
-    window = MainWindow(model)
+    window = MainWindow(model, view_hz=VIEW_HZ)
     timer = QtCore.QTimer(window)
     timer.setTimerType(QtCore.Qt.PreciseTimer)
     timer.timeout.connect(model.poll)

@@ -110,7 +110,7 @@ class AxisRow:
 
 
 class MainWindow(QtWidgets.QMainWindow):
-    def __init__(self, model: ConsoleModel):
+    def __init__(self, model: ConsoleModel, view_hz: float = 30.0):
         super().__init__()
         self.model = model
         self.setWindowTitle(f"BronchoConsole — robot {model.cfg.robot_id}")
@@ -133,8 +133,13 @@ class MainWindow(QtWidgets.QMainWindow):
 
         self._notice_timer = QtCore.QTimer(self, singleShot=True, interval=5000)
         self._notice_timer.timeout.connect(lambda: self.notice.setText(""))
-        model.changed.connect(self.refresh)
+        # The model may change at every poll; the view redraws on its own timer when it did.
+        self._dirty = True
+        model.changed.connect(self._mark_dirty)
         model.notice.connect(self.show_notice)
+        self._view_timer = QtCore.QTimer(self, interval=int(1000 / view_hz))
+        self._view_timer.timeout.connect(self._refresh_if_dirty)
+        self._view_timer.start()
         QtWidgets.QApplication.instance().installEventFilter(self)
         self.refresh()
 
@@ -245,6 +250,14 @@ class MainWindow(QtWidgets.QMainWindow):
         return frame
 
     # -- model -> view ------------------------------------------------------------------------
+    def _mark_dirty(self) -> None:
+        self._dirty = True
+
+    def _refresh_if_dirty(self) -> None:
+        if self._dirty:
+            self._dirty = False
+            self.refresh()
+
     def refresh(self) -> None:
         m = self.model
         state = m.state

@@ -99,8 +99,10 @@ class StrokeBar(QtWidgets.QWidget):
         self.update()
 
     def set_values(self, measured: float | None, commanded: float | None, at_limit: bool) -> None:
-        self._measured, self._commanded, self._at_limit = measured, commanded, at_limit
-        self.update()
+        values = (measured, commanded, at_limit)
+        if values != (self._measured, self._commanded, self._at_limit):
+            self._measured, self._commanded, self._at_limit = values
+            self.update()
 
     def _x(self, value: float, r: QtCore.QRectF) -> float:
         lo, hi = self._range

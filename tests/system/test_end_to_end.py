@@ -171,3 +171,21 @@ def test_demo_child_simulator_dies_with_its_parent(tmp_path):
     parent.wait()
     child.wait(timeout=5)  # raises if the child outlives its parent
     assert not psutil.pid_exists(child_pid) or child.status() == psutil.STATUS_ZOMBIE
+
+
+def test_telemetry_keeps_its_rate_after_a_burst_of_commands(sim):
+    peer = RawPeer(sim, "burst")
+    try:
+        peer.wait(lambda: peer.latest_status() is not None, 10, "status")
+        for _ in range(1000):  # each command triggers an extra sample; none may shift the fixed rate
+            peer.jog()
+            time.sleep(0.001)
+        time.sleep(0.2)
+        n_joints, n_status = len(peer.joints), len(peer.status)
+        time.sleep(2.0)
+        joints_hz = (len(peer.joints) - n_joints) / 2.0
+        status_hz = (len(peer.status) - n_status) / 2.0
+        assert joints_hz >= 150, f"joint state at {joints_hz} Hz (configured 200)"
+        assert status_hz >= 8, f"status at {status_hz} Hz (configured 10)"
+    finally:
+        peer.close()

@@ -12,7 +12,7 @@ from PySide6.QtTest import QTest
 from console.protocol import ActionName
 from tests.helpers import make_model
 from ui.app import build_window, make_app
-from ui.tour import Touch
+from ui.tour import Touch, pump, wait_until
 
 
 @pytest.fixture
@@ -30,7 +30,8 @@ def window(sim, qapp):
 
 
 def wait(qtbot, cond, timeout_ms=5000):
-    qtbot.waitUntil(cond, timeout=timeout_ms)
+    # Not qtbot.waitUntil: QTest.qWait keeps the GIL, starving the link and heartbeat threads.
+    assert wait_until(cond, timeout_ms / 1000), f"timed out after {timeout_ms} ms"
 
 
 def ready(qtbot, win):
@@ -40,7 +41,8 @@ def ready(qtbot, win):
     assert not win.action_buttons[ActionName.HOME].isEnabled(), "no homing before enable"
     touch = Touch(win)
     touch.tap(win.action_buttons[ActionName.ENABLE])
-    wait(qtbot, lambda: m.state == "READY")
+    wait(qtbot, lambda: win.action_buttons[ActionName.HOME].isEnabled())
+    assert m.state == "READY"
     assert not win.jog_buttons[("axial", 1)].isEnabled(), "no jogging before homing"
     touch.tap(win.action_buttons[ActionName.HOME])
     wait(qtbot, lambda: m.status.homed and m.state == "READY", 10000)
@@ -62,7 +64,7 @@ def test_touch_hold_jogs_and_release_stops(qtbot, window):
     touch.release(advance)
     wait(qtbot, lambda: settled(m))
     at = m.axes["axial"].measured
-    QTest.qWait(300)
+    pump(300)
     assert m.axes["axial"].measured == at
     assert window.axis_rows["axial"].value.text() == f"{at:.2f}"
 
@@ -81,14 +83,13 @@ def test_estop_button_latches_and_reset_clears(qtbot, window):
     m = window.model
     touch = ready(qtbot, window)
     touch.tap(window.estop)
-    wait(qtbot, lambda: m.state == "ESTOP")
-    assert window.state_badge.text() == "ESTOP"
+    wait(qtbot, lambda: window.state_badge.text() == "ESTOP")
     assert not any(b.isEnabled() for b in window.jog_buttons.values())
     assert window.action_buttons[ActionName.RESET].isEnabled()
     assert not window.action_buttons[ActionName.ENABLE].isEnabled()
     touch.tap(window.action_buttons[ActionName.RESET])
     wait(qtbot, lambda: m.state == "DISABLED")
-    assert window.action_buttons[ActionName.ENABLE].isEnabled()
+    wait(qtbot, lambda: window.action_buttons[ActionName.ENABLE].isEnabled())
 
 
 def test_keyboard_jog_for_desktop_use(qtbot, window):

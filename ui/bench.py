@@ -1,0 +1,239 @@
+"""`bronchoconsole bench`: latency, jitter and CPU figures, printed as JSON.
+
+Every figure comes with a floor measured in the same run (a raw TCP round trip between two
+processes, a bare publish), so it reads as a ratio on a shared, noisy machine. Nothing here is a
+pass/fail test; targets are printed beside the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from console import protocol as p
+from console.simproc import free_port, start_simulator, stop_simulator
+from console.zenoh_config import session_config
+
+_ECHO_SERVER = """
+import socket, sys
+s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind(("127.0.0.1", 0)); s.listen(1); print(s.getsockname()[1], flush=True)
+c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+while True:
+    d = c.recv(4096)
+    if not d: break
+    c.sendall(d)
+"""
+
+
+def _stats(samples_s: list[float]) -> dict:
+    a = np.asarray(samples_s) * 1e3
+    return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 4),
+            "p99_ms": round(float(np.percentile(a, 99)), 4), "max_ms": round(float(a.max()), 4)}
+
+
+def raw_tcp_round_trip(n: int, size: int = 64) -> dict:
+    """The floor: a 64-byte TCP echo between two processes on loopback."""
+    server = subprocess.Popen([sys.executable, "-c", _ECHO_SERVER], stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(server.stdout.readline())
+        with socket.create_connection(("127.0.0.1", port)) as s:
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            msg = b"x" * size
+            samples = []
+            for i in range(n + 50):
+                t0 = time.perf_counter()
+                s.sendall(msg)
+                got = 0
+                while got < size:
+                    got += len(s.recv(4096))
+                if i >= 50:
+                    samples.append(time.perf_counter() - t0)
+        return _stats(samples)
+    finally:
+        server.kill()
+        server.wait()
+
+
+class _Peer:
+    """A bare master on the wire, for timing the slave's command echo."""
+
+    def __init__(self, endpoint: str, robot_id: str):
+        self.keys = p.Keys(robot_id)
+        self.session = zenoh.open(session_config(connect=[endpoint]))
+        self.echo = threading.Event()
+        self.want = -1
+        self.status: p.Status | None = None
+        self.sub = self.session.declare_subscriber(self.keys.joints, self._on_joints)
+        self.ssub = self.session.declare_subscriber(
+            self.keys.status, lambda s: setattr(self, "status", p.decode(p.Status, s.payload.to_bytes())))
+        self.pub = self.session.declare_publisher(self.keys.jog, express=True)
+
+    def _on_joints(self, sample: zenoh.Sample) -> None:
+        js = p.decode(p.JointState, sample.payload.to_bytes())
+        if js.echo_master == "bench" and js.echo_seq == self.want:
+            self.echo.set()
+
+    def round_trips(self, n: int) -> tuple[list[float], int]:
+        epoch, samples, lost = int(time.time() * 1000), [], 0
+        for seq in range(1, n + 101):
+            self.want = seq
+            self.echo.clear()
+            jog = p.Jog(v=1, header=p.Header("bench", epoch, seq, time.time(), 100.0), velocity={})
+            t0 = time.perf_counter()
+            self.pub.put(p.encode(jog))
+            if not self.echo.wait(1.0):
+                lost += 1
+                continue
+            if seq > 100:
+                samples.append(time.perf_counter() - t0)
+        return samples, lost
+
+    def close(self) -> None:
+        for d in (self.sub, self.ssub, self.pub):
+            d.undeclare()
+        self.session.close()
+
+
+def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
+    """Touch-press the Advance button of the real window; time until the jog arrives on the wire."""
+    from console import commands as c
+    from console.config import ConsoleConfig
+    from console.link import ZenohLink
+    from console.model import ConsoleModel
+    from ui.app import build_window, make_app
+    from ui.tour import Touch, pump, wait_until
+
+    make_app(headless=True)
+    # The tap listens and the console connects to it as well as to the slave: zenoh peers do not
+    # relay for each other, so this is where the console's command is seen leaving it.
+    tap = f"tcp/127.0.0.1:{free_port()}"
+    wire = zenoh.open(session_config(listen=[tap]))
+    model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint, tap))
+    model.start()
+    arrivals: list[float] = []
+    sub = wire.declare_subscriber(model.keys.jog, lambda s: arrivals.append(time.perf_counter()))
+    win = build_window(model)
+    win.show()
+    try:
+        if not wait_until(lambda: model.has_control, 10):
+            raise RuntimeError("bench console got no control of the simulator")
+        for action, ok in ((p.ActionName.ENABLE, lambda: model.state == "READY"),
+                           (p.ActionName.HOME, lambda: model.status.homed and model.state == "READY")):
+            model.submit(c.RequestAction(action))
+            wait_until(ok, 10)
+        touch, button = Touch(win), win.jog_buttons[("axial", 1)]
+        ui_samples, floor_samples = [], []
+        for _ in range(presses):
+            arrivals.clear()
+            t0 = time.perf_counter()
+            touch.press(button)
+            wait_until(lambda: bool(arrivals), 1.0)
+            if arrivals:
+                ui_samples.append(arrivals[0] - t0)
+            touch.release(button)
+            pump(30)
+            # Floor: the same wire without the widget and the model (a bare publish of a jog).
+            arrivals.clear()
+            t0 = time.perf_counter()
+            model.link.publish(model.keys.jog, p.encode(p.Jog(v=1, header=model._header(150.0), velocity={})))
+            wait_until(lambda: bool(arrivals), 1.0)
+            if arrivals:
+                floor_samples.append(arrivals[0] - t0)
+            pump(20)
+        return {"button_to_wire": _stats(ui_samples), "publish_to_wire_floor": _stats(floor_samples)}
+    finally:
+        win.close()
+        sub.undeclare()
+        wire.close()
+        model.close()
+
+
+_IDLE_CONSOLE = """
+import sys, time, resource
+from PySide6 import QtCore
+from console.config import ConsoleConfig
+from console.link import ZenohLink
+from console.model import ConsoleModel
+from ui.app import build_window, make_app
+ep, rid, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+app = make_app(headless=True)
+model = ConsoleModel(ConsoleConfig.load(robot_id=rid, connect=ep), ZenohLink(ep)); model.start()
+win = build_window(model); win.show()
+marks = {}
+def mark(name):
+    marks[name] = (time.perf_counter(), time.process_time(), model.telemetry_count)
+QtCore.QTimer.singleShot(2000, lambda: mark("start"))
+QtCore.QTimer.singleShot(int(2000 + seconds * 1000), lambda: (mark("end"), app.quit()))
+app.exec()
+model.close()
+(w0, c0, s0), (w1, c1, s1) = marks["start"], marks["end"]
+print((c1 - c0) / (w1 - w0), (s1 - s0) / (w1 - w0), model.connected)
+"""
+
+
+def idle_cpu(endpoint: str, robot_id: str, seconds: float = 5.0) -> dict:
+    """CPU of a separate console process (offscreen window, poll timer, telemetry streaming)."""
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    out = subprocess.run([sys.executable, "-c", _IDLE_CONSOLE, endpoint, robot_id, str(seconds)],
+                         env=env, capture_output=True, text=True, timeout=seconds + 60)
+    line = out.stdout.strip().splitlines()[-1].split()
+    return {"cpu_fraction_of_one_core": round(float(line[0]), 4), "telemetry_hz_received": round(float(line[1]), 1),
+            "seconds": seconds}
+
+
+def _in_subprocess(name: str, *args) -> dict:
+    """Run one Qt measurement in a fresh process, so this one never holds a QApplication."""
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    code = f"import json, sys; from ui import bench; print(json.dumps(bench._{name}(*{args!r})))"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    if out.returncode != 0:
+        raise RuntimeError(f"{name} failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run(args: argparse.Namespace) -> int:
+    robot_id = "bench"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sim = start_simulator(endpoint, robot_id, log_level="WARNING")
+    result: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
+                                "eclipse-zenoh": importlib.metadata.version("eclipse-zenoh")}}
+    try:
+        result["raw_tcp_round_trip_64B"] = raw_tcp_round_trip(args.samples)
+        peer = _Peer(endpoint, robot_id)
+        try:
+            deadline = time.monotonic() + 10
+            while peer.status is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            samples, lost = peer.round_trips(args.samples)
+            rt = _stats(samples)
+            rt["lost"] = lost
+            rt["p99_over_raw_floor_p99"] = round(rt["p99_ms"] / result["raw_tcp_round_trip_64B"]["p99_ms"], 2)
+            result["jog_to_telemetry_echo"] = rt
+            time.sleep(0.3)
+            loop = peer.status.loop_period_p99_us if peer.status else float("nan")
+            result["slave_loop"] = {"nominal_period_us": 1000.0, "period_p99_us": round(loop, 1),
+                                    "jitter_p99_us": round(loop - 1000.0, 1)}
+        finally:
+            peer.close()
+        result["console_idle"] = idle_cpu(endpoint, robot_id)
+        result.update(_in_subprocess("button_to_wire", endpoint, robot_id, 60))
+        result["targets"] = {"round_trip_p99_ms": 5.0, "round_trip_over_floor": 25.0, "button_to_wire_ms": 16.0,
+                             "idle_cpu_fraction": 0.15}
+    finally:
+        stop_simulator(sim)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return 0

@@ -13,8 +13,14 @@ os.environ.setdefault("BRONCHOCONSOLE_LOG_DIR", os.path.join(_tmp, "logs"))
 import itertools  # noqa: E402
 
 import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 from tests.helpers import SimProcess  # noqa: E402
+
+# CI runs the same examples every time (a failure there reproduces); local runs explore anew.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 _robot_ids = itertools.count()
 

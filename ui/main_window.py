@@ -147,7 +147,7 @@ class MainWindow(QtWidgets.QMainWindow):
     def _build_status_strip(self) -> QtWidgets.QFrame:
         strip = QtWidgets.QFrame(objectName="statusStrip")
         outer = QtWidgets.QVBoxLayout(strip)
-        outer.setContentsMargins(12, 8, 12, 6)
+        outer.setContentsMargins(12, 6, 12, 4)
         outer.setSpacing(4)
         row = QtWidgets.QHBoxLayout()
         row.setSpacing(10)
@@ -186,7 +186,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.axis_rows = {}
         for i, axis in enumerate(AXES):
             self.axis_rows[axis] = AxisRow(axis, grid, 4 * i)
-            grid.setRowMinimumHeight(4 * i + 3, 14)  # gap between axes
+            grid.setRowMinimumHeight(4 * i + 3, 10)  # gap between axes
         box.addLayout(grid)
         box.addStretch(1)
         return frame

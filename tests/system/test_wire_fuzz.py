@@ -43,7 +43,7 @@ payloads = st.one_of(
     ]), st.integers(0, 40)),  # truncated
     st.builds(lambda v: msgspec.msgpack.encode({"v": v, "header": _valid_header(), "velocity": {"axial": 20.0},
                                                "target": {"axial": 300.0}, "action": "home"}),
-              st.integers().filter(lambda v: v != 1)),  # wrong version
+              st.integers(-2**63, 2**64 - 1).filter(lambda v: v != 1)),  # wrong version
     st.builds(lambda x: msgspec.msgpack.encode({"v": 1, "header": _valid_header(), "velocity": {"axial": x},
                                                "target": {"axial": x}}),
               st.sampled_from([float("nan"), float("inf"), 1e9, -1e9, 700.0])),  # out of range

@@ -54,6 +54,13 @@ def settled(m):
     return m.state == "READY" and all(abs(a.velocity) < 1e-9 for a in m.axes.values())
 
 
+def test_window_fits_1280_by_800(window):
+    hint = window.minimumSizeHint()
+    assert hint.width() <= 1280 and hint.height() <= 800, hint
+    assert all(b.height() >= 56 for b in window.jog_buttons.values()), "touch targets >= 56 px"
+    assert window.estop.isVisible() and window.estop.isEnabled()
+
+
 def test_touch_hold_jogs_and_release_stops(qtbot, window):
     m = window.model
     touch = ready(qtbot, window)

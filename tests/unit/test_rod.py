@@ -1,0 +1,59 @@
+"""Cosserat rod statics against beam theory (DESIGN.md §4 reference values)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from backend_sim.rod import Loads, RodParams, solve
+
+# Bisshopp–Drucker large-deflection cantilever: FL²/EI -> (vertical/L, horizontal/L, tip angle °)
+BISSHOPP_DRUCKER = [
+    (0.25, 0.082746, 0.004118, 7.121), (1, 0.301721, 0.056433, 26.434), (2, 0.493457, 0.160642, 44.791),
+    (5, 0.713792, 0.387628, 69.635), (10, 0.810609, 0.554996, 81.949),
+]
+
+
+@pytest.mark.parametrize("k, vertical, horizontal, angle", BISSHOPP_DRUCKER)
+def test_large_deflection_cantilever_matches_bisshopp_drucker(k, vertical, horizontal, angle):
+    rod = RodParams(shear_stiffness_scale=1e8, steps=200)  # inextensible, unshearable: the elastica
+    L, EI = rod.length, rod.bending_stiffness[0]
+    st = solve(rod, Loads(tip_force=np.array([0.0, -k * EI / L**2, 0.0])))
+    tip, R = st.tip_position, st.tip_frame
+    assert -tip[1] / L == pytest.approx(vertical, rel=1e-4)
+    assert (L - tip[2]) / L == pytest.approx(horizontal, rel=1e-4)
+    assert math.degrees(math.atan2(-R[1, 2], R[2, 2])) == pytest.approx(angle, abs=1e-3)
+
+
+def test_small_deflection_matches_timoshenko_beam_with_shear():
+    rod = RodParams()
+    L, EI, kGA = rod.length, rod.bending_stiffness[0], rod.shear_stiffness[0]
+    F = 1e-4 * EI / L**2
+    st = solve(rod, Loads(tip_force=np.array([0.0, -F, 0.0])))
+    timoshenko = F * L**3 / (3 * EI) + F * L / kGA
+    assert -st.tip_position[1] == pytest.approx(timoshenko, rel=1e-5)
+    assert F * L / kGA / timoshenko > 1e-3, "the shear term is large enough to matter in this check"
+
+
+def test_tendon_bend_gives_the_seeds_constant_curvature_arc():
+    rod = RodParams()
+    for deg in (30.0, 90.0, 160.0):
+        b = math.radians(deg)
+        st = solve(rod, Loads(bend=b))
+        L = rod.length
+        assert st.tip_position == pytest.approx([0.0, L / b * (1 - math.cos(b)), L / b * math.sin(b)], abs=1e-6)  # nm: RK4, 100 steps
+        assert math.degrees(math.atan2(st.tip_frame[1, 2], st.tip_frame[2, 2])) == pytest.approx(deg, abs=1e-6)
+
+
+def test_point_force_midway_and_gravity_superpose_in_the_linear_range():
+    rod = RodParams()
+    L, EI = rod.length, rod.bending_stiffness[0]
+    F = 1e-3
+    mid = solve(rod, Loads(point_forces=[(L / 2, np.array([0.0, -F, 0.0]))]))
+    a = L / 2  # Timoshenko tip deflection for a load at a: F a²(3L - a)/(6EI) + F a/kGA
+    expected = F * a**2 * (3 * L - a) / (6 * EI) + F * a / rod.shear_stiffness[0]
+    assert -mid.tip_position[1] == pytest.approx(expected, rel=1e-4)
+    assert np.allclose(mid.n[mid.s > a + 1e-9], 0.0, atol=1e-12), "no internal force beyond the load"
+    sag = solve(rod, Loads(gravity=np.array([0.0, -9810.0, 0.0])))
+    w = rod.density * rod.area * 9.81  # N/mm
+    assert -sag.tip_position[1] == pytest.approx(w * L**4 / (8 * EI), rel=2e-2)  # shear adds ~1 %

@@ -78,8 +78,10 @@ class ConsoleModel:
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
         k = self.keys
-        self.link.subscribe(k.joints, self._on_joints)
-        self.link.subscribe(k.status, self._on_status)
+        on_joints = self._hand_on("joints", p.JointState, k.joints)
+        on_status = self._hand_on("status", p.Status, k.status)
+        self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
+        self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
         self.link.watch_liveliness(k.masters_alive, self._on_master_alive)
         self.link.declare_token(k.master_alive(self.master_id))
@@ -93,43 +95,23 @@ class ConsoleModel:
         self.link.close()
 
     # -- link callbacks (link threads): decode, timestamp and hand on -----------------------------
-    def _on_joints(self, key: str, payload: bytes) -> None:
-        try:
-            self._inbox.append(("joints", self._clock(), p.decode(p.JointState, payload)))
-        except p.ProtocolError as exc:
-            self._inbox.append(("bad", self._clock(), f"{key}: {exc}"))
-
-    def _on_status(self, key: str, payload: bytes) -> None:
-        try:
-            self._inbox.append(("status", self._clock(), p.decode(p.Status, payload)))
-        except p.ProtocolError as exc:
-            self._inbox.append(("bad", self._clock(), f"{key}: {exc}"))
+    def _hand_on(self, tag: str, kind: type, what: str):
+        """A callback (payload, error) that decodes `kind` into the inbox as `tag`, or files why not."""
+        def callback(payload: bytes | None, error: str = "") -> None:
+            if payload is None:
+                self._inbox.append(("error", self._clock(), f"{what}: {error}"))
+                return
+            try:
+                self._inbox.append((tag, self._clock(), p.decode(kind, payload)))
+            except p.ProtocolError as exc:
+                self._inbox.append(("bad", self._clock(), f"{what}: {exc}"))
+        return callback
 
     def _on_slave_alive(self, key: str, alive: bool) -> None:
         self._inbox.append(("slave_alive", self._clock(), alive))
 
     def _on_master_alive(self, key: str, alive: bool) -> None:
         self._inbox.append(("master_alive", self._clock(), (key.rsplit("/", 1)[-1], alive)))
-
-    def _on_info(self, payload: bytes | None, error: str) -> None:
-        if payload is None:
-            self._inbox.append(("error", self._clock(), f"robot info: {error}"))
-            return
-        try:
-            self._inbox.append(("info", self._clock(), p.decode(p.RobotInfo, payload)))
-        except p.ProtocolError as exc:
-            self._inbox.append(("bad", self._clock(), f"robot info: {exc}"))
-
-    def _on_reply(self, action: str):
-        def callback(payload: bytes | None, error: str) -> None:
-            if payload is None:
-                self._inbox.append(("error", self._clock(), f"{action}: {error}"))
-                return
-            try:
-                self._inbox.append(("reply", self._clock(), p.decode(p.ActionReply, payload)))
-            except p.ProtocolError as exc:
-                self._inbox.append(("bad", self._clock(), f"{action} reply: {exc}"))
-        return callback
 
     # -- GUI thread ----------------------------------------------------------------------------
     def poll(self) -> None:
@@ -149,7 +131,8 @@ class ConsoleModel:
                 self.slave_alive = item
                 if item:
                     self._asked_control = False
-                    self.link.request(self.keys.info, None, self.cfg.request_timeout_s, self._on_info)
+                    self.link.request(self.keys.info, None, self.cfg.request_timeout_s,
+                                      self._hand_on("info", p.RobotInfo, "robot info"))
                 else:
                     log.warning("robot %s disappeared", self.cfg.robot_id)
             elif kind == "master_alive":
@@ -363,7 +346,8 @@ class ConsoleModel:
     def _send_action(self, action: p.ActionName) -> None:
         msg = p.Action(v=p.PROTOCOL_VERSION, header=self._header(1000.0), action=action.value)
         log.info("action %s", action.value)
-        self.link.request(self.keys.action, p.encode(msg), self.cfg.request_timeout_s, self._on_reply(action.value))
+        self.link.request(self.keys.action, p.encode(msg), self.cfg.request_timeout_s,
+                          self._hand_on("reply", p.ActionReply, action.value))
 
     def _tick_loop(self) -> None:
         period = 1.0 / self.cfg.heartbeat_hz

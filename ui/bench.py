@@ -37,6 +37,8 @@ while True:
 
 
 def _stats(samples_s: list[float]) -> dict:
+    if not samples_s:
+        return {"n": 0}
     a = np.asarray(samples_s) * 1e3
     return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 4),
             "p99_ms": round(float(np.percentile(a, 99)), 4), "max_ms": round(float(a.max()), 4)}

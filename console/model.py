@@ -55,7 +55,6 @@ class ConsoleModel:
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
         self.telemetry_count = 0  # joint-state samples received
-        self.masters_seen: set[str] = set()
         self.speed_preset = "normal" if "normal" in cfg.speed_presets else next(iter(cfg.speed_presets))
         self.step_mode = False
 
@@ -83,7 +82,6 @@ class ConsoleModel:
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
-        self.link.watch_liveliness(k.masters_alive, self._on_master_alive)
         self.link.declare_token(k.master_alive(self.master_id))
         self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
         self._ticker.start()
@@ -110,9 +108,6 @@ class ConsoleModel:
     def _on_slave_alive(self, key: str, alive: bool) -> None:
         self._inbox.append(("slave_alive", self._clock(), alive))
 
-    def _on_master_alive(self, key: str, alive: bool) -> None:
-        self._inbox.append(("master_alive", self._clock(), (key.rsplit("/", 1)[-1], alive)))
-
     # -- GUI thread ----------------------------------------------------------------------------
     def poll(self) -> None:
         """Drain what the link delivered; emit `changed`. Call it often (e.g. 60 Hz) on one thread."""
@@ -135,9 +130,6 @@ class ConsoleModel:
                                       self._hand_on("info", p.RobotInfo, "robot info"))
                 else:
                     log.warning("robot %s disappeared", self.cfg.robot_id)
-            elif kind == "master_alive":
-                master, alive = item
-                (self.masters_seen.add if alive else self.masters_seen.discard)(master)
             elif kind == "info":
                 self.info = item
                 self.limits = {a.name: a for a in item.axes}

@@ -220,7 +220,7 @@ class MainWindow(QtWidgets.QMainWindow):
             for col, spec in enumerate(pair):
                 b = HoldButton(spec.label)
                 b.setObjectName("jog")
-                b.setToolTip(f"key: {QtGui.QKeySequence(spec.key).toString()}")
+                b.setProperty("key_hint", f"key: {QtGui.QKeySequence(spec.key).toString()}")
                 b.held.connect(lambda s=spec: self.model.submit(c.JogPress(s.axis, s.direction)))
                 b.released.connect(lambda s=spec: self.model.submit(c.JogRelease(s.axis, s.direction)))
                 self.jog_buttons[(spec.axis, spec.direction)] = b
@@ -291,7 +291,7 @@ class MainWindow(QtWidgets.QMainWindow):
         held = m.held()
         for key, b in self.jog_buttons.items():
             b.setEnabled(bool(jog))
-            b.setToolTip(jog.reason if not jog else "")
+            b.setToolTip(b.property("key_hint") + ("" if jog else f" — {jog.reason}"))
             if b.is_held and key not in held and not m.step_mode:
                 b.let_go()
         for action, b in self.action_buttons.items():

@@ -38,17 +38,15 @@ class _Pending:
 
 
 @dataclass
-class _MasterTrack:
+class _StreamTrack:
     epoch: int = -1
     seq: int = -1
-    last_seen: float = 0.0
 
 
 @dataclass
 class Counters:
     rejected: dict[str, int] = field(default_factory=dict)  # malformed, per key
     stale: int = 0  # out-of-order or repeated sequence numbers dropped
-    refused: int = 0  # well-formed commands refused by the safety rules
 
 
 class Controller:
@@ -69,7 +67,7 @@ class Controller:
         self.status_changed = True
         self.telemetry_due = False  # a command was applied since the last joint-state snapshot
         self._inbox: deque[_Pending] = deque()
-        self._streams: dict[tuple[str, type], _MasterTrack] = {}
+        self._streams: dict[tuple[str, type], _StreamTrack] = {}
         self._alive: set[str] = set()
         self._latency = cfg.command_latency_ms * 1e-3
         self._dt = 1.0 / cfg.loop_hz
@@ -164,6 +162,11 @@ class Controller:
         for axis in self.axes.values():
             axis.stop(decel_factor)
 
+    def _disable(self, reason: str) -> None:
+        self._stop_all()
+        self.drives_on = False
+        self._set(State.DISABLED, reason)
+
     def _protective_stop(self, reason: str) -> None:
         self._stop_all()
         self._set(State.PROTECTIVE_STOP, reason)
@@ -175,22 +178,18 @@ class Controller:
         self._set(State.FAULT, message)
 
     def _refuse(self, master: str, seq: int, reason: str) -> None:
-        self.counters.refused += 1
         self.last_refusal = Refusal(master=master, seq=seq, reason=reason)
         self.status_changed = True
 
-    def _fresh(self, msg, now: float) -> bool:
+    def _fresh(self, msg) -> bool:
         """Drop out-of-order and repeated commands, per master and message type (jogs, moves,
         heartbeats and actions travel separately); a new epoch (console restart) starts afresh."""
         h = msg.header
-        track = self._streams.setdefault((h.master, type(msg)), _MasterTrack())
-        if h.epoch == track.epoch and h.seq <= track.seq:
+        track = self._streams.setdefault((h.master, type(msg)), _StreamTrack())
+        if (h.epoch, h.seq) <= (track.epoch, track.seq):
             self.counters.stale += 1
             return False
-        if h.epoch < track.epoch:
-            self.counters.stale += 1
-            return False
-        track.epoch, track.seq, track.last_seen = h.epoch, h.seq, now
+        track.epoch, track.seq = h.epoch, h.seq
         return True
 
     def _motion_refusal(self, master: str) -> str:
@@ -210,7 +209,7 @@ class Controller:
 
     def _apply(self, now: float, msg, reply: ReplyFn | None) -> None:
         h = msg.header
-        if not self._fresh(msg, now):
+        if not self._fresh(msg):
             if reply:
                 reply(self._reply(msg.action, False, "stale sequence number"))
             return
@@ -271,9 +270,7 @@ class Controller:
             return False, f"control is held by {self.holder}" if self.holder else "take control first"
         if action is ActionName.RELEASE_CONTROL:
             if s in ENABLED or s == State.PROTECTIVE_STOP:
-                self._stop_all()
-                self.drives_on = False
-                self._set(State.DISABLED, "control released")
+                self._disable("control released")
             self.holder = ""
             self.status_changed = True
             return True, ""
@@ -287,9 +284,7 @@ class Controller:
         if action is ActionName.DISABLE:
             if s not in ENABLED and s != State.PROTECTIVE_STOP:
                 return False, f"cannot disable in {s.value}"
-            self._stop_all()
-            self.drives_on = False
-            self._set(State.DISABLED, "disabled by operator")
+            self._disable("disabled by operator")
             return True, ""
         if action is ActionName.HOME:
             if s not in (State.READY, State.MOVING):
@@ -303,8 +298,6 @@ class Controller:
             if s not in (State.ESTOP, State.FAULT):
                 return False, f"nothing to reset in {s.value}"
             self.faults.clear()
-            self._stop_all()
-            self.drives_on = False
-            self._set(State.DISABLED, "reset: enable to continue")
+            self._disable("reset: enable to continue")
             return True, ""
         return False, f"unknown action {action}"

@@ -221,10 +221,8 @@ class ConsoleModel:
         if what == p.ActionName.RELEASE_CONTROL.value:
             return Permission(True)
         if what in ("jog", "move"):
-            if s not in _MOTION_STATES:
-                return Permission(False, {"DISABLED": "enable the robot", "HOMING": "homing in progress",
-                                          "PROTECTIVE_STOP": "protective stop: re-enable",
-                                          "ESTOP": "e-stop latched: reset", "FAULT": "fault: reset"}.get(s, s))
+            if s not in _MOTION_STATES:  # the slave's own words say why
+                return Permission(False, f"{s.replace('_', ' ').lower()}: {st.reason}")
             return Permission(st.homed, "home the robot first")
         if what == p.ActionName.ENABLE.value:
             return Permission(s in ("DISABLED", "PROTECTIVE_STOP"), f"already {s}")

@@ -98,17 +98,12 @@ class Keys:
     def masters_alive(self) -> str:
         return f"{self.prefix}/alive/master/*"
 
-    @property
-    def published_commands(self) -> tuple[str, ...]:
-        """The pub/sub command keys (the action key is a queryable)."""
-        return (self.jog, self.move, self.heartbeat)
-
 
 # ---------------------------------------------------------------------------------------------
 # Messages
 
 
-class Header(msgspec.Struct, forbid_unknown_fields=False):
+class Header(msgspec.Struct):
     """Carried by every command."""
 
     master: str  # id of the sending console
@@ -221,8 +216,6 @@ class RobotInfo(msgspec.Struct):
     coil_turns_at_max: float
     capabilities: list[str]
 
-
-Command = Jog | MoveTo | Action | Heartbeat
 
 # ---------------------------------------------------------------------------------------------
 # Encoding and validating decoding

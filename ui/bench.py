@@ -148,7 +148,8 @@ def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
             # Floor: the same wire without the widget and the model (a bare publish of a jog).
             arrivals.clear()
             t0 = time.perf_counter()
-            model.link.publish(model.keys.jog, p.encode(p.Jog(v=1, header=model._header(150.0), velocity={})))
+            floor = p.Header("bench-floor", 1, len(floor_samples) + 1, time.time(), 150.0)
+            model.link.publish(model.keys.jog, p.encode(p.Jog(v=1, header=floor, velocity={})))
             wait_until(lambda: bool(arrivals), 1.0)
             if arrivals:
                 floor_samples.append(arrivals[0] - t0)

@@ -131,25 +131,29 @@ def test_killed_simulator_shows_disconnected_and_reconnects(sim):
 def test_second_console_is_an_observer(sim):
     first = ready_model(sim, master_id="first")
     second = make_model(sim, master_id="second")
+    intruder = RawPeer(sim, "intruder")  # a master that ignores what its console would allow
     try:
         both = (first, second)
         wait_for(both, lambda: second.connected and second.status is not None, 5)
         assert second.holder == "first" and not second.has_control
         perm = second.permission("jog")
         assert not perm and perm.reason == "observer: control is held by first"
-        # Even bypassing the model, the slave refuses it, and says why.
-        second._held[("axial", 1)] = None
-        second._send_jog()
-        run_for(both, 0.4)
-        wait_for(both, lambda: second.status.last_refusal is not None, 2)
+        second.submit(c.JogPress("axial", 1))
+        assert second.held() == set(), "the observer's model sends no jog"
+        intruder.announce()
+        for _ in range(10):
+            intruder.jog(axial=10.0)
+            run_for(both, 0.02)
+        wait_for(both, lambda: second.status.last_refusal is not None
+                 and second.status.last_refusal.master == "intruder", 2, "refusal published")
         assert second.status.last_refusal.reason == "control is held by first"
-        assert second.axes["axial"].measured == 0.0
-        second._held.clear()
+        assert second.axes["axial"].measured == 0.0, "nothing moved"
         first.submit(c.RequestAction(p.ActionName.RELEASE_CONTROL))
         wait_for(both, lambda: second.holder == "", 2)
         second.submit(c.RequestAction(p.ActionName.TAKE_CONTROL))
         wait_for(both, lambda: second.has_control, 2, "second takes control")
     finally:
+        intruder.close()
         second.close()
         first.close()
 

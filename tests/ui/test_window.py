@@ -29,24 +29,24 @@ def window(sim, qapp):
         model.close()
 
 
-def wait(qtbot, cond, timeout_ms=5000):
+def wait(cond, timeout_ms=5000):
     # Not qtbot.waitUntil: QTest.qWait keeps the GIL, starving the link and heartbeat threads.
     assert wait_until(cond, timeout_ms / 1000), f"timed out after {timeout_ms} ms"
 
 
-def ready(qtbot, win):
+def ready(win):
     m = win.model
-    wait(qtbot, lambda: win.action_buttons[ActionName.ENABLE].isEnabled(), 10000)
+    wait(lambda: win.action_buttons[ActionName.ENABLE].isEnabled(), 10000)
     assert not win.jog_buttons[("axial", 1)].isEnabled(), "no jogging before enable and home"
     assert not win.action_buttons[ActionName.HOME].isEnabled(), "no homing before enable"
     touch = Touch(win)
     touch.tap(win.action_buttons[ActionName.ENABLE])
-    wait(qtbot, lambda: win.action_buttons[ActionName.HOME].isEnabled())
+    wait(lambda: win.action_buttons[ActionName.HOME].isEnabled())
     assert m.state == "READY"
     assert not win.jog_buttons[("axial", 1)].isEnabled(), "no jogging before homing"
     touch.tap(win.action_buttons[ActionName.HOME])
-    wait(qtbot, lambda: m.status.homed and m.state == "READY", 10000)
-    wait(qtbot, lambda: win.jog_buttons[("axial", 1)].isEnabled())
+    wait(lambda: m.status.homed and m.state == "READY", 10000)
+    wait(lambda: win.jog_buttons[("axial", 1)].isEnabled())
     return touch
 
 
@@ -63,13 +63,13 @@ def test_window_fits_1280_by_800(window):
 
 def test_touch_hold_jogs_and_release_stops(qtbot, window):
     m = window.model
-    touch = ready(qtbot, window)
+    touch = ready(window)
     advance = window.jog_buttons[("axial", 1)]
     touch.press(advance)
-    wait(qtbot, lambda: m.axes["axial"].measured > 2.0)
+    wait(lambda: m.axes["axial"].measured > 2.0)
     assert advance.property("held") is True
     touch.release(advance)
-    wait(qtbot, lambda: settled(m))
+    wait(lambda: settled(m))
     at = m.axes["axial"].measured
     pump(300)
     assert m.axes["axial"].measured == at
@@ -78,44 +78,44 @@ def test_touch_hold_jogs_and_release_stops(qtbot, window):
 
 def test_two_fingers_jog_two_axes(qtbot, window):
     m = window.model
-    touch = ready(qtbot, window)
+    touch = ready(window)
     rot, bend = window.jog_buttons[("rotation", -1)], window.jog_buttons[("bend", 1)]
     touch.press(rot, bend)
-    wait(qtbot, lambda: m.axes["rotation"].measured < -3.0 and m.axes["bend"].measured > 3.0)
+    wait(lambda: m.axes["rotation"].measured < -3.0 and m.axes["bend"].measured > 3.0)
     touch.release(rot, bend)
-    wait(qtbot, lambda: settled(m))
+    wait(lambda: settled(m))
 
 
 def test_estop_button_latches_and_reset_clears(qtbot, window):
     m = window.model
-    touch = ready(qtbot, window)
+    touch = ready(window)
     touch.tap(window.estop)
-    wait(qtbot, lambda: window.state_badge.text() == "ESTOP")
+    wait(lambda: window.state_badge.text() == "ESTOP")
     assert not any(b.isEnabled() for b in window.jog_buttons.values())
     assert window.action_buttons[ActionName.RESET].isEnabled()
     assert not window.action_buttons[ActionName.ENABLE].isEnabled()
     touch.tap(window.action_buttons[ActionName.RESET])
-    wait(qtbot, lambda: m.state == "DISABLED")
-    wait(qtbot, lambda: window.action_buttons[ActionName.ENABLE].isEnabled())
+    wait(lambda: m.state == "DISABLED")
+    wait(lambda: window.action_buttons[ActionName.ENABLE].isEnabled())
 
 
 def test_keyboard_jog_for_desktop_use(qtbot, window):
     m = window.model
-    ready(qtbot, window)
+    ready(window)
     QTest.keyPress(window, QtCore.Qt.Key_Up)
-    wait(qtbot, lambda: m.axes["axial"].measured > 2.0)
+    wait(lambda: m.axes["axial"].measured > 2.0)
     QTest.keyRelease(window, QtCore.Qt.Key_Up)
-    wait(qtbot, lambda: settled(m))
+    wait(lambda: settled(m))
     QTest.keyPress(window, QtCore.Qt.Key_Escape)
-    wait(qtbot, lambda: m.state == "ESTOP")
+    wait(lambda: m.state == "ESTOP")
 
 
 def test_killed_robot_shows_disconnected_and_disables_jogging(qtbot, window, sim):
-    touch = ready(qtbot, window)
+    touch = ready(window)
     advance = window.jog_buttons[("axial", 1)]
     touch.press(advance)
     sim.kill()
-    wait(qtbot, lambda: "DISCONNECTED" in window.link_label.text(), 500)
+    wait(lambda: "DISCONNECTED" in window.link_label.text(), 500)
     assert not advance.isEnabled() and not advance.is_held
     assert window.state_badge.text() == "OFFLINE"
     touch.release(advance)

@@ -155,9 +155,12 @@ class MainWindow(QtWidgets.QMainWindow):
         self.state_badge = QtWidgets.QLabel("OFFLINE", objectName="stateBadge")
         self.control_label = QtWidgets.QLabel("", objectName="statusValue")
         self.latency_label = QtWidgets.QLabel("", objectName="statusValue")
-        self.estop = QtWidgets.QPushButton("E-STOP", objectName="estop")
-        self.estop.setFocusPolicy(QtCore.Qt.NoFocus)
-        self.estop.pressed.connect(lambda: self.model.submit(c.RequestAction(ActionName.ESTOP)))
+        # A HoldButton takes its own touch events, so a second finger stops the robot even while
+        # the first is still holding a jog (a plain button only sees the first finger's synthesized
+        # mouse press). It acts on touch-down.
+        self.estop = HoldButton("E-STOP")
+        self.estop.setObjectName("estop")
+        self.estop.held.connect(lambda: self.model.submit(c.RequestAction(ActionName.ESTOP)))
         row.addWidget(self.link_label, 0, QtCore.Qt.AlignVCenter)
         row.addWidget(self.state_badge, 0, QtCore.Qt.AlignVCenter)
         row.addStretch(1)

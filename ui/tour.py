@@ -23,26 +23,37 @@ log = logging.getLogger(__name__)
 
 
 class Touch:
-    """Simulated fingers on one top-level window."""
+    """Simulated fingers on one top-level window. Each finger down keeps its own touch id, and the
+    fingers already down are reported (as moves) in every later event, as a touch screen does."""
 
     def __init__(self, window: QtWidgets.QWidget):
         self.window = window
         self.device = QTest.createTouchDevice()
+        self._down: dict[int, QtWidgets.QWidget] = {}  # touch id -> widget under that finger
 
     def _point(self, widget: QtWidgets.QWidget) -> QtCore.QPoint:
         return widget.mapTo(self.window, widget.rect().center())
 
-    def press(self, *widgets: QtWidgets.QWidget) -> None:
+    def _commit(self, pressed=(), released=()) -> None:
         seq = QTest.touchEvent(self.window, self.device)
-        for i, w in enumerate(widgets):
-            seq.press(i, self._point(w), self.window)
+        for tid, w in self._down.items():
+            if w in released:
+                seq.release(tid, self._point(w), self.window)
+            else:
+                seq.move(tid, self._point(w), self.window)
+        for w in pressed:
+            tid = next(i for i in range(10) if i not in self._down)
+            self._down[tid] = w
+            seq.press(tid, self._point(w), self.window)
         seq.commit()
+        for tid in [t for t, w in self._down.items() if w in released]:
+            del self._down[tid]
+
+    def press(self, *widgets: QtWidgets.QWidget) -> None:
+        self._commit(pressed=widgets)
 
     def release(self, *widgets: QtWidgets.QWidget) -> None:
-        seq = QTest.touchEvent(self.window, self.device)
-        for i, w in enumerate(widgets):
-            seq.release(i, self._point(w), self.window)
-        seq.commit()
+        self._commit(released=widgets)
 
     def hold(self, seconds: float, *widgets: QtWidgets.QWidget) -> None:
         self.press(*widgets)

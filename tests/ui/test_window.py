@@ -99,6 +99,21 @@ def test_estop_button_latches_and_reset_clears(qtbot, window):
     wait(lambda: window.action_buttons[ActionName.ENABLE].isEnabled())
 
 
+def test_second_finger_on_estop_stops_while_the_first_still_jogs(qtbot, window):
+    m = window.model
+    touch = ready(window)
+    advance = window.jog_buttons[("axial", 1)]
+    touch.press(advance)
+    wait(lambda: m.state == "MOVING")
+    touch.tap(window.estop)  # finger 2, finger 1 still down
+    wait(lambda: m.state == "ESTOP", 1000)
+    touch.release(advance)
+    wait(lambda: window.estop.property("latched") is True)
+    touch.tap(window.action_buttons[ActionName.RESET])
+    wait(lambda: window.estop.property("latched") is False)
+    assert not window.estop.is_held and window.estop.property("held") is False, "E-STOP shows released"
+
+
 def test_keyboard_jog_for_desktop_use(qtbot, window):
     m = window.model
     ready(window)

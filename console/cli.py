@@ -65,10 +65,27 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--exit-with-parent", action="store_true",
                      help="exit when standard input closes (used by `demo` for its child simulator)")
 
+    experiment = sub.add_parser("experiment", help="run one of the seed's simulation studies; CSV, PNG, Markdown")
+    experiment.add_argument("study", choices=["energy", "force-map", "workspace"])
+    experiment.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
+    experiment.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the published numbers)")
+
     bench = sub.add_parser("bench", help="measure latency, jitter and CPU; print JSON")
     bench.add_argument("--samples", type=int, default=2000, help="round trips to time (default 2000)")
     bench.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here")
     return parser
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    import json
+
+    from backend_sim.studies import report, run_study
+    from ui.figures import export_png
+
+    result = run_study(args.study, quick=args.quick)
+    paths = report.write(result, args.out) + export_png(result.figures, args.out)
+    print(json.dumps({"study": args.study, **result.numbers, "files": [str(p) for p in paths]}, indent=2))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             from ui.app import run
 
             return run(args)
+        if args.command == "experiment":
+            return _experiment(args)
         if args.command == "bench":
             if args.samples < 100:
                 parser.error("--samples must be at least 100")

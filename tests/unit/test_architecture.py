@@ -31,8 +31,9 @@ def test_console_is_qt_free_and_knows_neither_ui_nor_simulator():
 
 
 def test_simulator_uses_only_the_wire_contract_from_the_console():
-    allowed = {"console.protocol", "console.zenoh_config"}
-    for path in (ROOT / "backend_sim").glob("*.py"):
+    # plus the pure math both sides need (kinematics)
+    allowed = {"console.protocol", "console.zenoh_config", "console.kinematics"}
+    for path in (ROOT / "backend_sim").rglob("*.py"):
         mods = imports(path, top_level_only=False)
         bad = {m for m in mods if m.split(".")[0] in ("console", "ui", "PySide6") and m not in allowed}
         assert not bad, f"{path.name} imports {bad}"

@@ -1,0 +1,55 @@
+"""Render study figures (backend_sim.studies.report.Figure, duck-typed) to PNG with pyqtgraph, offscreen."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"]
+
+
+def _app():
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    from PySide6.QtWidgets import QApplication
+
+    return QApplication.instance() or QApplication([])
+
+
+def export_png(figures, out: Path, size: tuple[int, int] = (1100, 750)) -> list[Path]:
+    """One PNG per figure, light background so it prints; returns the paths."""
+    app = _app()
+    import pyqtgraph as pg
+    import pyqtgraph.exporters
+
+    pg.setConfigOptions(antialias=True, background="w", foreground="k")
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fig in figures:
+        plot = pg.PlotWidget()
+        plot.resize(*size)
+        item = plot.getPlotItem()
+        item.setTitle(fig.title, size="13pt")
+        item.setLabel("bottom", fig.x_label)
+        item.setLabel("left", fig.y_label)
+        item.showGrid(x=True, y=True, alpha=0.2)
+        if len(fig.series) > 1:
+            item.addLegend(offset=(-10, 10))
+        for i, s in enumerate(fig.series):
+            color = s.color or PALETTE[i % len(PALETTE)]
+            if s.kind == "scatter":
+                item.plot(s.x, s.y, pen=None, symbol="o", symbolSize=3, symbolPen=None,
+                          symbolBrush=pg.mkBrush(color), name=s.name)
+            else:
+                item.plot(s.x, s.y, pen=pg.mkPen(color, width=2), name=s.name)
+        if fig.equal_aspect:
+            item.setAspectLocked(True)
+        plot.show()  # lay out title and axes before exporting (offscreen, nothing appears)
+        app.processEvents()
+        exporter = pyqtgraph.exporters.ImageExporter(item)
+        exporter.parameters()["width"] = size[0]
+        path = out / f"{fig.name}.png"
+        exporter.export(str(path))
+        plot.close()
+        plot.deleteLater()
+        paths.append(path)
+    return paths

@@ -13,7 +13,8 @@ at any s, a tip force and moment, and distributed gravity in any direction are l
 
 The clamped end p(0) = 0, R(0) = I is integrated with RK4; n(0), m(0) are found by Newton shooting
 so that n(L), m(L) equal the tip load. The Jacobian comes from 6 perturbed shots integrated in the
-same batched pass, so one Newton iteration costs one vectorized integration.
+same batched pass (the line search, when needed, tries its step lengths in one pass too), so a Newton
+iteration costs one vectorized integration.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class RodParams:
     poisson: float = 0.3
     shear_coefficient: float = 0.9  # αc (Timoshenko, ~0.9 for a solid circle)
     density: float = 1.2e-6  # kg/mm³
-    steps: int = 100  # RK4 steps along the rod
+    steps: int = 10  # RK4 steps along the rod; 10 meet Bisshopp–Drucker to its 6 printed digits up to FL²/EI = 10
     shear_stiffness_scale: float = 1.0  # >> 1 makes the rod inextensible and unshearable (elastica)
 
     @property
@@ -88,116 +89,169 @@ class RodState:
     def tip_frame(self) -> np.ndarray:
         return self.R[-1]
 
+    @property
+    def boundary(self) -> np.ndarray:
+        """(n(0), m(0)): the warm start for the next solve."""
+        return np.concatenate([self.n[0], self.m[0]])
+
 
 class NotConverged(RuntimeError):
     pass
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b for (batch, 3) arrays (np.cross is slow on small arrays)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+# hat(w)[..., i, j] = w[..., _HAT_IDX[i, j]] * _HAT_SIGN[i, j]: the cross-product matrix of a batch
+_HAT_IDX = np.array([[0, 2, 1], [2, 0, 0], [1, 0, 0]])
+_HAT_SIGN = np.array([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]])
 
 
-def _rhs(R, n, m, Binv, Sinv, u_star, f):
-    Rt = R.transpose(0, 2, 1)
-    v = (Rt @ n[:, :, None])[:, :, 0] * Sinv
-    v[:, 2] += 1.0
-    u = (Rt @ m[:, :, None])[:, :, 0] * Binv + u_star
-    dp = (R @ v[:, :, None])[:, :, 0]
-    # R û, column by column: (R û)[:, :, j] = R (u × e_j)
-    c0, c1, c2 = R[:, :, 0], R[:, :, 1], R[:, :, 2]
-    u0, u1, u2 = u[:, 0:1], u[:, 1:2], u[:, 2:3]
-    dR = np.stack([c1 * u2 - c2 * u1, c2 * u0 - c0 * u2, c0 * u1 - c1 * u0], axis=2)
-    dn = np.broadcast_to(-f, n.shape)
-    dm = -_cross(dp, n)
-    return dp, dR, dn, dm
+class _Rhs:
+    """dY/ds for a batch of packed states Y = [p(3), R(9, row-major), n(3), m(3)], in few numpy calls."""
+
+    def __init__(self, params: RodParams, loads: Loads):
+        L = params.length
+        u_star = np.asarray(loads.precurvature, dtype=float) + np.array([-loads.bend / L, 0.0, 0.0])
+        self.compliance = np.stack([1.0 / params.shear_stiffness, 1.0 / params.bending_stiffness])  # rows v, u
+        self.offset = np.stack([np.array([0.0, 0.0, 1.0]), u_star])
+        self.f = params.density * params.area * np.asarray(loads.gravity, dtype=float) * 1e-3  # kg·mm/s² → N
+
+    def __call__(self, Y: np.ndarray) -> np.ndarray:
+        b = Y.shape[0]
+        R = Y[:, 3:12].reshape(b, 3, 3)
+        vu = Y[:, 12:18].reshape(b, 2, 3) @ R  # rows (Rᵀn)ᵀ, (Rᵀm)ᵀ
+        vu *= self.compliance
+        vu += self.offset  # rows v, u in the body frame
+        glob = vu @ R.transpose(0, 2, 1)  # rows (R v)ᵀ = p', (R u)ᵀ = ω
+        hats = np.concatenate([glob[:, 1], Y[:, 12:15]], axis=1).reshape(b, 2, 3)[:, :, _HAT_IDX] * _HAT_SIGN
+        out = np.empty((b, 18))
+        out[:, 0:3] = glob[:, 0]
+        out[:, 3:12] = (hats[:, 0] @ R).reshape(b, 9)  # R' = R û = ω̂ R
+        out[:, 12:15] = -self.f
+        out[:, 15:18] = (hats[:, 1] @ glob[:, 0, :, None])[:, :, 0]  # m' = -p' × n = n × p'
+        return out
 
 
-def _integrate(params: RodParams, loads: Loads, n0: np.ndarray, m0: np.ndarray, keep: bool = False):
-    """Shoot from the clamp for a batch of initial (n0, m0); returns tip (n, m) and, with keep, the path."""
+def _segments(params: RodParams, loads: Loads):
+    """RK4 steps of ~L/steps, breaking exactly at point loads (where n jumps): [(s0, s1, k, jump at s0)]."""
     L, N = params.length, params.steps
-    Binv, Sinv = 1.0 / params.bending_stiffness, 1.0 / params.shear_stiffness
-    u_star = np.asarray(loads.precurvature, dtype=float) + np.array([-loads.bend / L, 0.0, 0.0])
-    f = params.density * params.area * np.asarray(loads.gravity, dtype=float) * 1e-3  # kg·mm/s² → N
-    b = n0.shape[0]
-    p = np.zeros((b, 3))
-    R = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
-    n, m = n0.copy(), m0.copy()
-    # Segment boundaries: RK4 steps of ~L/N, breaking exactly at point loads (where n jumps).
     cuts = sorted({0.0, L, *(min(max(s, 0.0), L) for s, _ in loads.point_forces)})
-    path = [] if keep else None
-    s_now = 0.0
-    if keep:
-        path.append((s_now, p[0].copy(), R[0].copy(), n[0].copy(), m[0].copy()))
+    out = []
     for a, z in zip(cuts[:-1], cuts[1:]):
-        for s_pf, F in loads.point_forces:
-            if s_pf == a and a > 0:
-                n = n - np.asarray(F, dtype=float)
-        k = max(1, round(N * (z - a) / L))
+        jump = sum((np.asarray(F, float) for s, F in loads.point_forces if a > 0 and min(max(s, 0.0), L) == a),
+                   np.zeros(3))
+        out.append((a, z, max(1, round(N * (z - a) / L)), jump))
+    tip_jump = sum((np.asarray(F, float) for s, F in loads.point_forces if s >= L), np.zeros(3))
+    return out, tip_jump
+
+
+def _integrate(rhs: _Rhs, segments, n0: np.ndarray, m0: np.ndarray):
+    """Shoot from the clamp for a batch of (n0, m0): tip states (b, 18) and the path of shot 0."""
+    seg, tip_jump = segments
+    b = n0.shape[0]
+    Y = np.zeros((b, 18))
+    Y[:, 3:12] = np.eye(3).ravel()
+    Y[:, 12:15], Y[:, 15:18] = n0, m0
+    s_path, path = [0.0], [Y[0].copy()]
+    for a, z, k, jump in seg:
+        Y[:, 12:15] -= jump
         h = (z - a) / k
-        for _ in range(k):
-            k1 = _rhs(R, n, m, Binv, Sinv, u_star, f)
-            k2 = _rhs(R + h / 2 * k1[1], n + h / 2 * k1[2], m + h / 2 * k1[3], Binv, Sinv, u_star, f)
-            k3 = _rhs(R + h / 2 * k2[1], n + h / 2 * k2[2], m + h / 2 * k2[3], Binv, Sinv, u_star, f)
-            k4 = _rhs(R + h * k3[1], n + h * k3[2], m + h * k3[3], Binv, Sinv, u_star, f)
-            p = p + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-            R = R + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-            n = n + h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-            m = m + h / 6 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-            s_now += h
-            if keep:
-                path.append((s_now, p[0].copy(), R[0].copy(), n[0].copy(), m[0].copy()))
-    for s_pf, F in loads.point_forces:  # a point force exactly at the tip
-        if s_pf >= L:
-            n = n - np.asarray(F, dtype=float)
-    return n, m, path
+        for i in range(k):
+            k1 = rhs(Y)
+            k2 = rhs(Y + (h / 2) * k1)
+            k3 = rhs(Y + (h / 2) * k2)
+            k4 = rhs(Y + h * k3)
+            Y = Y + (h / 6) * (k1 + 2 * (k2 + k3) + k4)
+            s_path.append(a + (i + 1) * h)
+            path.append(Y[0].copy())
+    Y[:, 12:15] -= tip_jump
+    return Y, (np.array(s_path), np.array(path))
 
 
-def solve(params: RodParams, loads: Loads, guess: tuple[np.ndarray, np.ndarray] | None = None,
-          tol: float = 1e-12, max_iter: int = 30) -> RodState:
-    """The static equilibrium of the clamped rod under `loads`."""
-    F_tip = np.asarray(loads.tip_force, dtype=float)
-    M_tip = np.asarray(loads.tip_moment, dtype=float)
+def _scaled(loads: Loads, lam: float) -> Loads:
+    """The external loads times lam; the drive (bend) and pre-curvature unchanged."""
+    return Loads(tip_force=lam * np.asarray(loads.tip_force, float), tip_moment=lam * np.asarray(loads.tip_moment, float),
+                 point_forces=[(s, lam * np.asarray(F, float)) for s, F in loads.point_forces],
+                 gravity=lam * np.asarray(loads.gravity, float), bend=loads.bend, precurvature=loads.precurvature)
+
+
+def _unloaded_guess(params: RodParams, loads: Loads, rhs: _Rhs, segments) -> np.ndarray:
+    """n(0), m(0) that balance the loads on the rod's unloaded shape (exact for a rigid rod)."""
+    free = _Rhs(params, Loads(bend=loads.bend, precurvature=loads.precurvature))
+    no_jumps = ([(a, z, k, np.zeros(3)) for a, z, k, _ in segments[0]], np.zeros(3))
+    _, (s, Y) = _integrate(free, no_jumps, np.zeros((1, 3)), np.zeros((1, 3)))
+    p = Y[:, :3]
+    F_tip = np.asarray(loads.tip_force, float)
+    n0 = F_tip + rhs.f * params.length
+    # m(0) = M_tip + p(L) × F_tip + Σ p(s_i) × F_i + ∫ p × f ds
+    w = np.gradient(s)  # trapezoid-like weights along the path
+    m0 = np.asarray(loads.tip_moment, float) + np.cross(p[-1], F_tip) + np.cross((p * w[:, None]).sum(0), rhs.f)
+    for s_i, F in loads.point_forces:
+        F = np.asarray(F, float)
+        n0 = n0 + F
+        m0 = m0 + np.cross([np.interp(s_i, s, p[:, j]) for j in range(3)], F)
+    return np.concatenate([n0, m0])
+
+
+def _newton(params: RodParams, loads: Loads, x: np.ndarray, tol: float, max_iter: int):
+    rhs, segments = _Rhs(params, loads), _segments(params, loads)
+    target = np.concatenate([loads.tip_force, loads.tip_moment]).astype(float)
     L = params.length
-    if guess is None:
-        # Straight-rod statics: n0 = all external forces, m0 = their moment about the clamp.
-        grav = params.density * params.area * np.asarray(loads.gravity, dtype=float) * 1e-3 * L
-        n0 = F_tip + grav + sum((np.asarray(F, float) for _, F in loads.point_forces), np.zeros(3))
-        m0 = M_tip + np.cross([0, 0, L], F_tip) + np.cross([0, 0, L / 2], grav)
-        m0 = m0 + sum((np.cross([0, 0, s], F) for s, F in loads.point_forces), np.zeros(3))
-        m0 = m0 - params.bending_stiffness * np.array([-loads.bend / L, 0, 0])
-        x = np.concatenate([n0, m0])
-    else:
-        x = np.concatenate(guess)
-    force_scale = max(1e-6, float(np.abs(x[:3]).max()), float(np.abs(F_tip).max()))
-    moment_scale = max(1e-6 * L, float(np.abs(x[3:]).max()))
-    scale = np.array([force_scale] * 3 + [moment_scale] * 3)
-    target = np.concatenate([F_tip, M_tip])
+    force_scale = max(1e-9, float(np.abs(x[:3]).max()), float(np.abs(target[:3]).max()))
+    scale = np.array([force_scale] * 3 + [max(force_scale * L, float(np.abs(x[3:]).max()))] * 3)
+    eps = 1e-7 * scale
+
+    def shoot(x):  # residual at x, the Jacobian there (6 perturbed shots in the same pass) and the path
+        shots = np.vstack([x, x + np.diag(eps)])
+        with np.errstate(over="ignore", invalid="ignore"):  # a wild trial may blow up; rejected below
+            Y, path = _integrate(rhs, segments, shots[:, :3], shots[:, 3:])
+        res = (Y[:, 12:18] - target) / scale
+        err = float(np.abs(res[0]).max())
+        return res[0], (res[1:] - res[0]).T / (eps / scale), path, err if np.isfinite(err) else np.inf
+
+    r, J, path, err = shoot(x)
     for it in range(1, max_iter + 1):
-        eps = 1e-7 * scale
-        X = np.vstack([x, x + np.diag(eps)])
-        n_end, m_end, _ = _integrate(params, loads, X[:, :3], X[:, 3:])
-        res = np.concatenate([n_end, m_end], axis=1) - target
-        r0 = res[0] / scale
-        err = float(np.abs(r0).max())
         if err < tol:
+            return x, path, it, err
+        if not np.all(np.isfinite(J)):
             break
-        J = ((res[1:] - res[0]) / eps[:, None]).T / scale[:, None]
-        dx = np.linalg.solve(J, r0)
-        # Backtracking: large deflections start far from the straight-rod guess.
-        step = 1.0
-        for _ in range(8):
-            with np.errstate(over="ignore", invalid="ignore"):  # a wild trial step may blow up
-                n_try, m_try, _ = _integrate(params, loads, (x - step * dx)[None, :3], (x - step * dx)[None, 3:])
-                r_try = (np.concatenate([n_try[0], m_try[0]]) - target) / scale
-            if np.abs(r_try).max() < err:
-                break
-            step *= 0.5
-        x = x - step * dx
-    else:
-        raise NotConverged(f"rod shooting did not converge in {max_iter} iterations (residual {err:.2e})")
-    n_end, m_end, path = _integrate(params, loads, x[None, :3], x[None, 3:], keep=True)
-    s, p, R, n, m = (np.array(v) for v in zip(*path))
-    return RodState(s, p, R, n, m, it, err)
+        dx = np.linalg.solve(J, r) * scale
+        trial = shoot(x - dx)
+        if trial[3] < err:  # the full Newton step, usually
+            x, (r, J, path, err) = x - dx, trial
+            continue
+        # Backtracking in one batched shot: the largest of 1/2, 1/4... that lowers the residual.
+        steps = 0.5 ** np.arange(1, 7)
+        trials = x - steps[:, None] * dx
+        with np.errstate(over="ignore", invalid="ignore"):
+            Yt, _ = _integrate(rhs, segments, trials[:, :3], trials[:, 3:])
+        errs = np.abs((Yt[:, 12:18] - target) / scale).max(axis=1)
+        better = np.flatnonzero(errs < err)
+        if better.size == 0:
+            break
+        x = trials[better[0]]
+        r, J, path, err = shoot(x)
+    raise NotConverged(f"rod shooting did not converge in {max_iter} iterations")
+
+
+def solve(params: RodParams, loads: Loads, guess: np.ndarray | None = None,
+          tol: float = 1e-9, max_iter: int = 30) -> RodState:
+    """The static equilibrium of the clamped rod under `loads`.
+
+    `guess` is (n(0), m(0)) stacked, e.g. `previous.boundary` for a warm start. Without one the loads are
+    balanced on the unloaded shape; if Newton fails from there, the loads are applied in increments.
+    """
+    if guess is None:
+        guess = _unloaded_guess(params, loads, _Rhs(params, loads), _segments(params, loads))
+    try:
+        x, path, it, err = _newton(params, loads, np.asarray(guess, float), tol, max_iter)
+    except NotConverged:
+        x, total = np.asarray(guess, float), 0
+        for lam in np.linspace(0.125, 1.0, 8):  # load continuation
+            part = _scaled(loads, float(lam))
+            if total == 0:
+                x = _unloaded_guess(params, part, _Rhs(params, part), _segments(params, part))
+            x, path, it, err = _newton(params, part, x, tol, max_iter)
+            total += it
+        it = total
+    s, Y = path
+    n = len(s)
+    return RodState(s, Y[:, :3], Y[:, 3:12].reshape(n, 3, 3), Y[:, 12:15], Y[:, 15:18], it, err)

@@ -16,7 +16,7 @@ BISSHOPP_DRUCKER = [
 
 @pytest.mark.parametrize("k, vertical, horizontal, angle", BISSHOPP_DRUCKER)
 def test_large_deflection_cantilever_matches_bisshopp_drucker(k, vertical, horizontal, angle):
-    rod = RodParams(shear_stiffness_scale=1e8, steps=200)  # inextensible, unshearable: the elastica
+    rod = RodParams(shear_stiffness_scale=1e8)  # inextensible, unshearable: the elastica; default 10 RK4 steps
     L, EI = rod.length, rod.bending_stiffness[0]
     st = solve(rod, Loads(tip_force=np.array([0.0, -k * EI / L**2, 0.0])))
     tip, R = st.tip_position, st.tip_frame
@@ -41,7 +41,7 @@ def test_tendon_bend_gives_the_seeds_constant_curvature_arc():
         b = math.radians(deg)
         st = solve(rod, Loads(bend=b))
         L = rod.length
-        assert st.tip_position == pytest.approx([0.0, L / b * (1 - math.cos(b)), L / b * math.sin(b)], abs=1e-6)  # nm: RK4, 100 steps
+        assert st.tip_position == pytest.approx([0.0, L / b * (1 - math.cos(b)), L / b * math.sin(b)], rel=1e-6)  # RK4, 10 steps
         assert math.degrees(math.atan2(st.tip_frame[1, 2], st.tip_frame[2, 2])) == pytest.approx(deg, abs=1e-6)
 
 

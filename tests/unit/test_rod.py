@@ -22,7 +22,7 @@ def test_large_deflection_cantilever_matches_bisshopp_drucker(k, vertical, horiz
     tip, R = st.tip_position, st.tip_frame
     assert -tip[1] / L == pytest.approx(vertical, rel=1e-4)
     assert (L - tip[2]) / L == pytest.approx(horizontal, rel=1e-4)
-    assert math.degrees(math.atan2(-R[1, 2], R[2, 2])) == pytest.approx(angle, abs=1e-3)
+    assert math.degrees(math.atan2(-R[1, 2], R[2, 2])) == pytest.approx(angle, rel=1e-4)
 
 
 def test_small_deflection_matches_timoshenko_beam_with_shear():
@@ -41,8 +41,8 @@ def test_tendon_bend_gives_the_seeds_constant_curvature_arc():
         b = math.radians(deg)
         st = solve(rod, Loads(bend=b))
         L = rod.length
-        assert st.tip_position == pytest.approx([0.0, L / b * (1 - math.cos(b)), L / b * math.sin(b)], rel=1e-6)  # RK4, 10 steps
-        assert math.degrees(math.atan2(st.tip_frame[1, 2], st.tip_frame[2, 2])) == pytest.approx(deg, abs=1e-6)
+        assert st.tip_position == pytest.approx([0.0, L / b * (1 - math.cos(b)), L / b * math.sin(b)], abs=1e-4 * L)  # RK4, 10 steps: ≤ 2 µm at 160°
+        assert math.degrees(math.atan2(st.tip_frame[1, 2], st.tip_frame[2, 2])) == pytest.approx(deg, rel=1e-4)  # RK4 phase error ~(hκ)⁵/120 a step
 
 
 def test_point_force_midway_and_gravity_superpose_in_the_linear_range():

@@ -8,8 +8,9 @@ n(s) and moment m(s) in the global frame, for s in [0, L]:
     B = diag(E I1, E I2, G I3),  S = diag(αc G A, αc G A, E A),  v* = (0, 0, 1)
 
 u* is the reference curvature: pre-curvature plus the tendon drive, which asks for a uniform
-curvature β/L about d1, bending the tip toward +d2 by β (the seed's bend with α = 0). Point forces
-at any s, a tip force and moment, and distributed gravity in any direction are loads.
+curvature β/(L − s0) about d1 on the driven section s ≥ s0 (s0 = 0 by default: the whole rod), bending
+the tip toward +d2 by β (the seed's bend with α = 0). Point forces at any s, a tip force and moment,
+and distributed gravity in any direction are loads.
 
 The clamped end p(0) = 0, R(0) = I is integrated with RK4; n(0), m(0) are found by Newton shooting
 so that n(L), m(L) equal the tip load. The Jacobian comes from 6 perturbed shots integrated in the
@@ -67,7 +68,9 @@ class Loads:
     tip_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))  # N·mm
     point_forces: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (s in mm, N)
     gravity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # mm/s², e.g. (0, -9810, 0)
-    bend: float = 0.0  # tendon-commanded bend β, rad
+    bend: float = 0.0  # tendon-commanded bend β, rad, spread uniformly over the driven section
+    bend_from: float = 0.0  # mm: the driven (bending) section is s ≥ bend_from; before it a passive shaft
+    section_stiffness: float = 1.0  # EI of the driven section relative to the rod's (articulation softening)
     precurvature: np.ndarray = field(default_factory=lambda: np.zeros(3))  # κ0 in the body frame, 1/mm
 
 
@@ -108,11 +111,18 @@ class _Rhs:
     """dY/ds for a batch of packed states Y = [p(3), R(9, row-major), n(3), m(3)], in few numpy calls."""
 
     def __init__(self, params: RodParams, loads: Loads):
-        L = params.length
-        u_star = np.asarray(loads.precurvature, dtype=float) + np.array([-loads.bend / L, 0.0, 0.0])
-        self.compliance = np.stack([1.0 / params.shear_stiffness, 1.0 / params.bending_stiffness])  # rows v, u
-        self.offset = np.stack([np.array([0.0, 0.0, 1.0]), u_star])
+        kappa0 = np.asarray(loads.precurvature, dtype=float)
+        drive = np.array([-loads.bend / (params.length - loads.bend_from), 0.0, 0.0])
+        # (compliance, offset) rows (v, u) for the passive shaft and for the driven section
+        shaft = np.stack([1.0 / params.shear_stiffness, 1.0 / params.bending_stiffness])
+        section = shaft * np.array([[1.0], [1.0 / loads.section_stiffness]])
+        self.parts = {False: (shaft, np.stack([np.array([0.0, 0.0, 1.0]), kappa0])),
+                      True: (section, np.stack([np.array([0.0, 0.0, 1.0]), kappa0 + drive]))}
+        self.compliance, self.offset = self.parts[True]
         self.f = params.density * params.area * np.asarray(loads.gravity, dtype=float) * 1e-3  # kg·mm/s² → N
+
+    def select(self, driven: bool) -> None:
+        self.compliance, self.offset = self.parts[driven]
 
     def __call__(self, Y: np.ndarray) -> np.ndarray:
         b = Y.shape[0]
@@ -131,14 +141,15 @@ class _Rhs:
 
 
 def _segments(params: RodParams, loads: Loads):
-    """RK4 steps of ~L/steps, breaking exactly at point loads (where n jumps): [(s0, s1, k, jump at s0)]."""
+    """RK4 steps of ~L/steps, breaking exactly at point loads (where n jumps) and where the driven section
+    starts: [(s0, s1, steps, jump at s0, driven)]."""
     L, N = params.length, params.steps
-    cuts = sorted({0.0, L, *(min(max(s, 0.0), L) for s, _ in loads.point_forces)})
+    cuts = sorted({0.0, L, loads.bend_from, *(min(max(s, 0.0), L) for s, _ in loads.point_forces)})
     out = []
     for a, z in zip(cuts[:-1], cuts[1:]):
         jump = sum((np.asarray(F, float) for s, F in loads.point_forces if a > 0 and min(max(s, 0.0), L) == a),
                    np.zeros(3))
-        out.append((a, z, max(1, round(N * (z - a) / L)), jump))
+        out.append((a, z, max(1, round(N * (z - a) / L)), jump, a >= loads.bend_from))
     tip_jump = sum((np.asarray(F, float) for s, F in loads.point_forces if s >= L), np.zeros(3))
     return out, tip_jump
 
@@ -151,7 +162,8 @@ def _integrate(rhs: _Rhs, segments, n0: np.ndarray, m0: np.ndarray):
     Y[:, 3:12] = np.eye(3).ravel()
     Y[:, 12:15], Y[:, 15:18] = n0, m0
     s_path, path = [0.0], [Y[0].copy()]
-    for a, z, k, jump in seg:
+    for a, z, k, jump, driven in seg:
+        rhs.select(driven)
         Y[:, 12:15] -= jump
         h = (z - a) / k
         for i in range(k):
@@ -170,13 +182,14 @@ def _scaled(loads: Loads, lam: float) -> Loads:
     """The external loads times lam; the drive (bend) and pre-curvature unchanged."""
     return Loads(tip_force=lam * np.asarray(loads.tip_force, float), tip_moment=lam * np.asarray(loads.tip_moment, float),
                  point_forces=[(s, lam * np.asarray(F, float)) for s, F in loads.point_forces],
-                 gravity=lam * np.asarray(loads.gravity, float), bend=loads.bend, precurvature=loads.precurvature)
+                 gravity=lam * np.asarray(loads.gravity, float), bend=loads.bend, precurvature=loads.precurvature,
+                 bend_from=loads.bend_from, section_stiffness=loads.section_stiffness)
 
 
 def _unloaded_guess(params: RodParams, loads: Loads, rhs: _Rhs, segments) -> np.ndarray:
     """n(0), m(0) that balance the loads on the rod's unloaded shape (exact for a rigid rod)."""
-    free = _Rhs(params, Loads(bend=loads.bend, precurvature=loads.precurvature))
-    no_jumps = ([(a, z, k, np.zeros(3)) for a, z, k, _ in segments[0]], np.zeros(3))
+    free = _Rhs(params, Loads(bend=loads.bend, precurvature=loads.precurvature, bend_from=loads.bend_from))
+    no_jumps = ([(a, z, k, np.zeros(3), d) for a, z, k, _, d in segments[0]], np.zeros(3))
     _, (s, Y) = _integrate(free, no_jumps, np.zeros((1, 3)), np.zeros((1, 3)))
     p = Y[:, :3]
     F_tip = np.asarray(loads.tip_force, float)

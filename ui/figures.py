@@ -34,13 +34,16 @@ def export_png(figures, out: Path, size: tuple[int, int] = (1100, 750)) -> list[
         item.showGrid(x=True, y=True, alpha=0.2)
         if len(fig.series) > 1:
             item.addLegend(offset=(-10, 10))
+        if not fig.y_si_prefix:
+            item.getAxis("left").enableAutoSIPrefix(False)
         for i, s in enumerate(fig.series):
-            color = s.color or PALETTE[i % len(PALETTE)]
+            color = s.color if isinstance(s.color, str) else PALETTE[(i if s.color is None else s.color) % len(PALETTE)]
+            name = s.name or None  # unnamed series stay out of the legend
             if s.kind == "scatter":
-                item.plot(s.x, s.y, pen=None, symbol="o", symbolSize=3, symbolPen=None,
-                          symbolBrush=pg.mkBrush(color), name=s.name)
+                item.plot(s.x, s.y, pen=None, symbol="o", symbolSize=max(3, s.width + 1), symbolPen=None,
+                          symbolBrush=pg.mkBrush(color), name=name)
             else:
-                item.plot(s.x, s.y, pen=pg.mkPen(color, width=2), name=s.name)
+                item.plot(s.x, s.y, pen=pg.mkPen(color, width=s.width), name=name)
         if fig.equal_aspect:
             item.setAspectLocked(True)
         plot.show()  # lay out title and axes before exporting (offscreen, nothing appears)

@@ -15,7 +15,8 @@ class Series:
     x: np.ndarray
     y: np.ndarray
     kind: str = "line"  # "line" | "scatter"
-    color: str | None = None  # any pyqtgraph colour spec; None picks from the palette
+    color: str | int | None = None  # a colour spec, or an index into the renderer's palette; None: next one
+    width: float = 2.0  # line width / marker size, px
 
 
 @dataclass
@@ -26,6 +27,7 @@ class Figure:
     y_label: str
     series: list[Series]
     equal_aspect: bool = False
+    y_si_prefix: bool = True  # False: plain numbers on the y axis, no "(x0.001)"
 
 
 @dataclass

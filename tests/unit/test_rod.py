@@ -57,3 +57,16 @@ def test_point_force_midway_and_gravity_superpose_in_the_linear_range():
     sag = solve(rod, Loads(gravity=np.array([0.0, -9810.0, 0.0])))
     w = rod.density * rod.area * 9.81  # N/mm
     assert -sag.tip_position[1] == pytest.approx(w * L**4 / (8 * EI), rel=2e-2)  # shear adds ~1 %
+
+
+def test_driven_section_bends_only_beyond_its_start_and_softens_by_its_factor():
+    rod = RodParams(length=60.0)
+    b = math.radians(60.0)
+    st = solve(rod, Loads(bend=b, bend_from=10.0))
+    r = 50.0 / b  # a straight 10 mm shaft, then a 50 mm arc
+    assert st.tip_position == pytest.approx([0.0, r * (1 - math.cos(b)), 10.0 + r * math.sin(b)], abs=1e-4 * 60)
+    EI, F = rod.bending_stiffness[0], 1e-4
+    soft = solve(rod, Loads(tip_force=np.array([0.0, -F, 0.0]), bend_from=10.0, section_stiffness=0.5))
+    # Euler–Bernoulli with EI on [0, 10] and EI/2 on [10, 60]: δ = F/EI (∫₀¹⁰ (L−s)² ds + 2 ∫₁₀⁶⁰ (L−s)² ds)
+    expected = F / EI * ((60**3 - 50**3) / 3 + 2 * 50**3 / 3) + F * 60 / rod.shear_stiffness[0]
+    assert -soft.tip_position[1] == pytest.approx(expected, rel=1e-4)

@@ -1,0 +1,29 @@
+"""The force-map study: the seed's 19 GPa cannot give its deflections; the identified model does, per row."""
+
+import numpy as np
+import pytest
+
+from backend_sim.rod import RodParams
+from backend_sim.studies import force_map as fm
+
+
+def test_the_seeds_modulus_gives_a_hundredth_of_a_millimetre_as_beam_theory_says():
+    vertical0 = fm.CONDITIONS[0]
+    d = fm.deformation_curve(vertical0, fm.BENCH, fm.SEED_MODULUS, {}, np.array([fm.MAX_FORCE]))[-1]
+    rod = RodParams(length=fm.FREE_LENGTH)
+    beam = fm.MAX_FORCE * fm.PRESS_AT**3 / (3 * rod.bending_stiffness[0]) + fm.MAX_FORCE * fm.PRESS_AT / rod.shear_stiffness[0]
+    assert d == pytest.approx(beam, rel=1e-3)
+    assert d < 0.01 < 1.1 / 100
+
+
+def test_identified_model_is_within_a_tenth_of_a_millimetre_of_every_row():
+    theta, residual = fm.identify()
+    E_eff, k = theta[0], dict(zip(fm.SOFTENING, theta[1:]))
+    assert 50 < E_eff < 200, "a polymer-like effective modulus, ~100× below 19 GPa"
+    assert np.abs(residual).max() <= 0.1
+    assert k["with"] > k["against"] > 0, "loading with the bend softens the section more than against it"
+    # the residuals are the model's own numbers: recompute two rows independently
+    for i in (0, 4):
+        c = fm.CONDITIONS[i]
+        d = fm.deformation_curve(c, fm.BENCH, E_eff, k, np.array([fm.MAX_FORCE]))[-1]
+        assert d - sum(c.experiment) / 2 == pytest.approx(residual[i], abs=1e-6)  # Newton tolerance

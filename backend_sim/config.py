@@ -31,6 +31,22 @@ class AxisConfig:
 
 
 @dataclass(frozen=True)
+class RodConfig:
+    """The bending section's Cosserat rod (backend_sim.rod), solved live by backend_sim.tip."""
+
+    length: float  # mm, = l0 of the kinematics
+    diameter: float  # mm
+    youngs_modulus: float  # N/mm², effective (identified by `bronchoconsole experiment force-map`)
+    density: float  # kg/mm³
+    shear_coefficient: float
+    steps: int  # RK4 steps along the rod
+    gravity: list[float]  # mm/s², robot frame
+    rate_hz: float  # shape solves per second
+    force_warning: float  # N
+    force_limit: float  # N: advance is blocked at this contact force
+
+
+@dataclass(frozen=True)
 class SimConfig:
     robot_id: str
     listen: str
@@ -44,6 +60,7 @@ class SimConfig:
     following_error_fault: float
     coil_turns_at_max: float
     axes: dict[str, AxisConfig]
+    rod: RodConfig
 
     @classmethod
     def load(cls, override_file: str | Path | None = None, **overrides) -> "SimConfig":
@@ -62,6 +79,15 @@ class SimConfig:
                     raise ConfigError(f"axes.{name}.{key} must be > 0")
             axes[name] = axis
         raw["axes"] = axes
+        rod = RodConfig(**raw["rod"])
+        for key in ("length", "diameter", "youngs_modulus", "density", "shear_coefficient", "steps", "rate_hz"):
+            if getattr(rod, key) <= 0:
+                raise ConfigError(f"rod.{key} must be > 0")
+        if len(rod.gravity) != 3:
+            raise ConfigError("rod.gravity must have 3 components (mm/s², robot frame)")
+        if not 0 < rod.force_warning <= rod.force_limit:
+            raise ConfigError("rod: need 0 < force_warning <= force_limit")
+        raw["rod"] = rod
         for key in ("loop_hz", "telemetry_hz", "status_hz", "watchdog_ms", "estop_decel_factor"):
             if raw[key] <= 0:
                 raise ConfigError(f"{key} must be > 0")

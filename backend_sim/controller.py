@@ -69,6 +69,7 @@ class Controller:
         self._inbox: deque[_Pending] = deque()
         self._streams: dict[tuple[str, type], _StreamTrack] = {}
         self._alive: set[str] = set()
+        self.contact_force = 0.0  # N, on the tip, from the rod model (set by the server)
         self._latency = cfg.command_latency_ms * 1e-3
         self._dt = 1.0 / cfg.loop_hz
 
@@ -87,6 +88,9 @@ class Controller:
             self.status_changed = True
             if self.state in ENABLED:
                 self._protective_stop(f"control holder {master} disappeared")
+
+    def set_contact_force(self, force: float) -> None:
+        self.contact_force = force
 
     def reject(self, key: str) -> None:
         self.counters.rejected[key] = self.counters.rejected.get(key, 0) + 1
@@ -107,6 +111,11 @@ class Controller:
             silent = (now - self.last_heartbeat) * 1e3
             self._protective_stop(f"no heartbeat from {self.holder or 'any master'} for {silent:.0f} ms")
 
+        axial = self.axes["axial"]
+        blocked = self._advance_blocked()
+        if blocked and axial.cmd_vel > 0 and axial.mode != "stop":  # the wall came to the tip mid-advance
+            axial.stop()
+            self._refuse(self.holder, -1, blocked)
         for axis in self.axes.values():
             axis.step(self._dt, now, self.drives_on)
 
@@ -207,6 +216,12 @@ class Controller:
             return "not homed: home first"
         return ""
 
+    def _advance_blocked(self) -> str:
+        limit = self.cfg.rod.force_limit
+        if self.contact_force >= limit:
+            return f"contact force {self.contact_force:.2f} N at the {limit} N limit: advance blocked (retract or bend away)"
+        return ""
+
     def _apply(self, now: float, msg, reply: ReplyFn | None) -> None:
         h = msg.header
         if not self._fresh(msg):
@@ -230,8 +245,12 @@ class Controller:
                 if any(v != 0.0 for v in msg.velocity.values()):
                     self._refuse(h.master, h.seq, refusal)
                 return
+            blocked = self._advance_blocked()
             for name, axis in self.axes.items():
-                if name in msg.velocity:
+                if name == "axial" and blocked and msg.velocity.get(name, 0.0) > 0:
+                    axis.stop()
+                    self._refuse(h.master, h.seq, blocked)
+                elif name in msg.velocity:
                     axis.jog(msg.velocity[name], expires)
                 elif axis.mode == "jog":
                     axis.stop()
@@ -240,7 +259,11 @@ class Controller:
             if refusal:
                 self._refuse(h.master, h.seq, refusal)
                 return
+            blocked = self._advance_blocked()
             for name, target in msg.target.items():
+                if name == "axial" and blocked and target > self.axes[name].cmd_pos:
+                    self._refuse(h.master, h.seq, blocked)
+                    continue
                 self.axes[name].move_to(target, msg.speed)
         elif isinstance(msg, Action):
             ok, reason = self._action(now, h.master, ActionName(msg.action))

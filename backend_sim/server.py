@@ -18,6 +18,7 @@ import zenoh
 
 from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
+from backend_sim.tip import TipModel, TipSample
 from console import protocol as p
 from console.zenoh_config import session_config
 
@@ -36,7 +37,8 @@ class SimServer:
             v=p.PROTOCOL_VERSION, robot_id=cfg.robot_id, software=SOFTWARE,
             axes=[self.limits[n] for n in p.AXES], telemetry_hz=cfg.telemetry_hz,
             watchdog_ms=cfg.watchdog_ms, max_validity_ms=p.MAX_JOG_VALIDITY_MS,
-            coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop"],
+            coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop", "tip"],
+            force_warning=cfg.rod.force_warning, force_limit=cfg.rod.force_limit,
         )
         self._info_bytes = p.encode(self.info)
         self._events: deque = deque()  # (kind, arrival, payload...) from zenoh threads
@@ -45,6 +47,9 @@ class SimServer:
         self._last_warn = 0.0
         self._suppressed = 0
         self.controller = Controller(cfg, time.monotonic())
+        self.tip_model = TipModel(cfg.rod)
+        self._contact: tuple[tuple[float, float, float], float] = ((0.0, 0.0, 0.0), -1.0)  # set by the loop
+        self._tip: TipSample | None = None  # newest from the rod thread, published by the loop
 
     # -- zenoh callbacks: decode and hand on, nothing else -------------------------------------
     def _on_command(self, kind: type, key: str):
@@ -58,6 +63,14 @@ class SimServer:
             self._events.append(("cmd", now, msg, None))
             self._wake.set()
         return callback
+
+    def _on_contact(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = p.decode(p.Contact, sample.payload.to_bytes())
+        except p.ProtocolError as exc:
+            self._events.append(("reject", time.monotonic(), self.keys.sim_contact, str(exc)))
+            return
+        self._events.append(("contact", time.monotonic(), (tuple(msg.force), msg.at), None))
 
     def _on_action_query(self, query: zenoh.Query) -> None:
         now = time.monotonic()
@@ -110,17 +123,36 @@ class SimServer:
                 a.drop()
             elif kind == "alive":
                 c.master_alive(a, b)
+            elif kind == "contact":
+                self._contact = a
 
     def stop(self) -> None:
         self._stop.set()
         self._wake.set()
+
+    def _rod_loop(self) -> None:
+        """The rod model at rate_hz on its own thread, so a solve never delays the 1 kHz loop's tick."""
+        period = 1.0 / self.cfg.rod.rate_hz
+        axes = self.controller.axes
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            force, at = self._contact
+            try:
+                self._tip = self.tip_model.sample(axes["axial"].measured, axes["rotation"].measured,
+                                                  axes["bend"].measured, force, at)
+            except Exception:  # a model failure must not stop the robot; the loop keeps the last shape
+                log.exception("rod model failed")
+            next_t = max(next_t + period, time.monotonic())
+            self._stop.wait(next_t - time.monotonic())
 
     def run(self, session: zenoh.Session) -> None:
         k = self.keys
         c = self.controller
         joints_pub = session.declare_publisher(k.joints, congestion_control=zenoh.CongestionControl.DROP, express=True)
         status_pub = session.declare_publisher(k.status, express=True)
+        tip_pub = session.declare_publisher(k.tip, congestion_control=zenoh.CongestionControl.DROP, express=True)
         declared = [
+            session.declare_subscriber(k.sim_contact, self._on_contact),
             session.declare_subscriber(k.jog, self._on_command(p.Jog, k.jog)),
             session.declare_subscriber(k.move, self._on_command(p.MoveTo, k.move)),
             session.declare_subscriber(k.heartbeat, self._on_command(p.Heartbeat, k.heartbeat)),
@@ -140,6 +172,9 @@ class SimServer:
         next_tick = last_tick = time.monotonic()
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
+        tip_seq, tip_sent = 0, None
+        rod_thread = threading.Thread(target=self._rod_loop, daemon=True, name="rod")
+        rod_thread.start()
         try:
             while not self._stop.is_set():
                 self._wake.clear()
@@ -165,6 +200,14 @@ class SimServer:
                     joints_pub.put(p.encode(c.joint_state(tel_seq, time.time())))
                     if tel_due:
                         next_tel = max(next_tel + tel_period, now)
+                tip = self._tip
+                if tip is not tip_sent:
+                    tip_sent, tip_seq = tip, tip_seq + 1
+                    c.set_contact_force(tip.force)
+                    tip_pub.put(p.encode(p.TipState(
+                        v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), position=tip.position.tolist(),
+                        direction=tip.direction.tolist(), bend=tip.bend_deg, contact_force=tip.contact_force.tolist(),
+                        force=tip.force, deflection=tip.deflection, solve_ms=tip.solve_ms)))
                 status_due = now >= next_status
                 if status_due or c.status_changed:
                     if n_periods > 10:
@@ -177,11 +220,14 @@ class SimServer:
                 if delay > 0:
                     self._wake.wait(delay)
         finally:
+            self._stop.set()
+            rod_thread.join(timeout=1.0)
             token.undeclare()
             for d in declared:
                 d.undeclare()
             joints_pub.undeclare()
             status_pub.undeclare()
+            tip_pub.undeclare()
             log.info("simulated robot %r stopped", self.cfg.robot_id)
 
 
@@ -198,6 +244,9 @@ def _watch_parent(server: SimServer) -> None:
 
 
 def serve(cfg: SimConfig, exit_with_parent: bool = False) -> int:
+    # The rod thread holds the GIL for whole numpy calls; a short switch interval (default 5 ms) lets
+    # the 1 kHz loop thread take it back within a fraction of its period.
+    sys.setswitchinterval(2e-4)
     server = SimServer(cfg)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())

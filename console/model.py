@@ -51,6 +51,7 @@ class ConsoleModel:
         self.joints: p.JointState | None = None
         self.axes: dict[str, p.AxisState] = {}
         self.status: p.Status | None = None
+        self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -79,7 +80,9 @@ class ConsoleModel:
         k = self.keys
         on_joints = self._hand_on("joints", p.JointState, k.joints)
         on_status = self._hand_on("status", p.Status, k.status)
+        on_tip = self._hand_on("tip", p.TipState, k.tip)
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
+        self.link.subscribe(k.tip, lambda key, payload: on_tip(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
         self.link.declare_token(k.master_alive(self.master_id))
@@ -122,6 +125,8 @@ class ConsoleModel:
                 self._take_joints(t, item)
             elif kind == "status":
                 self._take_status(item)
+            elif kind == "tip":
+                self.tip = item
             elif kind == "slave_alive":
                 self.slave_alive = item
                 if item:
@@ -188,6 +193,15 @@ class ConsoleModel:
     @property
     def state(self) -> str:
         return self.status.state if (self.status and self.connected) else "OFFLINE"
+
+    @property
+    def force_level(self) -> str:
+        """"ok", "warning" or "limit" for the tip contact force, by the slave's thresholds."""
+        if self.tip is None or self.info is None:
+            return "ok"
+        if self.tip.force >= self.info.force_limit:
+            return "limit"
+        return "warning" if self.tip.force >= self.info.force_warning else "ok"
 
     @property
     def holder(self) -> str:

@@ -20,6 +20,9 @@ AXES: tuple[str, ...] = ("axial", "rotation", "bend", "forceps", "jaw")
 # A jog may act for at most this long after it was sent (DESIGN.md §3).
 MAX_JOG_VALIDITY_MS = 150.0
 
+# The largest contact force the simulator accepts as input, N (a sanity bound, 25× the safe limit).
+MAX_CONTACT_FORCE = 5.0
+
 
 class State(str, Enum):
     """Controller states, as shown to the operator."""
@@ -82,6 +85,14 @@ class Keys:
     @property
     def status(self) -> str:
         return f"{self.prefix}/state/status"
+
+    @property
+    def tip(self) -> str:
+        return f"{self.prefix}/state/tip"
+
+    @property
+    def sim_contact(self) -> str:  # simulator only: the contact force to load the rod model with
+        return f"{self.prefix}/sim/contact"
 
     @property
     def info(self) -> str:  # queryable: request/reply
@@ -205,6 +216,29 @@ class AxisInfo(msgspec.Struct):
     home: float
 
 
+class TipState(msgspec.Struct):
+    """The bending section's tip from the slave's rod model (the simulator: its Cosserat rod)."""
+
+    v: int
+    seq: int
+    stamp: float  # slave time, UNIX seconds
+    position: list[float]  # tip position, mm, robot base frame (the seed's kinematics frame)
+    direction: list[float]  # unit tip tangent, robot base frame
+    bend: float  # the drive's bend the shape was solved for, deg
+    contact_force: list[float]  # N, robot base frame, acting on the tip
+    force: float  # |contact_force|, N
+    deflection: float  # tip displacement the contact force causes, mm
+    solve_ms: float  # time the model took for this sample
+
+
+class Contact(msgspec.Struct):
+    """Simulator input (key sim/contact): a force on the bending section, robot base frame."""
+
+    v: int
+    force: list[float]  # N, 3 components
+    at: float = -1.0  # mm from the section's base; < 0: at the tip
+
+
 class RobotInfo(msgspec.Struct):
     v: int
     robot_id: str
@@ -215,6 +249,8 @@ class RobotInfo(msgspec.Struct):
     max_validity_ms: float
     coil_turns_at_max: float
     capabilities: list[str]
+    force_warning: float = 0.15  # N: the console warns at this tip contact force
+    force_limit: float = 0.2  # N: the slave blocks advance at this force (DESIGN.md §3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -265,6 +301,8 @@ def decode(kind: type, payload: bytes, limits: dict[str, AxisInfo] | None = None
         raise ProtocolError(f"unknown action {msg.action!r}")
     if limits is not None:
         _check_ranges(msg, limits)
+    if isinstance(msg, Contact):
+        _check_contact(msg)
     return msg
 
 
@@ -302,6 +340,16 @@ def _check_ranges(msg, limits: dict[str, AxisInfo]) -> None:
             _finite(target, f"move target of {axis}")
             if not info.min <= target <= info.max:
                 raise ProtocolError(f"move target {target} of {axis} outside [{info.min}, {info.max}] {info.unit}")
+
+
+def _check_contact(msg: Contact) -> None:
+    if len(msg.force) != 3:
+        raise ProtocolError(f"contact force needs 3 components (got {len(msg.force)})")
+    for f in msg.force:
+        _finite(f, "contact force")
+    _finite(msg.at, "contact position")
+    if math.sqrt(sum(f * f for f in msg.force)) > MAX_CONTACT_FORCE:
+        raise ProtocolError(f"contact force above {MAX_CONTACT_FORCE} N")
 
 
 _ACTION_NAMES = frozenset(a.value for a in ActionName)

@@ -13,7 +13,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from console import commands as c
 from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
-from ui.widgets import HoldButton, StrokeBar
+from ui.widgets import ForceBar, HoldButton, StrokeBar
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,44 @@ class AxisRow:
         _restyle(self.flag, active=at_limit)
 
 
+class TipRow:
+    """The slave's rod model: contact force on the tip against the warning and limit, the deflection it
+    causes, and the tip position."""
+
+    def __init__(self, grid: QtWidgets.QGridLayout, row: int):
+        self.title = QtWidgets.QLabel("Tip contact force", objectName="axisName")
+        self.flag = QtWidgets.QLabel("", objectName="axisFlag")
+        self.flag.setAlignment(QtCore.Qt.AlignCenter)
+        self.value = QtWidgets.QLabel("—", objectName="axisValue")
+        self.value.setAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
+        self.unit = QtWidgets.QLabel("N", objectName="axisUnit")
+        self.bar = ForceBar()
+        self.detail = QtWidgets.QLabel("", objectName="axisDetail")
+        grid.addWidget(self.title, row, 0, QtCore.Qt.AlignBottom)
+        grid.addWidget(self.flag, row, 1, QtCore.Qt.AlignBottom)
+        grid.addWidget(self.value, row, 2)
+        grid.addWidget(self.unit, row, 3)
+        grid.addWidget(self.bar, row + 1, 0, 1, 4)
+        grid.addWidget(self.detail, row + 2, 0, 1, 4)
+
+    def show(self, model: ConsoleModel) -> None:
+        tip, info = model.tip, model.info
+        if tip is None or info is None or not model.connected:
+            self.value.setText("—")
+            self.detail.setText("no tip model from the robot")
+            self.bar.set_force(None, 0.15, 0.2, "ok")
+            self.flag.setText("")
+            return
+        level = model.force_level
+        self.value.setText(f"{tip.force:.3f}")
+        x, y, z = tip.position
+        self.detail.setText(f"deflection {tip.deflection:.2f} mm    tip ({x:.1f}, {y:.1f}, {z:.1f}) mm    "
+                            f"warn {info.force_warning:g} / limit {info.force_limit:g} N")
+        self.bar.set_force(tip.force, info.force_warning, info.force_limit, level)
+        self.flag.setText({"ok": "", "warning": "WARNING", "limit": "LIMIT"}[level])
+        _restyle(self.flag, active=level != "ok", level={"ok": "", "warning": "warn", "limit": "danger"}[level])
+
+
 class MainWindow(QtWidgets.QMainWindow):
     def __init__(self, model: ConsoleModel, view_hz: float = 30.0):
         super().__init__()
@@ -189,7 +227,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.axis_rows = {}
         for i, axis in enumerate(AXES):
             self.axis_rows[axis] = AxisRow(axis, grid, 4 * i)
-            grid.setRowMinimumHeight(4 * i + 3, 10)  # gap between axes
+            grid.setRowMinimumHeight(4 * i + 3, 3)  # gap between axes
+        self.tip_row = TipRow(grid, 4 * len(AXES))
         box.addLayout(grid)
         box.addStretch(1)
         return frame
@@ -290,6 +329,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
         for row in self.axis_rows.values():
             row.show(m)
+        self.tip_row.show(m)
         jog = m.permission("jog")
         held = m.held()
         for key, b in self.jog_buttons.items():

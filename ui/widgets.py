@@ -131,3 +131,41 @@ class StrokeBar(QtWidgets.QWidget):
             x = self._x(self._commanded, r)
             qp.drawLine(QtCore.QPointF(x, r.top() - 4), QtCore.QPointF(x, r.bottom() + 4))
         qp.end()
+
+
+class ForceBar(QtWidgets.QWidget):
+    """Tip contact force: a bar from 0 to 1.25× the limit, green / amber past the warning / red at the
+    limit, with ticks at both thresholds."""
+
+    COLORS = {"ok": "#3fb950", "warning": "#d29922", "limit": "#f85149"}
+
+    def __init__(self, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent)
+        self.setMinimumHeight(22)
+        self._force: float | None = None
+        self._warning, self._limit = 0.15, 0.2
+        self._level = "ok"
+
+    def set_force(self, force: float | None, warning: float, limit: float, level: str) -> None:
+        values = (force, warning, limit, level)
+        if values != (self._force, self._warning, self._limit, self._level):
+            self._force, self._warning, self._limit, self._level = values
+            self.update()
+
+    def paintEvent(self, _e: QtGui.QPaintEvent) -> None:
+        qp = QtGui.QPainter(self)
+        qp.setRenderHint(QtGui.QPainter.Antialiasing)
+        r = QtCore.QRectF(self.rect()).adjusted(2, 5, -2, -5)
+        full = 1.25 * self._limit
+        qp.setPen(QtCore.Qt.NoPen)
+        qp.setBrush(QtGui.QColor("#0d1117"))
+        qp.drawRoundedRect(r, 4, 4)
+        if self._force is not None:
+            fill = QtCore.QRectF(r.left(), r.top(), r.width() * min(1.0, self._force / full), r.height())
+            qp.setBrush(QtGui.QColor(self.COLORS[self._level]))
+            qp.drawRoundedRect(fill, 3, 3)
+        for value, color in ((self._warning, "#d29922"), (self._limit, "#f85149")):
+            x = r.left() + r.width() * value / full
+            qp.setPen(QtGui.QPen(QtGui.QColor(color), 2))
+            qp.drawLine(QtCore.QPointF(x, r.top() - 4), QtCore.QPointF(x, r.bottom() + 4))
+        qp.end()

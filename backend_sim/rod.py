@@ -246,10 +246,11 @@ def _newton(params: RodParams, loads: Loads, x: np.ndarray, tol: float, max_iter
 
 
 def solve(params: RodParams, loads: Loads, guess: np.ndarray | None = None,
-          tol: float = 1e-9, max_iter: int = 30) -> RodState:
+          tol: float = 1e-6, max_iter: int = 30) -> RodState:
     """The static equilibrium of the clamped rod under `loads`.
 
-    `guess` is (n(0), m(0)) stacked, e.g. `previous.boundary` for a warm start. Without one the loads are
+    `tol` bounds the tip-load residual relative to the loads (1e-6 moves the tip ~1e-8 L; Newton's next
+    step would square it). `guess` is (n(0), m(0)) stacked, e.g. `previous.boundary` for a warm start. Without one the loads are
     balanced on the unloaded shape; if Newton fails from there, the loads are applied in increments.
     """
     if guess is None:

@@ -111,9 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "bench":
             if args.samples < 100:
                 parser.error("--samples must be at least 100")
+            from backend_sim.bench import mechanics
             from ui.bench import run as run_bench
 
-            return run_bench(args)
+            return run_bench(args, mechanics)
     except ConfigError as exc:
         print(f"bronchoconsole: config error: {exc}", file=sys.stderr)
         return 2

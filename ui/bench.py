@@ -205,7 +205,9 @@ def _in_subprocess(name: str, *args) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, mechanics=None) -> int:
+    """The link and console figures; `mechanics` (from the composition root) adds the simulator's
+    model figures without this module importing the simulator."""
     robot_id = "bench"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sim = start_simulator(endpoint, robot_id, log_level="WARNING")
@@ -235,6 +237,8 @@ def run(args: argparse.Namespace) -> int:
                              "idle_cpu_fraction": 0.15}
     finally:
         stop_simulator(sim)
+    if mechanics is not None:
+        result["mechanics"] = mechanics()
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -84,7 +84,8 @@ def deformation_curve(cond: Condition, setup: Setup, modulus: float, softening: 
     warm = {} if warm is None else warm
     guess, out, origin = None, [], None
     for F in np.concatenate([[0.0], forces]):
-        st = solve(rod, _loads(cond, setup, float(F), softening), guess=warm.get(float(F), guess))
+        # tight tolerance: the identification differentiates these numbers by finite differences
+        st = solve(rod, _loads(cond, setup, float(F), softening), guess=warm.get(float(F), guess), tol=1e-11)
         warm[float(F)] = guess = st.boundary
         point = st.p[int(np.argmin(np.abs(st.s - setup.load_at)))]
         if origin is None:

@@ -1,0 +1,85 @@
+"""Mechanics figures for `bronchoconsole bench` (run as `python -m backend_sim.bench`, prints JSON).
+
+Each figure has a baseline from the same run: the rod solve against the same solve with 20× the
+integration steps (the reference the accuracy is measured against), and PyElastica, when installed
+(optional), bringing the same rod under the same load to equilibrium.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+
+from backend_sim.config import SimConfig
+from backend_sim.rod import Loads, RodParams, solve
+from backend_sim.tip import TipModel
+
+
+def _ms(samples: list[float]) -> dict:
+    a = np.asarray(samples) * 1e3
+    return {"n": int(a.size), "median_ms": round(float(np.median(a)), 3), "p90_ms": round(float(np.percentile(a, 90)), 3),
+            "max_ms": round(float(a.max()), 3)}
+
+
+def static_solve() -> dict:
+    """The simulator's case: the 50 mm section bent 60° while a tip contact force ramps 0 → 0.2 N in
+    0.001 N steps, each solve warm-started from the previous one."""
+    rod = SimConfig.load().rod
+    params = RodParams(length=rod.length, diameter=rod.diameter, youngs_modulus=rod.youngs_modulus,
+                       density=rod.density, shear_coefficient=rod.shear_coefficient, steps=rod.steps)
+    reference = RodParams(**{**params.__dict__, "steps": 20 * params.steps})
+    bend, gravity = math.radians(60.0), np.array(rod.gravity)
+
+    def loads(F: float) -> Loads:
+        return Loads(tip_force=np.array([0.0, -F, 0.0]), gravity=gravity, bend=bend)
+
+    warm, cold, ref, guess, worst = [], [], [], None, 0.0
+    for F in np.linspace(0.0, 0.2, 201):
+        t = time.perf_counter()
+        st = solve(params, loads(F), guess=guess)
+        warm.append(time.perf_counter() - t)
+        guess = st.boundary
+        if len(warm) % 20 == 1:
+            t = time.perf_counter()
+            solve(params, loads(F))
+            cold.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            exact = solve(reference, loads(F))
+            ref.append(time.perf_counter() - t)
+            worst = max(worst, float(np.linalg.norm(st.tip_position - exact.tip_position)) / params.length)
+    out = {"case": "50 mm, bend 60°, gravity, tip force ramp 0→0.2 N (201 steps)", "steps": params.steps,
+           "warm": _ms(warm), "cold": _ms(cold), "reference_200_steps_cold": _ms(ref),
+           "tip_error_vs_reference_over_L": float(f"{worst:.2e}"), "target_warm_median_ms": 5.0}
+    out["reference_over_cold"] = round(out["reference_200_steps_cold"]["median_ms"] / out["cold"]["median_ms"], 1)
+    # The live model as the simulator runs it (free shape + loaded shape when in contact)
+    tip = TipModel(rod)
+    live = []
+    for i, F in enumerate(np.linspace(0.0, 0.2, 101)):
+        t = time.perf_counter()
+        tip.sample(0.0, 30.0, 40.0 + 0.2 * i, (0.0, -F, 0.0))
+        live.append(time.perf_counter() - t)
+    out["simulator_tip_sample_in_contact"] = _ms(live)
+    return out
+
+
+def force_map_sweep() -> dict:
+    from backend_sim.studies import force_map as fm
+
+    modulus = SimConfig.load().rod.youngs_modulus
+    forces = np.linspace(0.0, fm.MAX_FORCE, 50)
+    t = time.perf_counter()
+    for c in fm.CONDITIONS:
+        fm.deformation_curve(c, fm.BENCH, modulus, {}, forces)
+    return {"conditions": len(fm.CONDITIONS), "load_steps": len(forces), "seconds": round(time.perf_counter() - t, 3),
+            "target_s": 10.0}
+
+
+def mechanics() -> dict:
+    return {"rod_static_solve": static_solve(), "force_map_sweep": force_map_sweep()}
+
+
+if __name__ == "__main__":
+    print(json.dumps(mechanics(), indent=2))

@@ -207,7 +207,8 @@ class SimServer:
                     tip_pub.put(p.encode(p.TipState(
                         v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), position=tip.position.tolist(),
                         direction=tip.direction.tolist(), bend=tip.bend_deg, contact_force=tip.contact_force.tolist(),
-                        force=tip.force, deflection=tip.deflection, solve_ms=tip.solve_ms)))
+                        force=tip.force, deflection=tip.deflection, solve_ms=tip.solve_ms,
+                        shape=np.round(tip.shape, 4).tolist())))
                 status_due = now >= next_status
                 if status_due or c.status_changed:
                     if n_periods > 10:

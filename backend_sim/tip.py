@@ -32,6 +32,7 @@ class TipSample:
     force: float  # N
     deflection: float  # mm, the contact's share of the tip displacement
     solve_ms: float
+    shape: np.ndarray  # (n, 3) centerline base → tip, mm, robot frame
 
 
 class TipModel:
@@ -61,9 +62,9 @@ class TipModel:
             if np.any(F):
                 at = self.params.length if contact_at < 0 else min(contact_at, self.params.length)
                 loaded = self._solve("loaded", Loads(gravity=gravity, bend=beta, point_forces=[(at, Rz.T @ F)]))
-            self._cache = (inputs, Rz @ free.tip_position, Rz @ loaded.tip_position, Rz @ loaded.tip_frame[:, 2])
-        _, free_tip, tip, direction = self._cache
+            self._cache = (inputs, Rz @ free.tip_position, loaded.p @ Rz.T, Rz @ loaded.tip_frame[:, 2])
+        _, free_tip, shape, direction = self._cache
         base = np.array([0.0, 0.0, axial])
-        return TipSample(position=tip + base, direction=direction, bend_deg=bend_deg, contact_force=F,
-                         force=float(np.linalg.norm(F)), deflection=float(np.linalg.norm(tip - free_tip)),
-                         solve_ms=(time.perf_counter() - t0) * 1e3)
+        return TipSample(position=shape[-1] + base, direction=direction, bend_deg=bend_deg, contact_force=F,
+                         force=float(np.linalg.norm(F)), deflection=float(np.linalg.norm(shape[-1] - free_tip)),
+                         solve_ms=(time.perf_counter() - t0) * 1e3, shape=shape + base)

@@ -229,6 +229,7 @@ class TipState(msgspec.Struct):
     force: float  # |contact_force|, N
     deflection: float  # tip displacement the contact force causes, mm
     solve_ms: float  # time the model took for this sample
+    shape: list[list[float]] = []  # the section's centerline base → tip, mm, robot frame
 
 
 class Contact(msgspec.Struct):

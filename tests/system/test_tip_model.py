@@ -49,6 +49,9 @@ def test_tip_telemetry_at_50_hz_follows_the_seed_kinematics_without_contact(sim)
         fk = kinematics.tip_position(j["axial"], np.radians(j["rotation"]), np.radians(j["bend"]), 50.0)
         # gravity sags the 50 mm section a few hundredths of a millimetre; no contact, no deflection
         assert np.linalg.norm(np.array(tip.position) - fk) < 0.1
+        shape = np.array(tip.shape)
+        assert shape.shape == (11, 3) and shape[-1] == pytest.approx(tip.position, abs=1e-3)
+        assert shape[0] == pytest.approx([0.0, 0.0, j["axial"]], abs=1e-9), "the section starts at the advance"
         assert tip.force == 0.0 and tip.deflection == 0.0
     finally:
         probe.close()

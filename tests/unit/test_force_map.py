@@ -27,3 +27,25 @@ def test_identified_model_is_within_a_tenth_of_a_millimetre_of_every_row():
         c = fm.CONDITIONS[i]
         d = fm.deformation_curve(c, fm.BENCH, E_eff, k, np.array([fm.MAX_FORCE]))[-1]
         assert d - sum(c.experiment) / 2 == pytest.approx(residual[i], abs=1e-6)  # Newton tolerance
+
+
+def test_experiment_command_writes_tables_plots_and_summary(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    import cv2
+
+    out = tmp_path / "fm"
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    run = subprocess.run([sys.executable, "-m", "console.cli", "experiment", "force-map", "--quick", "--out", str(out)],
+                         env=env, capture_output=True, text=True, timeout=170)
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = (out / "summary.md").read_text()
+    assert "E_eff" in summary and "19 GPa" in summary
+    rows = (out / "force_map_summary.csv").read_text().splitlines()
+    assert len(rows) == 1 + len(fm.CONDITIONS) and rows[1].startswith("vertical 0°")
+    for name in ("force_map", "force_map_residuals", "force_map_seed_setup"):
+        img = cv2.imread(str(out / f"{name}.png"))
+        assert img is not None and img.shape[1] >= 1000
+        assert img.std() > 10, f"{name}.png is blank"

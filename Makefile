@@ -13,6 +13,10 @@ $(BIN)/.installed: pyproject.toml
 
 setup: $(BIN)/.installed
 
+$(BIN)/.installed-bench: $(BIN)/.installed   # the bench extra (PyElastica baseline) on top
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
+	touch $@
+
 demo: setup            ## the console with the bundled simulator (needs a display)
 	$(BIN)/bronchoconsole demo
 
@@ -22,7 +26,7 @@ demo-headless: setup   ## the scripted touch tour offscreen; screenshots + repor
 test: setup            ## unit, ui (offscreen) and system (real simulator over zenoh) tests
 	$(BIN)/python -m pytest
 
-bench: setup           ## latency, jitter and CPU figures as JSON
+bench: $(BIN)/.installed-bench  ## latency, jitter, CPU and mechanics figures as JSON (installs '.[bench]')
 	$(BIN)/bronchoconsole bench
 
 clean:

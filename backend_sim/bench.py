@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from backend_sim.bench_pyelastica import pyelastica_equilibrium
 from backend_sim.config import SimConfig
 from backend_sim.rod import Loads, RodParams, solve
 from backend_sim.tip import TipModel
@@ -78,7 +79,8 @@ def force_map_sweep() -> dict:
 
 
 def mechanics() -> dict:
-    return {"rod_static_solve": static_solve(), "force_map_sweep": force_map_sweep()}
+    return {"rod_static_solve": static_solve(), "force_map_sweep": force_map_sweep(),
+            "pyelastica_baseline": pyelastica_equilibrium()}
 
 
 if __name__ == "__main__":

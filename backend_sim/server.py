@@ -7,6 +7,7 @@ alone touches the controller, publishes telemetry and replies to action queries.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import signal
 import sys
 import threading
@@ -18,7 +19,7 @@ import zenoh
 
 from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
-from backend_sim.tip import TipModel, TipSample
+from backend_sim.tip import TipModel
 from console import protocol as p
 from console.zenoh_config import session_config
 
@@ -47,9 +48,7 @@ class SimServer:
         self._last_warn = 0.0
         self._suppressed = 0
         self.controller = Controller(cfg, time.monotonic())
-        self.tip_model = TipModel(cfg.rod)
         self._contact: tuple[tuple[float, float, float], float] = ((0.0, 0.0, 0.0), -1.0)  # set by the loop
-        self._tip: TipSample | None = None  # newest from the rod thread, published by the loop
 
     # -- zenoh callbacks: decode and hand on, nothing else -------------------------------------
     def _on_command(self, kind: type, key: str):
@@ -130,21 +129,6 @@ class SimServer:
         self._stop.set()
         self._wake.set()
 
-    def _rod_loop(self) -> None:
-        """The rod model at rate_hz on its own thread, so a solve never delays the 1 kHz loop's tick."""
-        period = 1.0 / self.cfg.rod.rate_hz
-        axes = self.controller.axes
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            force, at = self._contact
-            try:
-                self._tip = self.tip_model.sample(axes["axial"].measured, axes["rotation"].measured,
-                                                  axes["bend"].measured, force, at)
-            except Exception:  # a model failure must not stop the robot; the loop keeps the last shape
-                log.exception("rod model failed")
-            next_t = max(next_t + period, time.monotonic())
-            self._stop.wait(next_t - time.monotonic())
-
     def run(self, session: zenoh.Session) -> None:
         k = self.keys
         c = self.controller
@@ -172,9 +156,9 @@ class SimServer:
         next_tick = last_tick = time.monotonic()
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
-        tip_seq, tip_sent = 0, None
-        rod_thread = threading.Thread(target=self._rod_loop, daemon=True, name="rod")
-        rod_thread.start()
+        tip_seq = 0
+        rod = _RodWorker(self.cfg.rod)
+        next_rod = time.monotonic()
         try:
             while not self._stop.is_set():
                 self._wake.clear()
@@ -200,9 +184,13 @@ class SimServer:
                     joints_pub.put(p.encode(c.joint_state(tel_seq, time.time())))
                     if tel_due:
                         next_tel = max(next_tel + tel_period, now)
-                tip = self._tip
-                if tip is not tip_sent:
-                    tip_sent, tip_seq = tip, tip_seq + 1
+                if rod.idle and now >= next_rod:
+                    axes = c.axes
+                    rod.ask(axes["axial"].measured, axes["rotation"].measured, axes["bend"].measured, *self._contact)
+                    next_rod = max(next_rod + 1.0 / self.cfg.rod.rate_hz, now)
+                tip = rod.answer()
+                if tip is not None:
+                    tip_seq += 1
                     c.set_contact_force(tip.force)
                     tip_pub.put(p.encode(p.TipState(
                         v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), position=tip.position.tolist(),
@@ -221,8 +209,7 @@ class SimServer:
                 if delay > 0:
                     self._wake.wait(delay)
         finally:
-            self._stop.set()
-            rod_thread.join(timeout=1.0)
+            rod.close()
             token.undeclare()
             for d in declared:
                 d.undeclare()
@@ -230,6 +217,51 @@ class SimServer:
             status_pub.undeclare()
             tip_pub.undeclare()
             log.info("simulated robot %r stopped", self.cfg.robot_id)
+
+
+def _rod_process(conn, cfg) -> None:
+    """The rod model in a process of its own: a solve holds the GIL for milliseconds, which on a thread
+    stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms (measured). Answers the newest request."""
+    model = TipModel(cfg)
+    while True:
+        try:
+            request = conn.recv()
+            while conn.poll():
+                request = conn.recv()
+            conn.send(model.sample(*request))
+        except (EOFError, OSError, KeyboardInterrupt):  # the simulator is gone
+            return
+        except Exception:  # a model failure must not stop the robot: no answer, the last shape stays
+            logging.getLogger("backend_sim.rod").exception("rod model failed")
+            conn.send(None)
+
+
+class _RodWorker:
+    """The loop's side of the rod process: one request in flight, polled without blocking."""
+
+    def __init__(self, cfg) -> None:
+        ctx = multiprocessing.get_context("spawn")  # the same on Linux, Windows and frozen
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_rod_process, args=(child, cfg), daemon=True, name="rod-model")
+        self._proc.start()
+        child.close()
+        self.idle = True
+
+    def ask(self, *request) -> None:
+        self._conn.send(request)
+        self.idle = False
+
+    def answer(self):
+        if self.idle or not self._conn.poll():
+            return None
+        self.idle = True
+        return self._conn.recv()
+
+    def close(self) -> None:
+        self._conn.close()  # the process sees EOF and returns
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
 
 
 def _watch_parent(server: SimServer) -> None:
@@ -245,9 +277,6 @@ def _watch_parent(server: SimServer) -> None:
 
 
 def serve(cfg: SimConfig, exit_with_parent: bool = False) -> int:
-    # The rod thread holds the GIL for whole numpy calls; a short switch interval (default 5 ms) lets
-    # the 1 kHz loop thread take it back within a fraction of its period.
-    sys.setswitchinterval(2e-4)
     server = SimServer(cfg)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import sys
 from pathlib import Path
 
@@ -89,6 +90,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    multiprocessing.freeze_support()  # a frozen build starts the simulator's rod process through here
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "out", None) is not None and args.command in ("demo", "connect") and not args.headless:

@@ -65,18 +65,16 @@ def _restyle(w: QtWidgets.QWidget, **props) -> None:
         w.style().polish(w)
 
 
-class AxisRow:
-    """One axis's readout: title, measured value and unit, then a full-width stroke bar, then the
-    commanded position and range."""
+class _Readout:
+    """Three grid rows: title, flag, big value and unit; a full-width bar; a line of detail."""
 
-    def __init__(self, axis: str, grid: QtWidgets.QGridLayout, row: int):
-        self.axis = axis
-        self.title = QtWidgets.QLabel(AXIS_TITLES[axis], objectName="axisName")
+    def __init__(self, grid: QtWidgets.QGridLayout, row: int, title: str, unit: str, bar: QtWidgets.QWidget):
+        self.title = QtWidgets.QLabel(title, objectName="axisName")
         self.value = QtWidgets.QLabel("—", objectName="axisValue")
         self.value.setAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
-        self.unit = QtWidgets.QLabel("", objectName="axisUnit")
+        self.unit = QtWidgets.QLabel(unit, objectName="axisUnit")
         self.unit.setMinimumWidth(34)
-        self.bar = StrokeBar()
+        self.bar = bar
         self.detail = QtWidgets.QLabel("", objectName="axisDetail")
         self.flag = QtWidgets.QLabel("", objectName="axisFlag")
         self.flag.setAlignment(QtCore.Qt.AlignCenter)
@@ -87,6 +85,14 @@ class AxisRow:
         grid.addWidget(self.unit, row, 3)
         grid.addWidget(self.bar, row + 1, 0, 1, 4)
         grid.addWidget(self.detail, row + 2, 0, 1, 4)
+
+
+class AxisRow(_Readout):
+    """One axis's readout: measured value and unit, a stroke bar, the commanded position and range."""
+
+    def __init__(self, axis: str, grid: QtWidgets.QGridLayout, row: int):
+        super().__init__(grid, row, AXIS_TITLES[axis], "", StrokeBar())
+        self.axis = axis
 
     def show(self, model: ConsoleModel) -> None:
         info = model.limits.get(self.axis)
@@ -109,25 +115,12 @@ class AxisRow:
         _restyle(self.flag, active=at_limit)
 
 
-class TipRow:
+class TipRow(_Readout):
     """The slave's rod model: contact force on the tip against the warning and limit, the deflection it
     causes, and the tip position."""
 
     def __init__(self, grid: QtWidgets.QGridLayout, row: int):
-        self.title = QtWidgets.QLabel("Tip contact force", objectName="axisName")
-        self.flag = QtWidgets.QLabel("", objectName="axisFlag")
-        self.flag.setAlignment(QtCore.Qt.AlignCenter)
-        self.value = QtWidgets.QLabel("—", objectName="axisValue")
-        self.value.setAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
-        self.unit = QtWidgets.QLabel("N", objectName="axisUnit")
-        self.bar = ForceBar()
-        self.detail = QtWidgets.QLabel("", objectName="axisDetail")
-        grid.addWidget(self.title, row, 0, QtCore.Qt.AlignBottom)
-        grid.addWidget(self.flag, row, 1, QtCore.Qt.AlignBottom)
-        grid.addWidget(self.value, row, 2)
-        grid.addWidget(self.unit, row, 3)
-        grid.addWidget(self.bar, row + 1, 0, 1, 4)
-        grid.addWidget(self.detail, row + 2, 0, 1, 4)
+        super().__init__(grid, row, "Tip contact force", "N", ForceBar())
 
     def show(self, model: ConsoleModel) -> None:
         tip, info = model.tip, model.info

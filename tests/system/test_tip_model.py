@@ -35,49 +35,48 @@ class ContactProbe:
         self.session.close()
 
 
-def test_tip_telemetry_at_50_hz_follows_the_seed_kinematics_without_contact(sim):
-    probe = ContactProbe(sim)
-    peer = RawPeer(sim)
+@pytest.fixture
+def probe_and_peer(sim):
+    probe, peer = ContactProbe(sim), RawPeer(sim)
     try:
-        wait_for(None, lambda: len(probe.tips) > 5 and peer.latest_joints() is not None, 5, "tip telemetry")
-        n0, t0 = len(probe.tips), time.monotonic()
-        time.sleep(1.0)
-        rate = (len(probe.tips) - n0) / (time.monotonic() - t0)
-        assert rate >= 45, f"tip model at {rate:.1f} Hz"
-        tip = probe.tips[-1][1]
-        j = {a.name: a.measured for a in peer.latest_joints().axes}
-        fk = kinematics.tip_position(j["axial"], np.radians(j["rotation"]), np.radians(j["bend"]), 50.0)
-        # gravity sags the 50 mm section a few hundredths of a millimetre; no contact, no deflection
-        assert np.linalg.norm(np.array(tip.position) - fk) < 0.1
-        shape = np.array(tip.shape)
-        assert shape.shape == (11, 3) and shape[-1] == pytest.approx(tip.position, abs=1e-3)
-        assert shape[0] == pytest.approx([0.0, 0.0, j["axial"]], abs=1e-9), "the section starts at the advance"
-        assert tip.force == 0.0 and tip.deflection == 0.0
+        wait_for(None, lambda: len(probe.tips) > 5 and peer.latest_joints() is not None, 10, "tip telemetry")
+        yield probe, peer
     finally:
         probe.close()
         peer.close()
 
 
-def test_contact_force_deflects_the_tip_as_the_rod_model_says(sim):
-    probe = ContactProbe(sim)
-    peer = RawPeer(sim)
-    try:
-        wait_for(None, lambda: probe.tips and peer.latest_joints() is not None, 5, "tip telemetry")
-        probe.push([0.0, -0.1, 0.0])
-        wait_for(None, lambda: probe.tips[-1][1].force > 0.09, 2, "contact applied")
-        tip = probe.tips[-1][1]
-        j = {a.name: a.measured for a in peer.latest_joints().axes}
-        expected = TipModel(SimConfig.load().rod).sample(j["axial"], j["rotation"], j["bend"], [0.0, -0.1, 0.0])
-        assert tip.position == pytest.approx(expected.position.tolist(), abs=1e-6)
-        assert tip.deflection == pytest.approx(expected.deflection, abs=1e-6)
-        assert 0.5 < tip.deflection < 3.0, "the effective modulus gives the seed's millimetre deflections"
-        probe.session.put(probe.keys.sim_contact, b"\x93\x01\x02")  # malformed: rejected and counted
-        peer.wait(lambda: peer.latest_status() and peer.latest_status().rejected.get(probe.keys.sim_contact), 2,
-                  "rejection counted")
-        assert probe.tips[-1][1].force == pytest.approx(0.1), "the bad message changed nothing"
-    finally:
-        probe.close()
-        peer.close()
+def test_tip_telemetry_at_50_hz_follows_the_seed_kinematics_without_contact(probe_and_peer):
+    probe, peer = probe_and_peer
+    n0, t0 = len(probe.tips), time.monotonic()
+    time.sleep(1.0)
+    rate = (len(probe.tips) - n0) / (time.monotonic() - t0)
+    assert rate >= 45, f"tip model at {rate:.1f} Hz"
+    tip = probe.tips[-1][1]
+    j = {a.name: a.measured for a in peer.latest_joints().axes}
+    fk = kinematics.tip_position(j["axial"], np.radians(j["rotation"]), np.radians(j["bend"]), 50.0)
+    # gravity sags the 50 mm section a few hundredths of a millimetre; no contact, no deflection
+    assert np.linalg.norm(np.array(tip.position) - fk) < 0.1
+    assert tip.force == 0.0 and tip.deflection == 0.0
+    shape = np.array(tip.shape)
+    assert shape.shape == (11, 3) and shape[-1] == pytest.approx(tip.position, abs=1e-3)
+    assert shape[0] == pytest.approx([0.0, 0.0, j["axial"]], abs=1e-9), "the section starts at the advance"
+
+
+def test_contact_force_deflects_the_tip_as_the_rod_model_says(probe_and_peer):
+    probe, peer = probe_and_peer
+    probe.push([0.0, -0.1, 0.0])
+    wait_for(None, lambda: probe.tips[-1][1].force > 0.09, 2, "contact applied")
+    tip = probe.tips[-1][1]
+    j = {a.name: a.measured for a in peer.latest_joints().axes}
+    expected = TipModel(SimConfig.load().rod).sample(j["axial"], j["rotation"], j["bend"], [0.0, -0.1, 0.0])
+    assert tip.position == pytest.approx(expected.position.tolist(), abs=1e-6)
+    assert tip.deflection == pytest.approx(expected.deflection, abs=1e-6)
+    assert 0.5 < tip.deflection < 3.0, "the effective modulus gives the seed's millimetre deflections"
+    probe.session.put(probe.keys.sim_contact, b"\x93\x01\x02")  # malformed: rejected and counted
+    peer.wait(lambda: peer.latest_status() and peer.latest_status().rejected.get(probe.keys.sim_contact), 2,
+              "rejection counted")
+    assert probe.tips[-1][1].force == pytest.approx(0.1), "the bad message changed nothing"
 
 
 def test_advance_is_blocked_at_the_force_limit_and_retract_still_works(sim):

@@ -25,8 +25,9 @@ def export_png(figures, out: Path, size: tuple[int, int] = (1100, 750)) -> list[
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for fig in figures:
+        width, height = getattr(fig, "size", None) or size
         plot = pg.PlotWidget()
-        plot.resize(*size)
+        plot.resize(width, height)
         item = plot.getPlotItem()
         item.setTitle(fig.title, size="13pt")
         item.setLabel("bottom", fig.x_label)
@@ -49,7 +50,7 @@ def export_png(figures, out: Path, size: tuple[int, int] = (1100, 750)) -> list[
         plot.show()  # lay out title and axes before exporting (offscreen, nothing appears)
         app.processEvents()
         exporter = pyqtgraph.exporters.ImageExporter(item)
-        exporter.parameters()["width"] = size[0]
+        exporter.parameters()["width"] = width
         path = out / f"{fig.name}.png"
         exporter.export(str(path))
         plot.close()

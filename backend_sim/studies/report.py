@@ -28,6 +28,7 @@ class Figure:
     series: list[Series]
     equal_aspect: bool = False
     y_si_prefix: bool = True  # False: plain numbers on the y axis, no "(x0.001)"
+    size: tuple[int, int] | None = None  # pixels; None takes the renderer's default
 
 
 @dataclass

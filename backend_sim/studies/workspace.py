@@ -42,6 +42,7 @@ CSV_SAMPLES_PER_CLOUD = 5000
 PLOT_SAMPLES = 20_000
 Z_BINS = 100
 SILHOUETTE_BIN_MM = 1.0
+OUTLINE_POINTS = 200  # per arc, for the CSV and the plots
 
 
 @dataclass(frozen=True)
@@ -125,9 +126,14 @@ class Envelope:
         self.gap = float(strokes.arc(b_upper_end)[1]) - self.z_end
         if window < self.gap:
             raise ValueError(f"a window under {self.gap:.2f} mm leaves a hole between the branches; not modelled")
-        self._upper = strokes.arc(np.linspace(0.0, b_star, points))  # r increasing
-        self._lower = strokes.arc(np.linspace(b_reach, b_star, points))  # r increasing
-        self._b_upper_end = b_upper_end
+        self._bends, self._points = (b_upper_end, b_star, b_reach), points
+        self._upper, self._lower = self._branches(points)  # fine tables for z_bounds
+
+    def _branches(self, points: int | None):
+        """(r, z) along the upper (beta 0 .. beta*) and lower (reach .. beta*) branches, r increasing."""
+        _, b_star, b_reach = self._bends
+        points = points or self._points
+        return self.strokes.arc(np.linspace(0.0, b_star, points)), self.strokes.arc(np.linspace(b_reach, b_star, points))
 
     def z_bounds(self, r):
         """(z_low, z_high) of the section at radius r <= r_max."""
@@ -140,23 +146,20 @@ class Envelope:
         z_low, z_high = self.z_bounds(r)
         return (np.asarray(r) <= self.r_max + tol) & (z >= z_low - tol) & (z <= z_high + tol)
 
-    def section(self):
+    def section(self, points: int | None = None):
         """Closed r-z outline: arc at L0 = 0 out to r_end, down the reach-bend edge, the lower branch
         out to r_max, up the widest edge, the arc at L0 = W back to the axis, down the axis."""
-        s, W = self.strokes, self.window
-        r1, z1 = s.arc(np.linspace(0.0, self._b_upper_end, 800))
-        r2, z2 = self._lower
-        r3, z3 = self._upper[0][::-1], self._upper[1][::-1] + W
-        r = np.concatenate([r1, r2, r3, [0.0]])
-        z = np.concatenate([z1, z2, z3, [z1[0]]])
+        (ru, zu), (r2, z2) = self._branches(points)
+        r1, z1 = self.strokes.arc(np.linspace(0.0, self._bends[0], points or self._points))
+        r = np.concatenate([r1, r2, ru[::-1], [0.0]])
+        z = np.concatenate([z1, z2, zu[::-1] + self.window, [z1[0]]])
         return r, z
 
-    def silhouette(self):
+    def silhouette(self, points: int | None = None):
         """The outline seen from the side (x-z projection) as r against z, bottom to top: the flat base
         at the reach bend, the lower branch out to r_max, the widest edge, the arc at L0 = W."""
-        r2, z2 = self._lower
-        r3, z3 = self._upper[0][::-1], self._upper[1][::-1] + self.window
-        return np.concatenate([[0.0], r2, r3]), np.concatenate([[self.z_end], z2, z3])
+        (ru, zu), (r2, z2) = self._branches(points)
+        return np.concatenate([[0.0], r2, ru[::-1]]), np.concatenate([[self.z_end], z2, zu[::-1] + self.window])
 
     def radius_at(self, z):
         """Silhouette radius at height z (0 outside the z range)."""
@@ -349,8 +352,8 @@ def run(quick: bool = False) -> Result:
         p = clouds[w, None][1]
         r, z = _radial(p), p[:, 2]
         zc, rc = cloud_silhouette(r, z)
-        silhouette_rows += [[w, a, b, float(env.radius_at(a))] for a, b in zip(zc, rc)]
-        sr, sz = env.section()
+        silhouette_rows += [[w, a, b, c] for a, b, c in zip(zc, rc, env.radius_at(zc))]
+        sr, sz = env.section(OUTLINE_POINTS)
         outline_rows += [[w, a, b] for a, b in zip(sr, sz)]
         z_lo, z_hi = env.z_range
         envelope_rows.append([d, w, z_lo, z_hi, z_hi - z_lo, 2 * env.r_max, 2 * float(r.max()),
@@ -430,7 +433,7 @@ def _figures(strokes, rng, clouds, envelopes, fits, helices, windows, sigma, lab
     pts = p[pick]
 
     def mirrored(env):
-        r, z = env.silhouette()
+        r, z = env.silhouette(OUTLINE_POINTS)
         return np.concatenate([-r[::-1], r]), np.concatenate([z[::-1], z])
 
     def circle(radius):
@@ -455,8 +458,8 @@ def _figures(strokes, rng, clouds, envelopes, fits, helices, windows, sigma, lab
                           color="#2ca02c")], equal_aspect=True),
     ]
     pu = clouds[w12, None][1][pick]
-    r6, zs6 = env6.section()
-    r12, zs12 = env12.section()
+    r6, zs6 = env6.section(OUTLINE_POINTS)
+    r12, zs12 = env12.section(OUTLINE_POINTS)
     figs.append(Figure("workspace-section-rz", "Workspace section (r–z half-plane): a thick dome, hollow below "
                        "the straight tip", "r = √(x²+y²) (mm)", "z (mm)", [
                            Series(f"tip samples, bend uniform ({pu.shape[0]})", _radial(pu), pu[:, 2], "scatter",

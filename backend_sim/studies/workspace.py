@@ -27,7 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.config import SimConfig
-from backend_sim.rod import RodParams
 from backend_sim.studies.report import Figure, Result, Series, Table
 from console.kinematics import BETA_AT_MAX_RADIUS, RHO_MAX, inverse_position, tip_position
 
@@ -47,7 +46,8 @@ OUTLINE_POINTS = 200  # per arc, for the CSV and the plots
 
 @dataclass(frozen=True)
 class Strokes:
-    """What the sampler and the helix need from the simulated robot (sim.toml) and its rod."""
+    """What the sampler and the helix need from the simulated robot: sim.toml's strokes, drive speeds and
+    rod length (the active deflection length l0)."""
     l0: float  # mm, active deflection length
     rotation: tuple[float, float]  # rad
     bend: tuple[float, float]  # rad
@@ -56,9 +56,9 @@ class Strokes:
 
     @classmethod
     def from_config(cls) -> "Strokes":
-        axes = SimConfig.load().axes
-        rot, bend = axes["rotation"], axes["bend"]
-        return cls(RodParams().length, (math.radians(rot.min), math.radians(rot.max)),
+        cfg = SimConfig.load()
+        rot, bend = cfg.axes["rotation"], cfg.axes["bend"]
+        return cls(cfg.rod.length, (math.radians(rot.min), math.radians(rot.max)),
                    (math.radians(bend.min), math.radians(bend.max)),
                    math.radians(rot.max_speed), math.radians(bend.max_speed))
 

@@ -79,8 +79,10 @@ def force_map_sweep() -> dict:
 
 
 def mechanics() -> dict:
+    from backend_sim.studies import workspace
+
     return {"rod_static_solve": static_solve(), "force_map_sweep": force_map_sweep(),
-            "pyelastica_baseline": pyelastica_equilibrium()}
+            "workspace": workspace.benchmark(), "pyelastica_baseline": pyelastica_equilibrium()}
 
 
 if __name__ == "__main__":

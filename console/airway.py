@@ -146,10 +146,10 @@ class Airway:
         self._a = a - self._origin
         self._d = b_ - a
         self._len2 = np.einsum("ij,ij->i", self._d, self._d)
-        self._a_dot_d = np.einsum("ij,ij->i", self._a, self._d)
-        self._a2 = np.einsum("ij,ij->i", self._a, self._a)
         self._r0 = np.concatenate([b.radii[:-1] for b in self.branches])
         self._dr = np.concatenate([np.diff(b.radii) for b in self.branches])
+        # Rows: d (3), a (3), a·d, |a|², 1/|d|², r0, dr — one matrix product per query gives q·d and q·a.
+        self._all = self._pack(np.arange(len(self._a)))
         self._seg_branch = np.concatenate([np.full(len(b.points) - 1, b.id) for b in self.branches])
         self._seg_s0 = np.concatenate([b.arc[:-1] for b in self.branches])
         counts = [len(b.points) - 1 for b in self.branches]
@@ -272,9 +272,15 @@ class Airway:
         """The nearest centerline point to each point (..., 3), optionally only among some branches
         (e.g. the current one and its neighbours, for tracking)."""
         p, lead = self._flat(points)
-        segs = self._segments(among)
-        nearest, _ = self._search(p, segs)
-        seg, t, foot, dist = self._exact(p, nearest)
+        if among is None:
+            seg = self._search(p, self._all, deepest=False)
+        else:  # a handful of segments: project on each directly
+            segs = np.concatenate([self._seg_range[self.branch(k).id] for k in among])
+            w = p[:, None, :] - self._a[segs]
+            t = np.minimum(np.maximum(np.einsum("nkj,kj->nk", w, self._d[segs]) / self._len2[segs], 0.0), 1.0)
+            off = w - t[..., None] * self._d[segs]
+            seg = segs[np.argmin(np.einsum("nkj,nkj->nk", off, off), axis=1)]
+        t, foot, dist = self._exact(p, seg)
         return Nearest(
             branch=self._seg_branch[seg].reshape(lead),
             s=(self._seg_s0[seg] + t * np.sqrt(self._len2[seg])).reshape(lead),
@@ -287,8 +293,8 @@ class Airway:
         """How deep each point is inside the lumen (mm): the largest (local radius − distance) over all
         centerline segments; negative outside, by about the distance to the nearest wall."""
         p, lead = self._flat(points)
-        _, deepest = self._search(p, np.arange(len(self._a)))
-        seg, t, _, dist = self._exact(p, deepest)
+        seg = self._search(p, self._all, deepest=True)
+        t, _, dist = self._exact(p, seg)
         return (self._r0[seg] + t * self._dr[seg] - dist).reshape(lead)
 
     def inside(self, points) -> np.ndarray:
@@ -303,35 +309,40 @@ class Airway:
             raise ValueError(f"points must have a last axis of 3, got shape {p.shape}")
         return p.reshape(-1, 3) - self._origin, p.shape[:-1]
 
-    def _segments(self, among) -> np.ndarray:
-        if among is None:
-            return np.arange(len(self._a))
-        return np.concatenate([self._seg_range[self.branch(k).id] for k in among])
+    def _pack(self, segs: np.ndarray) -> np.ndarray:
+        a, d = self._a[segs], self._d[segs]
+        return np.vstack([d.T, a.T, np.einsum("ij,ij->i", a, d), np.einsum("ij,ij->i", a, a),
+                          1.0 / self._len2[segs], self._r0[segs], self._dr[segs]])
 
-    def _search(self, p: np.ndarray, segs: np.ndarray, chunk_elems: int = 1 << 21):
-        """Per point, among segs: the nearest segment and the one it is deepest inside (segment ids).
-        |p − a − t d|² is expanded into matrix products, so no (points × segments × 3) array is
-        built; the winners are then recomputed exactly by `_exact`."""
-        a, d, len2 = self._a[segs], self._d[segs], self._len2[segs]
-        a_dot_d, a2, r0, dr = self._a_dot_d[segs], self._a2[segs], self._r0[segs], self._dr[segs]
-        nearest = np.empty(len(p), dtype=int)
-        deepest = np.empty(len(p), dtype=int)
-        rows = max(1, chunk_elems // max(1, len(segs)))
+    @staticmethod
+    def _search(p: np.ndarray, packed: np.ndarray, deepest: bool, chunk_elems: int = 1 << 15) -> np.ndarray:
+        """Per point, the column of `packed` with the nearest segment (or, if deepest, the one the point
+        is deepest inside). |p − a − t d|² is expanded into one matrix product, so no (points ×
+        segments × 3) array is built; `_exact` then recomputes the winner without the expansion's
+        rounding."""
+        m = packed.shape[1]
+        a_dot_d, a2, inv_len2, r0, dr = packed[6], packed[7], packed[8], packed[9], packed[10]
+        len2 = 1.0 / inv_len2
+        out = np.empty(len(p), dtype=int)
+        rows = max(1, chunk_elems // m)
         for lo in range(0, len(p), rows):
             q = p[lo: lo + rows]
-            q_dot_d = q @ d.T - a_dot_d
-            t = np.clip(q_dot_d / len2, 0.0, 1.0)
-            d2 = np.einsum("ij,ij->i", q, q)[:, None] - 2.0 * (q @ a.T) + a2 - 2.0 * t * q_dot_d + t * t * len2
-            nearest[lo: lo + rows] = np.argmin(d2, axis=1)
-            deepest[lo: lo + rows] = np.argmax(r0 + t * dr - np.sqrt(np.maximum(d2, 0.0)), axis=1)
-        return segs[nearest], segs[deepest]
+            qd_qa = q @ packed[:6].reshape(2, 3, m).transpose(1, 0, 2).reshape(3, 2 * m)
+            q_dot_d = qd_qa[:, :m] - a_dot_d  # (q − a)·d
+            t = np.minimum(np.maximum(q_dot_d * inv_len2, 0.0), 1.0)
+            d2 = (np.einsum("ij,ij->i", q, q)[:, None] + a2) - 2.0 * qd_qa[:, m:] - t * (2.0 * q_dot_d - t * len2)
+            if deepest:
+                out[lo: lo + rows] = np.argmax(r0 + t * dr - np.sqrt(np.maximum(d2, 0.0)), axis=1)
+            else:
+                out[lo: lo + rows] = np.argmin(d2, axis=1)
+        return out
 
     def _exact(self, p: np.ndarray, seg: np.ndarray):
-        """For point i and segment seg[i]: the segment, projection parameter, foot point, distance."""
+        """For point i on segment seg[i]: projection parameter, foot point, distance."""
         a, d = self._a[seg], self._d[seg]
-        t = np.clip(np.einsum("ij,ij->i", p - a, d) / self._len2[seg], 0.0, 1.0)
+        t = np.minimum(np.maximum(np.einsum("ij,ij->i", p - a, d) / self._len2[seg], 0.0), 1.0)
         foot = a + t[:, None] * d
-        return seg, t, foot, np.linalg.norm(p - foot, axis=1)
+        return t, foot, np.sqrt(np.einsum("ij,ij->i", p - foot, p - foot))
 
 
 # -- the file format, validated field by field ---------------------------------------------------

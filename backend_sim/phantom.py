@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from console.airway import Airway, Branch, Nodule
+from console.airway import LOBES, Airway, Branch, Nodule
 
 DEFAULT_SEED = 1
 SCOPE_DIAMETER_MM = 5.2  # the bronchoscope's body (DESIGN.md §4)
@@ -88,16 +88,16 @@ ANATOMY = (
     ("RMB",                "trachea",            "main",      None,  None,                 None, None),
     ("LMB",                "trachea",            "main",      None,  None,                 None, None),
     ("RUL",                "RMB",                "lobar",     "RUL", (-1.0, 0.0, -0.5),    None, None),
-    ("BI",                 "RMB",                "trunk",     None,  (-0.35, 0.0, 1.0),    10.5, 22.0),
+    ("BI",                 "RMB",                "trunk",     None,  (-0.45, 0.0, 1.0),    10.5, 22.0),
     ("RB1",                "RUL",                "segmental", "RUL", (-0.15, -0.1, -1.0),  None, None),
     ("RB2",                "RUL",                "segmental", "RUL", (-0.5, -1.0, -0.4),   None, None),
     ("RB3",                "RUL",                "segmental", "RUL", (-0.5, 1.0, 0.0),     None, None),
     ("RML",                "BI",                 "lobar",     "RML", (-0.45, 1.0, 0.6),    None, None),
     ("RB4",                "RML",                "segmental", "RML", (-1.0, 0.5, 0.5),     None, None),
     ("RB5",                "RML",                "segmental", "RML", (0.2, 1.0, 0.6),      None, None),
-    ("RLL",                "BI",                 "lobar",     "RLL", (-0.3, -0.25, 1.0),   None, None),
+    ("RLL",                "BI",                 "lobar",     "RLL", (-0.4, -0.25, 1.0),   None, None),
     ("RB6",                "RLL",                "segmental", "RLL", (-0.25, -1.0, -0.1),  None, None),
-    ("right basal trunk",  "RLL",                "trunk",     "RLL", (-0.3, -0.05, 1.0),   7.0,  12.0),
+    ("right basal trunk",  "RLL",                "trunk",     "RLL", (-0.35, -0.05, 1.0),  7.0,  12.0),
     ("RB7",                "right basal trunk",  "segmental", "RLL", (0.25, 0.6, 1.0),     None, None),
     ("RB8-10 trunk",       "right basal trunk",  "trunk",     "RLL", (-0.25, -0.1, 1.0),   6.5,  10.0),
     ("RB8",                "RB8-10 trunk",       "segmental", "RLL", (-0.35, 0.9, 1.0),    None, None),
@@ -488,6 +488,12 @@ def render_png(airway: Airway, out: str | Path, scale: float = 3.0) -> None:
         left, right = ("R", "L") if ax == 0 else ("A", "P")
         cv2.putText(img, left, (8, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 2, cv2.LINE_AA)
         cv2.putText(img, right, (w - 22, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 2, cv2.LINE_AA)
+        if ax == 0:  # legend
+            keys = [(lobe, LOBE_COLOURS_BGR[lobe]) for lobe in LOBES] + [("nodule", (40, 40, 220))]
+            for k, (label, colour) in enumerate(keys):
+                u, v = w - 100, h - 20 - 22 * (len(keys) - 1 - k)
+                cv2.rectangle(img, (u, v - 12), (u + 16, v + 2), colour, -1)
+                cv2.putText(img, label, (u + 22, v), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         cv2.line(img, (20, h - 15), (20 + int(50 * scale), h - 15), (0, 0, 0), 2)
         cv2.putText(img, "50 mm", (25, h - 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         panels.append(img)

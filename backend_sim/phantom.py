@@ -525,7 +525,8 @@ def bench(airway: Airway, repeats: int = 200) -> dict:
         "floor_numpy_pass_us": timed(lambda: np.argmin(np.einsum("ij,ij->i", ends - one, ends - one))),
         "nearest_1_point_us": timed(lambda: airway.nearest(one)),
         "nearest_1_point_among_3_branches_us": timed(lambda: airway.nearest(one, among=local)),
-        "nearest_20_points_us": timed(lambda: airway.nearest(many[:20])),  # e.g. the rod's nodes, at 1 kHz
+        "nearest_20_points_us": timed(lambda: airway.nearest(many[:20])),  # e.g. the rod's nodes
+        "nearest_20_points_among_3_branches_us": timed(lambda: airway.nearest(many[:20], among=local)),
         "inside_1_point_us": timed(lambda: airway.inside(one)),
         "nearest_1000_points_us": timed(lambda: airway.nearest(many)),
         "inside_1000_points_us": timed(lambda: airway.inside(many)),

@@ -148,7 +148,6 @@ class Airway:
         self._len2 = np.einsum("ij,ij->i", self._d, self._d)
         self._r0 = np.concatenate([b.radii[:-1] for b in self.branches])
         self._dr = np.concatenate([np.diff(b.radii) for b in self.branches])
-        # Rows: d (3), a (3), a·d, |a|², 1/|d|², r0, dr — one matrix product per query gives q·d and q·a.
         self._all = self._pack(np.arange(len(self._a)))
         self._seg_branch = np.concatenate([np.full(len(b.points) - 1, b.id) for b in self.branches])
         self._seg_s0 = np.concatenate([b.arc[:-1] for b in self.branches])
@@ -309,29 +308,32 @@ class Airway:
             raise ValueError(f"points must have a last axis of 3, got shape {p.shape}")
         return p.reshape(-1, 3) - self._origin, p.shape[:-1]
 
-    def _pack(self, segs: np.ndarray) -> np.ndarray:
+    def _pack(self, segs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Per-segment data for `_search`: a (4, 2m) matrix such that [q, 1] @ it gives (q − a)·d in
+        the first m columns and |a|² − 2 q·a in the last m, then 1/|d|², |d|², r0, dr."""
         a, d = self._a[segs], self._d[segs]
-        return np.vstack([d.T, a.T, np.einsum("ij,ij->i", a, d), np.einsum("ij,ij->i", a, a),
-                          1.0 / self._len2[segs], self._r0[segs], self._dr[segs]])
+        product = np.vstack([np.hstack([d.T, -2.0 * a.T]),
+                             np.concatenate([-np.einsum("ij,ij->i", a, d), np.einsum("ij,ij->i", a, a)])])
+        return product, 1.0 / self._len2[segs], self._len2[segs], self._r0[segs], self._dr[segs]
 
     @staticmethod
-    def _search(p: np.ndarray, packed: np.ndarray, deepest: bool, chunk_elems: int = 1 << 15) -> np.ndarray:
-        """Per point, the column of `packed` with the nearest segment (or, if deepest, the one the point
-        is deepest inside). |p − a − t d|² is expanded into one matrix product, so no (points ×
-        segments × 3) array is built; `_exact` then recomputes the winner without the expansion's
-        rounding."""
-        m = packed.shape[1]
-        a_dot_d, a2, inv_len2, r0, dr = packed[6], packed[7], packed[8], packed[9], packed[10]
-        len2 = 1.0 / inv_len2
+    def _search(p: np.ndarray, packed: tuple[np.ndarray, ...], deepest: bool, chunk_elems: int = 1 << 15) -> np.ndarray:
+        """Per point, the index of the nearest segment (or, if deepest, of the one the point is deepest
+        inside). |q − a − t d|² = |q|² + |a|² − 2 q·a − t (2 (q − a)·d − t |d|²) comes out of one matrix
+        product, so no (points × segments × 3) array is built; `_exact` then recomputes the winner
+        without the expansion's rounding."""
+        product, inv_len2, len2, r0, dr = packed
+        m = len(len2)
         out = np.empty(len(p), dtype=int)
         rows = max(1, chunk_elems // m)
         for lo in range(0, len(p), rows):
             q = p[lo: lo + rows]
-            qd_qa = q @ packed[:6].reshape(2, 3, m).transpose(1, 0, 2).reshape(3, 2 * m)
-            q_dot_d = qd_qa[:, :m] - a_dot_d  # (q − a)·d
+            terms = np.hstack([q, np.ones((len(q), 1))]) @ product
+            q_dot_d, base = terms[:, :m], terms[:, m:]
             t = np.minimum(np.maximum(q_dot_d * inv_len2, 0.0), 1.0)
-            d2 = (np.einsum("ij,ij->i", q, q)[:, None] + a2) - 2.0 * qd_qa[:, m:] - t * (2.0 * q_dot_d - t * len2)
+            d2 = base - t * (2.0 * q_dot_d - t * len2)  # minus |q|², the same for every segment
             if deepest:
+                d2 += np.einsum("ij,ij->i", q, q)[:, None]
                 out[lo: lo + rows] = np.argmax(r0 + t * dr - np.sqrt(np.maximum(d2, 0.0)), axis=1)
             else:
                 out[lo: lo + rows] = np.argmin(d2, axis=1)

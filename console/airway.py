@@ -131,7 +131,8 @@ class Route:
 
 
 class Airway:
-    """A validated bronchial tree with its nodule. Build it with `load` or `from_dict`."""
+    """A bronchial tree with its nodule. `load` and `from_dict` validate; the generator, whose output
+    a test loads back, builds one directly."""
 
     def __init__(self, branches: Iterable[Branch], nodule: Nodule, generator: dict[str, Any] | None = None):
         self.branches: tuple[Branch, ...] = tuple(branches)
@@ -237,7 +238,8 @@ class Airway:
     def path(self, start: int | str, goal: int | str) -> list[int]:
         """Branch ids from start to goal through the tree (up to their common ancestor, then down)."""
         up, down = self.lineage(start), self.lineage(goal)
-        common = next(i for i in up if i in set(down))
+        on_down = set(down)
+        common = next(i for i in up if i in on_down)
         return up[: up.index(common) + 1] + down[: down.index(common)][::-1]
 
     def route(self, path: list[int], step: float = 1.0) -> Route:

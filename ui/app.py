@@ -35,7 +35,42 @@ def make_app(headless: bool):
     app.setOrganizationName("BronchoConsole")
     app.setStyle("Fusion")
     app.setStyleSheet(resources.path("dark.qss").read_text(encoding="utf-8"))
+    app.setWindowIcon(QtGui.QIcon(str(resources.path("icons/app.png"))))
     return app
+
+
+def _log_first_paint(app) -> None:
+    """Log once when the first window paints (packaging/build.py times start-up by this line)."""
+    from PySide6 import QtCore
+
+    class FirstPaint(QtCore.QObject):
+        def eventFilter(self, obj, event):
+            if event.type() == QtCore.QEvent.Type.Paint:
+                app.removeEventFilter(self)
+                log.info("first window painted")
+            return False
+
+    app._first_paint = FirstPaint()
+    app.installEventFilter(app._first_paint)
+
+
+def _windows_touch_setup(window) -> None:
+    """Windows tablets: no press-and-hold right-click gesture (nor its ring) on the window, since
+    every jog is a press and hold. Qt already takes touch as WM_POINTER and sets per-monitor (v2)
+    DPI awareness itself. Not run on Linux: unverified there, see packaging/README.md."""
+    import ctypes
+    from ctypes import wintypes
+
+    hwnd = wintypes.HWND(int(window.winId()))
+    user32, kernel32 = ctypes.windll.user32, ctypes.windll.kernel32
+    prop = "MicrosoftTabletPenServiceProperty"
+    TABLET_DISABLE_PRESSANDHOLD, TABLET_DISABLE_FLICKS = 0x00000001, 0x00010000
+    atom = kernel32.GlobalAddAtomW(prop)
+    user32.SetPropW(hwnd, prop, wintypes.HANDLE(TABLET_DISABLE_PRESSANDHOLD | TABLET_DISABLE_FLICKS))
+    kernel32.GlobalDeleteAtom(atom)
+    off = wintypes.BOOL(False)
+    for feedback in (9, 10):  # FEEDBACK_TOUCH_PRESSANDHOLD, FEEDBACK_TOUCH_RIGHTTAP
+        user32.SetWindowFeedbackSetting(hwnd, feedback, 0, ctypes.sizeof(off), ctypes.byref(off))
 
 
 def build_window(model: ConsoleModel):
@@ -67,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
         app.aboutToQuit.connect(model.close)  # zenoh threads are non-daemon: always close
         model.start()
         window = build_window(model)
+        _log_first_paint(app)
+        if sys.platform == "win32":
+            _windows_touch_setup(window)
         w = cfg.window
         window.resize(w["width"], w["height"])
         if args.fullscreen or w["fullscreen"]:

@@ -40,7 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser.add_argument("--self-test", action="store_true",
+                        help="check this installation (headless tour: console, simulator, zenoh); exit 0 if all worked")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     def gui_options(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--config", type=_existing_file, metavar="FILE", help="console config overrides (TOML)")
@@ -93,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     multiprocessing.freeze_support()  # a frozen build starts the simulator's rod process through here
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.self_test:
+        from console import selftest
+
+        return selftest.run(logs.setup("selftest", args.log_level))
+    if args.command is None:
+        parser.error("the following arguments are required: COMMAND")
     if getattr(args, "out", None) is not None and args.command in ("demo", "connect") and not args.headless:
         parser.error("--out needs --headless")
     role = "sim" if args.command == "sim" else "console"

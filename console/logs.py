@@ -31,9 +31,10 @@ def setup(role: str, level: str = "INFO") -> Path | None:
     for h in list(root.handlers):
         root.removeHandler(h)
     fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stderr = logging.StreamHandler(sys.stderr)
-    stderr.setFormatter(fmt)
-    root.addHandler(stderr)
+    if sys.stderr is not None:  # None in a windowed Windows executable: the log file only
+        stderr = logging.StreamHandler(sys.stderr)
+        stderr.setFormatter(fmt)
+        root.addHandler(stderr)
     logfile = user_log_dir() / f"{role}.log"
     try:
         logfile.parent.mkdir(parents=True, exist_ok=True)

@@ -99,6 +99,7 @@ class Tour:
         self.window, self.model, self.out = window, model, out
         self.touch = Touch(window)
         self.results: list[StepResult] = []
+        self.shots: list[tuple[str, object]] = []
 
     def pos(self, axis: str) -> float:
         a = self.model.axes.get(axis)
@@ -119,7 +120,9 @@ class Tour:
             ok, detail = False, f"{type(exc).__name__}: {exc}"
         pump(120)  # let the last telemetry reach the screen before the screenshot
         shot = f"{len(self.results) + 1:02d}_{name}.png"
-        self.window.grab().save(str(self.out / shot))
+        # Encoded after the tour: PNG encoding holds the GIL for 100-160 ms here, long enough to
+        # starve the heartbeat thread into a protective stop on a busy machine (grab takes ~20 ms).
+        self.shots.append((shot, self.window.grab()))
         result = StepResult(name, ok, detail, self.positions(), self.model.state, shot, round(time.monotonic() - t0, 3))
         self.results.append(result)
         log.info("tour step %-16s %s  %s", name, "PASS" if ok else "FAIL", detail)
@@ -202,6 +205,8 @@ def run_scenario(name: str, window, model: ConsoleModel, out: Path | None) -> in
     pump(200)
     tour = Tour(window, model, out)
     passed = tour.run()
+    for shot, pixmap in tour.shots:
+        pixmap.save(str(out / shot))
     report = {
         "scenario": name, "passed": passed, "robot": model.cfg.robot_id, "endpoint": model.cfg.connect,
         "round_trip_ms_median": model.round_trip_ms,

@@ -3,12 +3,12 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 
-.PHONY: setup demo demo-headless test bench clean
+.PHONY: setup demo demo-headless test bench bundle clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,packaging]'  # packaging: the frozen-bundle test builds one
 	touch $@
 
 setup: $(BIN)/.installed
@@ -28,6 +28,9 @@ test: setup            ## unit, ui (offscreen) and system (real simulator over z
 
 bench: $(BIN)/.installed-bench  ## latency, jitter, CPU and mechanics figures as JSON (installs '.[bench]')
 	$(BIN)/bronchoconsole bench
+
+bundle: setup          ## PyInstaller one-folder app in dist/BronchoConsole/; prints size, start-up time, self-test
+	$(BIN)/python packaging/build.py --self-test
 
 clean:
 	rm -rf $(VENV) tour-out build dist *.egg-info

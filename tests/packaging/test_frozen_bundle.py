@@ -1,0 +1,162 @@
+"""The frozen app, built here with the project's spec and run as a user would run it.
+
+Builds the one-folder bundle once (packaging/build.py into a temporary folder, ~30-50 s), then runs
+its executables: the self-test (headless tour against the bundled simulator over zenoh), `sim` and
+`connect` as separate frozen processes, and imports of every module of ours inside the bundle.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import pkgutil
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+import console
+from console import commands as c
+from console.simproc import free_port
+from tests.helpers import make_model, ready_model, run_for, wait_for
+
+ROOT = Path(__file__).resolve().parents[2]
+EXE = ".exe" if sys.platform == "win32" else ""
+pytestmark = [pytest.mark.packaging, pytest.mark.timeout(420)]
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("bundle")
+    build = subprocess.run([sys.executable, str(ROOT / "packaging" / "build.py"), "--starts", "0",
+                            "--distpath", str(tmp / "dist"), "--workpath", str(tmp / "work")],
+                           capture_output=True, text=True, timeout=400)
+    assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-5000:]
+    figures = json.loads(build.stdout[build.stdout.index("{"):])
+    print("bundle figures:", figures)
+    return tmp / "dist" / "BronchoConsole"
+
+
+def run(exe: Path, *args: str, timeout: float = 200, **kw) -> subprocess.CompletedProcess:
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    return subprocess.run([str(exe), *args], env=env, capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL, **kw)
+
+
+def test_frozen_self_test_runs_console_simulator_and_zenoh(bundle):
+    # The windowed executable, as a user double-clicking it would start it (plus the flag).
+    exe = bundle / f"BronchoConsole{EXE}"
+    done = run(exe, "--self-test")
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+    summary = json.loads(done.stdout)
+    assert summary["self_test"] == "passed" and summary["frozen"] is True
+    assert Path(summary["executable"]).resolve() == exe.resolve()
+    assert all(c["passed"] for c in summary["checks"].values()), summary["checks"]
+    assert "17/17 tour steps passed" in summary["checks"]["console_simulator_zenoh"]["detail"]
+
+
+def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle):
+    # `sim` and `connect` as separate frozen processes; this test's own console model (real zenoh)
+    # watches the frozen console take control, then drives the frozen simulator itself.
+    cli = bundle / f"bronchoconsole-cli{EXE}"
+    sim = SimpleNamespace(endpoint=f"tcp/127.0.0.1:{free_port()}", robot_id=f"frozen{os.getpid()}")
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    server = subprocess.Popen([str(cli), "--log-level", "WARNING", "sim", "--listen", sim.endpoint,
+                               "--robot-id", sim.robot_id], stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    gui = subprocess.Popen([str(cli), "connect", sim.endpoint, "--robot-id", sim.robot_id], env=env,
+                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    watcher = model = None
+    try:
+        watcher = make_model(sim, take_control_on_connect=False)
+        wait_for(watcher, lambda: watcher.holder.startswith("console-"), 30, "the frozen console in control")
+        assert watcher.holder != watcher.master_id
+        gui.terminate()
+        gui.wait(10)
+        wait_for(watcher, lambda: watcher.holder == "", 5, "control released when the frozen console died")
+        model = ready_model(sim)
+        start = model.axes["axial"].measured
+        model.submit(c.JogPress("axial", 1))
+        run_for(model, 0.5)
+        model.submit(c.JogRelease("axial", 1))
+        wait_for(model, lambda: abs(model.axes["axial"].velocity) < 1e-9, 3, "stopped")
+        assert model.axes["axial"].measured - start > 1.0
+        assert server.poll() is None
+    finally:
+        for m in (watcher, model):
+            if m is not None:
+                m.close()
+        if gui.poll() is None:
+            gui.kill()
+            gui.wait()
+        server.terminate()  # SIGTERM on Linux: the simulator stops itself and closes its session
+        _, err = server.communicate(timeout=15)
+    if sys.platform != "win32":
+        assert server.returncode == 0, err[-3000:]
+
+
+def test_every_module_of_ours_imports_inside_the_bundle(bundle):
+    # Subcommands import lazily and studies by name: all of console/ ui/ backend_sim/ must be inside.
+    modules = [m.name for pkg in ("console", "ui", "backend_sim", "resources")
+               for m in pkgutil.walk_packages([str(ROOT / pkg)], prefix=f"{pkg}.")]
+    assert "console.cli" in modules and "backend_sim.studies" in modules
+    code = "import importlib, sys\nfor m in sys.argv[1:]: importlib.import_module(m)\nprint(len(sys.argv) - 1)"
+    done = run(bundle / f"bronchoconsole-cli{EXE}", "-c", code, *modules, timeout=60)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split() == [str(len(modules))]
+    version = run(bundle / f"bronchoconsole-cli{EXE}", "--version", timeout=60)
+    assert version.stdout.split() == ["bronchoconsole", console.__version__]
+
+
+def test_bundle_holds_resources_bill_of_materials_and_version(bundle):
+    internal = bundle / "_internal"
+    # Every data file of the resources package, whatever its folder, byte for byte.
+    for src in (ROOT / "resources").rglob("*"):
+        if src.is_file() and src.suffix not in (".py", ".pyc") and "__pycache__" not in src.parts:
+            copy = internal / src.relative_to(ROOT)
+            assert copy.is_file(), f"{copy} missing"
+            assert copy.read_bytes() == src.read_bytes()
+    # The bill of materials names the versions that were really bundled, and every file's origin.
+    import importlib.metadata as md
+
+    bom = json.loads((internal / "bom.json").read_text())
+    listed = {p["name"].lower().replace("_", "-"): p["version"] for p in bom["packages"]}
+    for dist in ("pyside6-essentials", "shiboken6", "eclipse-zenoh", "numpy", "msgspec", "pyqtgraph"):
+        assert listed[dist] == md.version(dist), dist
+    assert listed["bronchoconsole"] == console.__version__
+    assert bom["files_of_unknown_origin"] == []
+    # The Windows version resource the spec wrote carries the package version.
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    text = (bundle.parents[1] / "work" / "bronchoconsole" / "version_info.txt").read_text(encoding="utf-8")
+    strings = {n.args[0].value: n.args[1].value for n in ast.walk(ast.parse(text))
+               if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "StringStruct"}
+    assert strings["ProductVersion"] == strings["FileVersion"] == console.__version__ == pyproject
+    # Unused parts were left out: no Qt translations, no TLS or OpenGL modules.
+    assert not list(internal.rglob("translations/*.qm"))
+    assert not list(internal.rglob("QtNetwork*")) and not list(internal.rglob("QtOpenGL*"))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not shutil.which("ldd"), reason="ELF bundles only")
+def test_no_library_a_bundled_binary_needs_was_pruned(bundle):
+    # The spec drops system libraries only the dropped GTK theme needed; every library that a kept
+    # binary links and PyInstaller would bundle must resolve inside the bundle.
+    from PyInstaller.depend.dylib import include_library
+
+    internal = (bundle / "_internal").resolve()
+    env = dict(os.environ, LD_LIBRARY_PATH=str(internal))
+    outside = set()
+    for f in internal.rglob("*.so*"):
+        if f.is_symlink() or not f.is_file():
+            continue
+        listing = subprocess.run(["ldd", str(f)], env=env, capture_output=True, text=True).stdout
+        for line in listing.splitlines():
+            name, arrow, rest = line.strip().partition(" => ")
+            path = rest.split(" (")[0].strip()
+            if arrow and path.startswith("/") and not Path(path).resolve().is_relative_to(internal) \
+                    and include_library(name):
+                outside.add(f"{f.relative_to(internal)} -> {name}")
+    assert not outside, sorted(outside)[:20]

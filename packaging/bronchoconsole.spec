@@ -42,10 +42,11 @@ a = Analysis(
     pathex=[str(ROOT)],
     datas=resources,
     hiddenimports=hidden,
-    # Never used by this app (keep the bundle lean): Qt's network and OpenGL modules (and their TLS,
-    # network-information plugins), Tk, and test-only packages.
-    excludes=["PySide6.QtNetwork", "PySide6.QtOpenGL", "PySide6.QtOpenGLWidgets", "pyqtgraph.opengl",
-              "tkinter", "_tkinter", "pytest", "hypothesis", "pytestqt", "PyInstaller"],
+    # Never used by this app (keep the bundle lean): Qt's network module (and its TLS and
+    # network-information plugins), pyqtgraph's 3D view (needs PyOpenGL), Tk, test-only packages.
+    # (QtOpenGL stays: pyqtgraph's curve items import it.)
+    excludes=["PySide6.QtNetwork", "pyqtgraph.opengl", "tkinter", "_tkinter", "pytest", "hypothesis",
+              "pytestqt", "PyInstaller"],
     noarchive=False,
 )
 

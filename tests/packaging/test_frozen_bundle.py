@@ -112,6 +112,16 @@ def test_every_module_of_ours_imports_inside_the_bundle(bundle):
     assert version.stdout.split() == ["bronchoconsole", console.__version__]
 
 
+def test_frozen_experiment_writes_tables_plots_and_summary(bundle, tmp_path):
+    # A study imported by name, plots rendered by pyqtgraph offscreen, all inside the bundle.
+    out = tmp_path / "force-map"
+    done = run(bundle / f"bronchoconsole-cli{EXE}", "experiment", "force-map", "--quick", "--out", str(out))
+    assert done.returncode == 0, done.stderr[-3000:]
+    files = [Path(f) for f in json.loads(done.stdout)["files"]]
+    assert {f.suffix for f in files} >= {".csv", ".md", ".png"}
+    assert all(f.is_file() and f.stat().st_size > 0 and f.parent == out for f in files)
+
+
 def test_bundle_holds_resources_bill_of_materials_and_version(bundle):
     internal = bundle / "_internal"
     # Every data file of the resources package, whatever its folder, byte for byte.
@@ -135,9 +145,9 @@ def test_bundle_holds_resources_bill_of_materials_and_version(bundle):
     strings = {n.args[0].value: n.args[1].value for n in ast.walk(ast.parse(text))
                if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "StringStruct"}
     assert strings["ProductVersion"] == strings["FileVersion"] == console.__version__ == pyproject
-    # Unused parts were left out: no Qt translations, no TLS or OpenGL modules.
+    # Unused parts were left out: no Qt translations, no Qt network module (nor its TLS plugins).
     assert not list(internal.rglob("translations/*.qm"))
-    assert not list(internal.rglob("QtNetwork*")) and not list(internal.rglob("QtOpenGL*"))
+    assert not list(internal.rglob("QtNetwork*")) and not list(internal.rglob("plugins/tls"))
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux") or not shutil.which("ldd"), reason="ELF bundles only")

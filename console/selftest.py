@@ -3,7 +3,8 @@
 Runs the headless touch tour (`demo --headless`) as a child process of this same program (the
 frozen executable, or this Python), so the console, the simulator it starts as `sim` and the zenoh
 session between them are all exercised for real. Prints one JSON summary; exit code 0 only if every
-check passed. Qt-free itself: the GUI runs in the child.
+check passed; the summary is also written to selftest.json in the log folder. Qt-free itself: the
+GUI runs in the child.
 """
 
 from __future__ import annotations
@@ -104,5 +105,8 @@ def run(log_file: Path | None) -> int:
     summary = {"self_test": "passed" if passed else "FAILED", "version": __version__,
                "frozen": bool(getattr(sys, "frozen", False)), "executable": sys.executable,
                "seconds": round(time.monotonic() - t0, 2), **figures, "checks": checks}
-    print(json.dumps(summary, indent=2))
+    text = json.dumps(summary, indent=2)
+    print(text)  # nowhere in a windowed Windows executable: hence the copy beside the log
+    if log_file is not None:
+        (log_file.parent / "selftest.json").write_text(text, encoding="utf-8")
     return 0 if passed else 1

@@ -42,18 +42,20 @@ def bundle(tmp_path_factory) -> Path:
     return tmp / "dist" / "BronchoConsole"
 
 
-def run(exe: Path, *args: str, timeout: float = 200, **kw) -> subprocess.CompletedProcess:
-    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+def run(exe: Path, *args: str, timeout: float = 200, env_extra: dict | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen", **(env_extra or {}))
     return subprocess.run([str(exe), *args], env=env, capture_output=True, text=True, timeout=timeout,
-                          stdin=subprocess.DEVNULL, **kw)
+                          stdin=subprocess.DEVNULL)
 
 
-def test_frozen_self_test_runs_console_simulator_and_zenoh(bundle):
-    # The windowed executable, as a user double-clicking it would start it (plus the flag).
+def test_frozen_self_test_runs_console_simulator_and_zenoh(bundle, tmp_path):
+    # The windowed executable, as a user double-clicking it would start it (plus the flag). It has
+    # no stdout on Windows, so the summary is read from the log folder.
     exe = bundle / f"BronchoConsole{EXE}"
-    done = run(exe, "--self-test")
+    done = run(exe, "--self-test", env_extra={"BRONCHOCONSOLE_LOG_DIR": str(tmp_path)})
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
-    summary = json.loads(done.stdout)
+    summary = json.loads((tmp_path / "selftest.json").read_text(encoding="utf-8"))
+    assert (tmp_path / "selftest.log").stat().st_size > 0
     assert summary["self_test"] == "passed" and summary["frozen"] is True
     assert Path(summary["executable"]).resolve() == exe.resolve()
     assert all(c["passed"] for c in summary["checks"].values()), summary["checks"]

@@ -43,10 +43,11 @@ a = Analysis(
     datas=resources,
     hiddenimports=hidden,
     # Never used by this app (keep the bundle lean): Qt's network module (and its TLS and
-    # network-information plugins), pyqtgraph's 3D view (needs PyOpenGL), Tk, test-only packages.
+    # network-information plugins), pyqtgraph's 3D view (needs PyOpenGL), Tk, test-only packages,
+    # and the bench's optional PyElastica baseline (numba + llvmlite; frozen `bench` reports it skipped).
     # (QtOpenGL stays: pyqtgraph's curve items import it.)
     excludes=["PySide6.QtNetwork", "pyqtgraph.opengl", "tkinter", "_tkinter", "pytest", "hypothesis",
-              "pytestqt", "PyInstaller"],
+              "pytestqt", "PyInstaller", "elastica", "numba", "llvmlite"],
     noarchive=False,
 )
 

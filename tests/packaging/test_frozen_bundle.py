@@ -62,14 +62,15 @@ def test_frozen_self_test_runs_console_simulator_and_zenoh(bundle, tmp_path):
     assert "17/17 tour steps passed" in summary["checks"]["console_simulator_zenoh"]["detail"]
 
 
-def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle):
+def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle, tmp_path):
     # `sim` and `connect` as separate frozen processes; this test's own console model (real zenoh)
     # watches the frozen console take control, then drives the frozen simulator itself.
     cli = bundle / f"bronchoconsole-cli{EXE}"
     sim = SimpleNamespace(endpoint=f"tcp/127.0.0.1:{free_port()}", robot_id=f"frozen{os.getpid()}")
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    sim_err = open(tmp_path / "sim.stderr", "w+")  # a file, not a pipe nobody reads while it runs
     server = subprocess.Popen([str(cli), "--log-level", "WARNING", "sim", "--listen", sim.endpoint,
-                               "--robot-id", sim.robot_id], stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                               "--robot-id", sim.robot_id], stdin=subprocess.DEVNULL, stderr=sim_err)
     gui = subprocess.Popen([str(cli), "connect", sim.endpoint, "--robot-id", sim.robot_id], env=env,
                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     watcher = model = None
@@ -96,9 +97,16 @@ def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle):
             gui.kill()
             gui.wait()
         server.terminate()  # SIGTERM on Linux: the simulator stops itself and closes its session
-        _, err = server.communicate(timeout=15)
+        try:
+            server.wait(15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+        sim_err.seek(0)
+        err = sim_err.read()
+        sim_err.close()
     if sys.platform != "win32":
-        assert server.returncode == 0, err[-3000:]
+        assert server.returncode == 0, f"simulator exit {server.returncode} after SIGTERM: {err[-3000:]}"
 
 
 def test_every_module_of_ours_imports_inside_the_bundle(bundle):

@@ -88,6 +88,8 @@ def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle, tmp_path):
         model.submit(c.JogRelease("axial", 1))
         wait_for(model, lambda: abs(model.axes["axial"].velocity) < 1e-9, 3, "stopped")
         assert model.axes["axial"].measured - start > 1.0
+        # The tip shape comes from the simulator's rod process (multiprocessing spawn of the frozen exe).
+        wait_for(model, lambda: model.tip is not None and model.tip.solve_ms > 0, 10, "a tip state")
         assert server.poll() is None
     finally:
         for m in (watcher, model):

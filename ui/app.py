@@ -104,7 +104,10 @@ def run(args: argparse.Namespace) -> int:
         window = build_window(model)
         _log_first_paint(app)
         if sys.platform == "win32":
-            _windows_touch_setup(window)
+            try:
+                _windows_touch_setup(window)
+            except (OSError, AttributeError) as exc:  # a nicety: never a reason not to start
+                log.warning("Windows touch settings not applied: %s", exc)
         w = cfg.window
         window.resize(w["width"], w["height"])
         if args.fullscreen or w["fullscreen"]:

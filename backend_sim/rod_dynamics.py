@@ -385,3 +385,9 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
     return Trajectory(t=a[:, 0], elastic=a[:, 1], kinetic=a[:, 2], gravitational=a[:, 3], tip=a[:, 4:6],
                       tip_angle=a[:, 6], newton_iterations=np.array(its), dt_max=dt_max,
                       retardation=retardation, wall_time=wall, final=st)
+
+
+def euler_bernoulli_f1(params: RodParams) -> float:
+    """First-mode frequency (Hz) of the clamped–free Euler–Bernoulli beam: 1.8751²/(2π)·√(EI/(ρA L⁴))."""
+    rho_a = params.density * KG_TO_TONNE * params.area
+    return 1.8751**2 / (2 * math.pi) * math.sqrt(params.bending_stiffness[0] / (rho_a * params.length**4))

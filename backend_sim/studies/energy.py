@@ -1,0 +1,267 @@
+"""Energy balance (seed: bend to 130° by the drive, release, 10 s under gravity, with and without damping).
+
+Setup: the 50 mm, Ø 5.2 mm bending section (RodParams), clamped with its axis horizontal (+z), the tendon
+drive bending it upward (+y) against gravity (−y), so the motion stays in the plane of bend and gravity.
+The initial state is the static equilibrium under drive (κ0 = 130°/L) and gravity; at t = 0 the drive is
+released (κ0 → 0) and the rod moves freely (backend_sim.rod_dynamics: planar Cosserat rod with shear and
+stretch, energy-conserving discrete-gradient steps, Kelvin–Voigt damping).
+
+Energy datum: the gravitational energy is measured from the clamp height, and every ratio is taken against
+the *releasable* energy E(0) − E_min, where E_min is the energy of the rod at rest under gravity alone (the
+state the damped rod settles to). That ratio does not depend on the datum.
+
+Two moduli. The seed's E = 19 GPa makes the first bending mode ring at 1.14 kHz, so 10 s is 11 400 periods
+of a rod whose 33 J of elastic energy throws its tip at ~200 m/s; the release also rings the higher and the
+shear modes, which the steps must follow. That is about an hour of this integrator for the undamped 10 s.
+The 10 s runs therefore use the effective modulus the force-map study identifies (E_eff ≈ 104 N/mm², first
+mode 84 Hz, 840 periods), and the seed's modulus is run over the first 50 ms (57 periods). Without gravity
+the motion is the same at both moduli on a clock scaled by √E; gravity holds 1e-5 (19 GPa) or 2e-3
+(E_eff) of the energy.
+
+Damping: Kelvin–Voigt on all strains with a retardation time giving the first bending mode a damping
+ratio ζ1 = 0.2 % (stiffness-proportional: the higher modes get more, ζk = ζ1 ωk/ω1).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+
+import numpy as np
+
+from backend_sim.rod import Loads, RodParams, solve
+from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate
+from backend_sim.studies.report import Figure, Result, Series, Table
+
+SEED_MODULUS = 19e3  # N/mm²
+EFFECTIVE_MODULUS = 104.0  # N/mm², the force-map study's identification (`experiment force-map`)
+BEND = math.radians(130.0)
+DAMPING_RATIO = 0.002  # first bending mode
+ELEMENTS = 10
+MAX_ROWS = 20000  # CSV and plot decimation
+
+
+@dataclass(frozen=True)
+class Case:
+    key: str  # file stem part
+    label: str
+    modulus: float  # N/mm²
+    damping_ratio: float
+    duration: float  # s
+
+
+def run_case(case: Case) -> dict:
+    """Static bend, release, free motion; the trajectory and its figures of merit."""
+    params = RodParams(youngs_modulus=case.modulus)
+    rod = PlanarRod(params, ELEMENTS)
+    bent = rod.equilibrium(BEND)
+    rest = rod.equilibrium(0.0)
+    e_min = sum(rod.energy(rest).values())
+    f1 = rod.modes()[0][0]
+    tr = simulate(rod, bent, case.duration, rod.retardation_for(case.damping_ratio))
+    releasable = tr.total[0] - e_min
+    out = {"case": case, "trajectory": tr, "e_min": e_min, "releasable": releasable, "f1_model": f1,
+           "f1_euler_bernoulli": euler_bernoulli_f1(params), "rest_tip": rest.tip, "rest_tip_angle": rest.theta,
+           "bent_tip": bent.tip}
+    fraction = (tr.total - e_min) / releasable
+    out["fraction"] = fraction
+    out["drift"] = float(np.max(np.abs(tr.total - tr.total[0])) / releasable)
+    out["max_rise"] = float(np.max(np.diff(tr.total)) / releasable)  # > 0 would mean the damped energy grew
+    # Static check against the shooting solver (same parameters, drive + gravity)
+    ref = solve(params, Loads(bend=BEND, gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
+    out["bent_tip_vs_rod_solve_mm"] = float(np.linalg.norm(bent.tip - ref.tip_position[1:]))
+    if case.damping_ratio > 0:
+        out.update(_decay(tr, fraction, f1, case.damping_ratio))
+    return out
+
+
+def _decay(tr, fraction: np.ndarray, f1: float, zeta: float) -> dict:
+    """Fitted energy decay rate, and log decrement / frequency from the tip's late small oscillations."""
+    fit = (tr.t > 5 / f1) & (fraction > 1e-7)  # after five periods the more damped higher modes are gone
+    rate = -np.polyfit(tr.t[fit], np.log(fraction[fit]), 1)[0]
+    # Small-amplitude window: from where the releasable energy is below 1e-3 (amplitude ~3 %).
+    start = int(np.argmax(fraction < 1e-3))
+    late = slice(start, None) if start > 0 else slice(len(tr.t) // 2, None)
+    t, angle = tr.t[late], tr.tip_angle[late] - tr.tip_angle[-1]
+    crossings = t[1:][(angle[:-1] < 0) & (angle[1:] >= 0)]
+    f_measured = (len(crossings) - 1) / (crossings[-1] - crossings[0]) if len(crossings) > 2 else float("nan")
+    peaks = [np.max(angle[(t >= a) & (t < b)]) for a, b in zip(crossings[:-1], crossings[1:])]
+    peaks = np.array([p for p in peaks if p > 0])
+    decrement = float(np.mean(np.log(peaks[:-1] / peaks[1:]))) if len(peaks) > 2 else float("nan")
+    return {"decay_rate": float(rate), "decay_rate_linear": 2 * zeta * 2 * math.pi * f1,
+            "log_decrement": decrement, "zeta_from_decrement": decrement / math.hypot(2 * math.pi, decrement),
+            "f1_measured": float(f_measured),
+            "fraction_at": {s: float(np.interp(s, tr.t, fraction)) for s in (0.01, 0.1, 1.0, 5.0, 10.0)
+                            if s <= tr.t[-1]}}
+
+
+def cases(quick: bool) -> list[Case]:
+    if quick:
+        return [Case("undamped", "E_eff, undamped", EFFECTIVE_MODULUS, 0.0, 0.03),
+                Case("damped", f"E_eff, damped ζ1 = {DAMPING_RATIO:g}", EFFECTIVE_MODULUS, DAMPING_RATIO, 0.15)]
+    return [Case("undamped", "E_eff, undamped", EFFECTIVE_MODULUS, 0.0, 10.0),
+            Case("damped", f"E_eff, damped ζ1 = {DAMPING_RATIO:g}", EFFECTIVE_MODULUS, DAMPING_RATIO, 10.0),
+            Case("19GPa-undamped", "19 GPa, undamped", SEED_MODULUS, 0.0, 0.05),
+            Case("19GPa-damped", f"19 GPa, damped ζ1 = {DAMPING_RATIO:g}", SEED_MODULUS, DAMPING_RATIO, 0.05)]
+
+
+def _thin(n: int, limit: int = MAX_ROWS) -> np.ndarray:
+    return np.arange(0, n, max(1, math.ceil(n / limit)))
+
+
+def run(quick: bool = False) -> Result:
+    wall = time.perf_counter()
+    todo = cases(quick)
+    if quick:
+        results = [run_case(c) for c in todo]
+    else:  # the undamped 10 s is the long pole; the other three share the second core
+        with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
+            results = list(pool.map(run_case, todo))
+    wall = time.perf_counter() - wall
+    by_key = {r["case"].key: r for r in results}
+    und, dam = by_key["undamped"], by_key["damped"]
+
+    tables = []
+    for r in results:
+        tr, idx = r["trajectory"], _thin(len(r["trajectory"].t))
+        rows = np.column_stack([tr.t, tr.elastic, tr.kinetic, tr.gravitational, tr.total, r["fraction"],
+                                tr.tip[:, 0], tr.tip[:, 1], np.degrees(tr.tip_angle)])[idx]
+        tables.append(Table(f"energy-{r['case'].key}",
+                            ["t_s", "elastic_mJ", "kinetic_mJ", "gravitational_mJ", "total_mJ",
+                             "releasable_fraction", "tip_y_mm", "tip_z_mm", "tip_angle_deg"], rows))
+    tables.append(Table("energy-cases", ["case", "modulus_N_per_mm2", "damping_ratio", "duration_s", "steps",
+                                         "dt_min_s", "dt_max_s", "newton_per_step", "wall_s", "releasable_mJ",
+                                         "relative_energy_error", "f1_model_Hz", "f1_euler_bernoulli_Hz"],
+                        [[r["case"].label, r["case"].modulus, r["case"].damping_ratio, r["case"].duration,
+                          r["trajectory"].steps, float(np.min(np.diff(r["trajectory"].t))),
+                          float(np.max(np.diff(r["trajectory"].t))),
+                          float(r["trajectory"].newton_iterations.mean()), r["trajectory"].wall_time,
+                          r["releasable"], r["drift"], r["f1_model"], r["f1_euler_bernoulli"]] for r in results]))
+
+    figures = _figures(results, und, dam)
+    numbers = _numbers(results, und, dam, wall)
+    return Result("energy", _summary(results, und, dam, numbers, quick), tables, figures, numbers)
+
+
+def _window(r: dict, t_end: float, limit: int = MAX_ROWS) -> np.ndarray:
+    tr = r["trajectory"]
+    n = int(np.searchsorted(tr.t, t_end, side="right"))
+    return _thin(n, limit)
+
+
+def _figures(results, und, dam) -> list[Figure]:
+    tu, td = und["trajectory"], dam["trajectory"]
+    periods = 3.0 / und["f1_model"]  # the first three first-mode periods
+    iu = _window(und, periods)
+    id_ = _window(dam, min(td.t[-1], 2.0))
+    figs = [
+        Figure("energy-undamped", f"Undamped, E = {und['case'].modulus:g} N/mm²: release at 130°, first 3 periods",
+               "time (s)", "energy (mJ)",
+               [Series("elastic", tu.t[iu], tu.elastic[iu]), Series("kinetic", tu.t[iu], tu.kinetic[iu]),
+                Series("gravitational (datum: clamp height)", tu.t[iu], tu.gravitational[iu]),
+                Series("total", tu.t[iu], tu.total[iu], color="k", width=3)], y_si_prefix=False),
+        Figure("energy-damped", f"Damped (ζ1 = {DAMPING_RATIO:g}), E = {dam['case'].modulus:g} N/mm²: "
+               "elastic ⇄ kinetic while the total decays (first 2 s)", "time (s)", "energy (mJ)",
+               [Series("elastic", td.t[id_], td.elastic[id_], width=1),
+                Series("kinetic", td.t[id_], td.kinetic[id_], width=1),
+                Series("gravitational", td.t[id_], td.gravitational[id_]),
+                Series("total", td.t[id_], td.total[id_], color="k", width=3)], y_si_prefix=False),
+    ]
+    ia, ib = _thin(len(tu.t)), _thin(len(td.t))
+    fit_rate = dam.get("decay_rate", float("nan"))
+    figs.append(Figure("energy-total", "Releasable energy (E − E_min)/(E(0) − E_min): constant undamped, "
+                       "decaying damped", "time (s)", "fraction of the releasable energy",
+                       [Series("undamped", tu.t[ia], und["fraction"][ia], width=3),
+                        Series("damped", td.t[ib], dam["fraction"][ib], width=2),
+                        Series(f"exp(−{fit_rate:.2f} t), fitted", td.t[ib], np.exp(-fit_rate * td.t[ib]), width=1)],
+                       y_si_prefix=False))
+    err = []
+    for r in results:
+        if r["case"].damping_ratio == 0:
+            tr, i = r["trajectory"], _thin(len(r["trajectory"].t))
+            err.append(Series(r["case"].label, tr.t[i] * r["f1_model"],
+                              (tr.total[i] - tr.total[0]) / r["releasable"], width=1))
+    figs.append(Figure("energy-error", "Undamped: energy error (E(t) − E(0))/(E(0) − E_min)",
+                       "time (first-mode periods)", "relative energy error", err))
+    iu2, id2 = _window(und, 2 / und["f1_model"]), _window(dam, 2 / dam["f1_model"])
+    il = slice(int(np.searchsorted(td.t, td.t[-1] - 2 / dam["f1_model"])), None)
+    figs.append(Figure("energy-tip", "Tip path: first 2 periods after release (undamped, damped), "
+                       "damped last 2 periods (at rest, sagging)", "z (mm)", "y (mm)",
+                       [Series("undamped", tu.tip[iu2, 1], tu.tip[iu2, 0], width=2),
+                        Series("damped", td.tip[id2, 1], td.tip[id2, 0], width=1),
+                        Series("damped, last 2 periods", td.tip[il, 1], td.tip[il, 0], kind="scatter", width=4)],
+                       equal_aspect=True, y_si_prefix=False))
+    return figs
+
+
+def _numbers(results, und, dam, wall) -> dict:
+    n = {"wall_s": round(wall, 1)}
+    for r in results:
+        k, tr = r["case"].key, r["trajectory"]
+        n[k] = {"modulus_N_per_mm2": r["case"].modulus, "duration_s": r["case"].duration,
+                "relative_energy_error": float(f"{r['drift']:.3g}"), "releasable_mJ": round(r["releasable"], 4),
+                "steps": tr.steps, "dt_max_s": float(f"{np.max(np.diff(tr.t)):.3g}"),
+                "dt_min_s": float(f"{np.min(np.diff(tr.t)):.3g}"),
+                "newton_per_step": round(float(tr.newton_iterations.mean()), 2), "wall_s": round(tr.wall_time, 1),
+                "f1_model_Hz": round(r["f1_model"], 2), "f1_euler_bernoulli_Hz": round(r["f1_euler_bernoulli"], 2)}
+        if r["case"].damping_ratio > 0:
+            n[k].update({"max_energy_rise": float(f"{r['max_rise']:.2g}"),
+                         "decay_rate_per_s": round(r["decay_rate"], 3),
+                         "decay_rate_linear_per_s": round(r["decay_rate_linear"], 3),
+                         "log_decrement": round(r["log_decrement"], 5),
+                         "f1_measured_Hz": round(r["f1_measured"], 2),
+                         "releasable_fraction_at_s": {str(s): float(f"{v:.3g}") for s, v in r["fraction_at"].items()}})
+    return n
+
+
+def _summary(results, und, dam, numbers, quick) -> str:
+    def row(r):
+        tr = r["trajectory"]
+        return (f"| {r['case'].label} | {r['case'].duration:g} s | {tr.steps} | "
+                f"{np.min(np.diff(tr.t)) * 1e6:.1f}–{np.max(np.diff(tr.t)) * 1e6:.1f} µs | "
+                f"{tr.newton_iterations.mean():.2f} | {tr.wall_time:.1f} s | {r['drift']:.1e} |")
+
+    tu = und["trajectory"]
+    grav = tu.gravitational
+    lines = [
+        "# Energy balance" + (" (quick run: short spans, not the published numbers)" if quick else ""),
+        "",
+        "The seed bends the 50 mm, Ø 5.2 mm section to 130° with the drive, releases it and watches the energy "
+        "under gravity for 10 s: constant without damping, decaying with it. Here: a planar Cosserat rod "
+        f"({ELEMENTS} elements, shear and stretch), energy-conserving discrete-gradient steps, Kelvin–Voigt damping; "
+        "axis horizontal, bend upward, gravity in the bending plane.",
+        "",
+        "Relative energy error = max |E(t) − E(0)| / (E(0) − E_min), E_min the energy at rest under gravity alone.",
+        "",
+        "| case | span | steps | step size | Newton / step | wall | relative energy error |",
+        "|---|---|---|---|---|---|---|",
+        *[row(r) for r in results],
+        "",
+        f"Releasable energy {und['releasable']:.2f} mJ at E_eff = {EFFECTIVE_MODULUS:g} N/mm² "
+        f"({und['releasable'] * SEED_MODULUS / EFFECTIVE_MODULUS / 1e3:.1f} J at 19 GPa); the gravitational part "
+        f"swings over {grav.max() - grav.min():.3f} mJ, {(grav.max() - grav.min()) / und['releasable']:.1e} of it.",
+        "",
+        f"Damped (ζ1 = {DAMPING_RATIO:g}): releasable energy left "
+        + ", ".join(f"{v:.3g} at {s:g} s" for s, v in dam["fraction_at"].items())
+        + f"; never rises (largest step-to-step rise {dam['max_rise']:.1e}). Fitted decay rate "
+        f"{dam['decay_rate']:.3f} /s (linear first mode 2ζ1ω1 = {dam['decay_rate_linear']:.3f} /s); logarithmic "
+        f"decrement of the late tip oscillation {dam['log_decrement']:.5f} (ζ = {dam['zeta_from_decrement']:.5f}).",
+        "",
+        f"First bending mode: model {und['f1_model']:.2f} Hz (linearised), late damped oscillation "
+        f"{dam['f1_measured']:.2f} Hz, Euler–Bernoulli 1.8751²/(2π)·√(EI/(ρA L⁴)) = "
+        f"{und['f1_euler_bernoulli']:.2f} Hz: model/EB − 1 = {und['f1_model'] / und['f1_euler_bernoulli'] - 1:+.2%} "
+        "(shear and rotary inertia, ≈ −0.6 % for this L/D, plus the 10-element mesh, ≈ −0.8 %); the steps of "
+        "T1/20 shorten the measured period by a further ≈ −0.8 % (tan(ωh/2) = ωh/2 of the scheme).",
+        "",
+        f"Initial static bend vs backend_sim.rod.solve (drive + gravity): tip {und['bent_tip_vs_rod_solve_mm']:.3f} mm "
+        "apart (the 10-element mesh).",
+    ]
+    if "19GPa-undamped" in numbers:
+        s = numbers["19GPa-undamped"]
+        lines += ["", f"At the seed's 19 GPa the first mode is {s['f1_model_Hz']:.0f} Hz; over 50 ms "
+                  f"({50e-3 * s['f1_model_Hz']:.0f} periods) the undamped error is {s['relative_energy_error']:.1e}. "
+                  "10 s at 19 GPa is 11 400 periods: about an hour of this integrator undamped, so the 10 s runs use E_eff."]
+    return "\n".join(lines)

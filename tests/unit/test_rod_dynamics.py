@@ -1,0 +1,130 @@
+"""Cosserat rod dynamics: exact discrete gradient, energy conservation and decay, first mode, statics."""
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from backend_sim.rod import Loads, RodParams, solve
+from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate, tip_angle
+
+SOFT = RodParams(youngs_modulus=104.0)  # the force-map study's effective modulus: an 84 Hz first mode
+BEND = math.radians(130.0)
+
+
+def releasable(rod, start):
+    return sum(rod.energy(start).values()) - sum(rod.energy(rod.equilibrium(0.0)).values())
+
+
+def test_discrete_gradient_is_exact_and_its_jacobian_is_right():
+    rod = PlanarRod(SOFT)
+    st = rod.equilibrium(BEND)
+    rng = np.random.default_rng(1)
+    x0 = rod._pack(st.p, st.theta)
+    x1 = x0 + rng.normal(size=x0.size) * np.r_[np.full(20, 0.5), np.full(10, 0.3)]  # a large, arbitrary step
+    p1, th1 = rod._unpack(x1)
+    sig0, kap0 = rod.strains(st.p, st.theta)
+    F, _, _, J = rod._force(st.p, st.theta, sig0, kap0, p1, th1, 0.0, 0.3, True)
+    undamped = rod._force(st.p, st.theta, sig0, kap0, p1, th1, 0.0, 0.0, False)[0]
+    dV = (rod.elastic_energy(p1, th1) + rod.gravitational_energy(p1)
+          - rod.elastic_energy(st.p, st.theta) - rod.gravitational_energy(st.p))
+    assert undamped @ (x1 - x0) == pytest.approx(dV, rel=1e-12)
+    assert F @ (x1 - x0) > dV, "the damping force dissipates"
+    numeric = np.empty_like(J)
+    for i in range(x1.size):
+        e = np.zeros(x1.size)
+        e[i] = 1e-6
+        fa = rod._force(st.p, st.theta, sig0, kap0, *rod._unpack(x1 + e), 0.0, 0.3, False)[0]
+        fb = rod._force(st.p, st.theta, sig0, kap0, *rod._unpack(x1 - e), 0.0, 0.3, False)[0]
+        numeric[:, i] = (fa - fb) / 2e-6
+    assert np.abs(J - numeric).max() < 1e-7 * np.abs(J).max()
+
+
+def test_undamped_release_conserves_energy_to_1e3_of_the_releasable_energy():
+    rod = PlanarRod(SOFT)
+    start = rod.equilibrium(BEND)
+    tr = simulate(rod, start, 0.03, 0.0)  # 2.5 first-mode periods, the violent part right after release
+    assert tr.kinetic.max() > 0.9 * tr.elastic[0], "elastic energy really turned into kinetic"
+    assert np.max(np.abs(tr.total - tr.total[0])) / releasable(rod, start) < 1e-3
+    # and far below the bound: the scheme conserves to the Newton tolerance, not to O(h²)
+    assert np.max(np.abs(tr.total - tr.total[0])) / releasable(rod, start) < 1e-9
+
+
+def test_damped_energy_never_rises_and_decays_at_the_first_mode_rate():
+    rod = PlanarRod(SOFT)
+    start = rod.equilibrium(BEND)
+    zeta = 0.01
+    tr = simulate(rod, start, 0.15, rod.retardation_for(zeta))
+    rel = releasable(rod, start)
+    assert np.max(np.diff(tr.total)) / rel < 1e-9, "energy rose during a step"
+    e_min = tr.total[0] - rel
+    fraction = (tr.total - e_min) / rel
+    assert fraction[-1] < 0.3
+    late = tr.t > 0.05  # the higher modes (more damped) are gone; mode 1 decays at ≈ 2ζω1
+    rate = -np.polyfit(tr.t[late], np.log(fraction[late]), 1)[0]
+    assert rate == pytest.approx(2 * zeta * 2 * math.pi * rod.modes()[0][0], rel=0.15)
+
+
+def test_first_mode_frequency_matches_euler_bernoulli_within_the_shear_and_mesh_corrections():
+    # Linearised model: −1.4 % from EB at 10 elements; converged (80 elements) −0.6 %, which is
+    # Timoshenko's shear + rotary inertia for L/D = 9.6 (first order: −½ β1² (r/L)² (1 + E/αcG) ≈ −0.5 %).
+    for params in (RodParams(), SOFT):
+        eb = euler_bernoulli_f1(params)
+        assert PlanarRod(params).modes()[0][0] / eb - 1 == pytest.approx(-0.014, abs=0.004)
+        assert PlanarRod(params, elements=80).modes()[0][0] / eb - 1 == pytest.approx(-0.006, abs=0.002)
+    # Time domain: a 1° release, the tip height after the (more damped) higher modes have died out;
+    # ζ1 = 1 % shifts the frequency by 5e-5, the scheme's tan(ωh/2) = ωh/2 at T1/40 by −0.2 %.
+    rod = PlanarRod(SOFT)
+    f1 = rod.modes()[0][0]
+    rest = rod.equilibrium(0.0).tip[0]
+    tr = simulate(rod, rod.equilibrium(math.radians(1.0)), 10 / f1, rod.retardation_for(0.01), dt_max=1 / (40 * f1))
+    late = tr.t > 3 / f1
+    t, y = tr.t[late], tr.tip[late, 0] - rest
+    up = t[1:][(y[:-1] < 0) & (y[1:] >= 0)]
+    measured = (len(up) - 1) / (up[-1] - up[0])
+    assert measured == pytest.approx(f1, rel=0.005)
+    assert measured == pytest.approx(euler_bernoulli_f1(SOFT), rel=0.03)
+
+
+def test_static_states_match_the_shooting_solver():
+    gravity = Loads(gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0]))
+    rod = PlanarRod(SOFT)
+    ref = solve(SOFT, Loads(bend=BEND, gravity=gravity.gravity))
+    assert np.linalg.norm(rod.equilibrium(BEND).tip - ref.tip_position[1:]) < 0.005 * SOFT.length
+    assert math.degrees(tip_angle(rod.equilibrium(BEND))) == pytest.approx(130.0, abs=0.5)
+
+
+def test_released_damped_rod_settles_to_the_gravity_equilibrium_of_rod_solve():
+    params = RodParams(youngs_modulus=20.0)  # softer still, so the sag (0.27 mm) is well above the ringing
+    rod = PlanarRod(params)
+    sag = -solve(params, Loads(gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0]))).tip_position[1]
+    f1 = rod.modes()[0][0]
+    tr = simulate(rod, rod.equilibrium(math.radians(30.0)), 40 / f1, rod.retardation_for(0.1))
+    late = tr.t > tr.t[-1] - 2 / f1
+    assert np.ptp(tr.tip[late, 0]) < 0.01 * sag, "at rest"
+    assert -tr.tip[late, 0].mean() == pytest.approx(sag, rel=0.02)  # 10-element mesh vs RK4 shooting
+
+
+def test_experiment_energy_cli_writes_csv_summary_and_plots(tmp_path):
+    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
+    out = tmp_path / "energy"
+    proc = subprocess.run([sys.executable, "-m", "console.cli", "experiment", "energy", "--quick", "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = np.loadtxt(out / "energy-undamped.csv", delimiter=",", skiprows=1)
+    assert rows.shape[1] == 9 and rows[-1, 0] > rows[0, 0]
+    assert np.ptp(rows[:, 4]) < 1e-6 * rows[0, 1], "undamped total energy constant in the CSV"
+    summary = (out / "summary.md").read_text()
+    assert "relative energy error" in summary and "Euler–Bernoulli" in summary
+    from PySide6.QtGui import QImage
+
+    for name in ("energy-undamped", "energy-damped", "energy-total", "energy-error", "energy-tip"):
+        img = QImage(str(out / f"{name}.png"))
+        assert img.width() > 500
+        # non-blank: plenty of pixels differ from the white background
+        dark = sum(img.pixelColor(x, y).lightness() < 200 for x in range(0, img.width(), 7)
+                   for y in range(0, img.height(), 7))
+        assert dark > 100, name

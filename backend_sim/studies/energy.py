@@ -265,3 +265,40 @@ def _summary(results, und, dam, numbers, quick) -> str:
                   f"({50e-3 * s['f1_model_Hz']:.0f} periods) the undamped error is {s['relative_energy_error']:.1e}. "
                   "10 s at 19 GPa is 11 400 periods: about an hour of this integrator undamped, so the 10 s runs use E_eff."]
     return "\n".join(lines)
+
+
+def benchmark() -> dict:
+    """10 s of damped dynamics (the study's damped case) against two floors measured in the same run.
+
+    Floors: one static solve of backend_sim.rod.solve (drive + gravity), and explicit leapfrog on the same
+    discrete rod at its stability limit h = 2/ω_max, timed over 2000 steps and extrapolated to 10 s.
+    """
+    case = Case("damped", "E_eff, damped", EFFECTIVE_MODULUS, DAMPING_RATIO, 10.0)
+    r = run_case(case)
+    tr = r["trajectory"]
+    params = RodParams(youngs_modulus=EFFECTIVE_MODULUS)
+    t0 = time.perf_counter()
+    solve(params, Loads(bend=BEND, gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
+    static_s = time.perf_counter() - t0
+    rod = PlanarRod(params, ELEMENTS)
+    h = 2.0 / (2 * math.pi * rod.modes()[0][-1])
+    st = rod.equilibrium(BEND)
+    x, v = rod._pack(st.p, st.theta), np.zeros(3 * ELEMENTS)
+    n = 2000
+    t0 = time.perf_counter()
+    for _ in range(n):  # leapfrog (kick-drift), κ0 = 0 after release
+        st.p, st.theta = rod._unpack(x)
+        v -= h * rod.gradient(st) / rod._mass_diag
+        x = x + h * v
+    explicit_step_s = (time.perf_counter() - t0) / n
+    return {
+        "rod_dynamics_10s_damped_s": round(tr.wall_time, 2), "target_s": 30.0,
+        "modulus_N_per_mm2": EFFECTIVE_MODULUS, "damping_ratio": DAMPING_RATIO,
+        "steps": tr.steps, "newton_per_step": round(float(tr.newton_iterations.mean()), 2),
+        "dt_median_s": float(f"{np.median(np.diff(tr.t)):.3g}"),
+        "ms_per_step": round(tr.wall_time / tr.steps * 1e3, 3),
+        "relative_energy_left_at_10s": float(f"{r['fraction'][-1]:.3g}"),
+        "floor_static_solve_ms": round(static_s * 1e3, 2),
+        "floor_explicit_step_us": float(f"{h * 1e6:.3g}"),
+        "floor_explicit_10s_extrapolated_s": round(explicit_step_s * 10.0 / h, 1),
+    }

@@ -30,10 +30,14 @@ so each step dissipates exactly τ_r/h (ΔσᵀSΔσ h_s + Δκ²B D) ≥ 0: the
 fall, and rigid motions are not damped. With the same τ_r on all strains, linear modal damping
 is ζ_k = τ_r ω_k / 2 (stiffness-proportional), so τ_r is set from a first-mode damping ratio.
 
-Each step is a Newton solve with the exact Jacobian (3N unknowns, dense; N ≈ 10 keeps numpy's
-per-call overhead, not arithmetic, the cost). Implicit steps need only resolve the first bending
-mode (~20 steps per period); an explicit scheme is bounded by the axial wave crossing one element,
-h_s / √(E/ρ) ≈ 1 µs at the seed's E.
+Each step is a Newton solve with the exact Jacobian (3N unknowns, dense; at N = 10 numpy's call
+overhead, not arithmetic, is the cost), damped by a natural-monotonicity test. Steps are adaptive
+(`simulate`): releasing the drive is a step moment at the free end, which rings every mode down
+to the shear–rotation mode (√(αcGA/ρI), 250× the first mode), and the elements whip around far
+faster than the first mode swings. The step is kept to ~0.2 rad of element rotation: about 80
+steps per first-mode period undamped, growing to the
+cap (20 per period) once damping has removed the higher modes. An explicit scheme would be held to
+2/ω_max of the mesh for the whole run: ~1100 steps per period, 0.8 µs at the seed's E.
 
 Units: mm, s, tonne (so forces are N and energies N·mm = mJ); RodParams.density is kg/mm³.
 """
@@ -117,16 +121,15 @@ class PlanarRod:
         elem_dofs = np.stack([2 * e, 2 * e + 1, 2 * e + 2, 2 * e + 3, 2 * (N + 1) + e], axis=1)  # (N, 5)
         elem_flat = (elem_dofs.T[:, None, :] * n_all + elem_dofs.T[None, :, :]).ravel()  # matches (5, 5, N)
         j = 2 * (N + 1) + e  # joint j couples θ_{j−1} (or the clamp) and θ_j
-        jm = np.where(e == 0, j, j - 1)  # joint 0's "previous" angle is the clamp's; masked below
+        jm = np.where(e == 0, j, j - 1)  # joint 0's other side is the clamp frame: its entries are zeroed
         joint_dofs = np.stack([jm, j], axis=1)
         joint_flat = (joint_dofs[:, :, None] * n_all + joint_dofs[:, None, :]).ravel()
         joint_k = (self.bend_stiffness / self.joint_length)[:, None, None] * np.array([[1.0, -1.0], [-1.0, 1.0]])
         joint_k[0] = [[0, 0], [0, joint_k[0, 1, 1]]]  # the clamp side is not an unknown
         self._joint_weights = joint_k.ravel()  # ∂(bending moments)/∂θ1 per unit rate factor a
         self._assembly = np.concatenate([elem_flat, joint_flat])
-        self._weight = (self.node_mass[:, None] * self.gravity).T  # (2, N+1): −∇(gravitational energy)
+        self._weight = (self.node_mass[:, None] * self.gravity).T  # (2, N+1) node weights, −∇(gravitational energy)
         self._n_all = n_all
-        self._free = np.arange(2, n_all)
         self._scale = np.concatenate([np.full(2 * N, params.length), np.ones(N)])  # Newton update norm
         self._mass_diag = np.concatenate([np.repeat(self.node_mass[1:], 2), np.full(N, self.rotary_inertia)])
 

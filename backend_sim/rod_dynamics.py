@@ -115,117 +115,151 @@ class PlanarRod:
         self.joint_length = np.full(N, self.ds)
         self.joint_length[0] = self.ds / 2  # clamp frame to the first element's centre
         self.gravity = np.array([-gravity, 0.0])  # in-plane, −y
-        # Free unknowns: p[1:] (2N) then θ (N). Element e couples (p_e, p_{e+1}, θ_e).
-        n_all = 2 * (N + 1) + N
+        # Jacobian assembly: element e couples nodes e, e+1 and θ_e; joint j couples θ_{j−1}, θ_j.
+        # Entries that fall on the clamped node go to a discarded slot (index n²).
+        n = 3 * N
         e = np.arange(N)
-        elem_dofs = np.stack([2 * e, 2 * e + 1, 2 * e + 2, 2 * e + 3, 2 * (N + 1) + e], axis=1)  # (N, 5)
-        elem_flat = (elem_dofs.T[:, None, :] * n_all + elem_dofs.T[None, :, :]).ravel()  # matches (5, 5, N)
-        j = 2 * (N + 1) + e  # joint j couples θ_{j−1} (or the clamp) and θ_j
-        jm = np.where(e == 0, j, j - 1)  # joint 0's other side is the clamp frame: its entries are zeroed
-        joint_dofs = np.stack([jm, j], axis=1)
-        joint_flat = (joint_dofs[:, :, None] * n_all + joint_dofs[:, None, :]).ravel()
-        joint_k = (self.bend_stiffness / self.joint_length)[:, None, None] * np.array([[1.0, -1.0], [-1.0, 1.0]])
-        joint_k[0] = [[0, 0], [0, joint_k[0, 1, 1]]]  # the clamp side is not an unknown
-        self._joint_weights = joint_k.ravel()  # ∂(bending moments)/∂θ1 per unit rate factor a
-        self._assembly = np.concatenate([elem_flat, joint_flat])
-        self._weight = (self.node_mass[:, None] * self.gravity).T  # (2, N+1) node weights, −∇(gravitational energy)
-        self._n_all = n_all
+        clamped = -1
+        node_y, node_z = e - 1, N + e - 1  # node e's unknowns (node 0: clamped)
+        node_y[0] = node_z[0] = clamped
+        dofs = np.array([node_y, node_z, e, N + e, 2 * N + e])  # (y_e, z_e, y_{e+1}, z_{e+1}, θ_e) × N
+        # value of block entry (row, col) = factor × base[source] with base = (Dr_yy, Dr_yz, Dr_zy,
+        # Dr_zz, Dt_y, Dt_z, gr_y, gr_z, gt): ±Dr/h_s between nodes, ±Dt in the θ column, ±gr in the θ row
+        source = np.zeros((5, 5), dtype=int)
+        factor = np.zeros((5, 5))
+        for ra in range(2):
+            for rb in range(2):
+                for ca in range(2):
+                    for cb in range(2):
+                        source[2 * ra + rb, 2 * ca + cb] = 2 * rb + cb
+                        factor[2 * ra + rb, 2 * ca + cb] = (1 if ra == ca else -1) / self.ds
+            for rb in range(2):
+                source[2 * ra + rb, 4], factor[2 * ra + rb, 4] = 4 + rb, (1 if ra else -1)
+                source[4, 2 * ra + rb], factor[4, 2 * ra + rb] = 6 + rb, (1 if ra else -1)
+        source[4, 4], factor[4, 4] = 8, self.ds
+        self._block_source, self._block_factor = source.ravel(), factor.ravel()[:, None]
+        rows = np.repeat(dofs, 5, axis=0)  # (25, N)
+        cols = np.tile(dofs, (5, 1))
+        elem_flat = np.where((rows == clamped) | (cols == clamped), n * n, rows * n + cols)
+        th = 2 * N + e
+        th_prev = np.where(e == 0, clamped, th - 1)  # joint 0's other side is the clamp frame
+        jr = np.array([th_prev, th_prev, th, th])
+        jc = np.array([th_prev, th, th_prev, th])
+        joint_flat = np.where((jr == clamped) | (jc == clamped), n * n, jr * n + jc)
+        self._joint_weights = ((self.bend_stiffness / self.joint_length) * np.array([[1.0], [-1.0], [-1.0], [1.0]])).ravel()
+        self._assembly = np.concatenate([elem_flat.ravel(), joint_flat.ravel()])
+        self._weight = self.node_mass[1:] * self.gravity[:, None]  # (2, N): node weights = −∇(gravitational energy)
         self._scale = np.concatenate([np.full(2 * N, params.length), np.ones(N)])  # Newton update norm
-        self._mass_diag = np.concatenate([np.repeat(self.node_mass[1:], 2), np.full(N, self.rotary_inertia)])
+        self._mass_diag = np.concatenate([self.node_mass[1:], self.node_mass[1:], np.full(N, self.rotary_inertia)])
 
     # --- strains and energies -------------------------------------------------------------
     def strains(self, p: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = np.diff(p, axis=0) / self.ds
+        r = (p[1:] - p[:-1]) / self.ds
         c, s = np.cos(theta), np.sin(theta)
-        sigma = np.stack([c * r[:, 0] - s * r[:, 1], s * r[:, 0] + c * r[:, 1] - 1.0])  # (2, N): shear, axial
-        kappa = np.diff(theta, prepend=0.0) / self.joint_length
-        return sigma, kappa
+        sigma = np.array([c * r[:, 0] - s * r[:, 1], s * r[:, 0] + c * r[:, 1] - 1.0])  # (2, N): shear, axial
+        return sigma, self._curvatures(theta)
 
     def elastic_energy(self, p: np.ndarray, theta: np.ndarray, kappa0: float = 0.0) -> float:
         sigma, kappa = self.strains(p, theta)
-        return float(0.5 * self.ds * np.sum(sigma**2 * self.shear_axial[:, None])
-                     + 0.5 * self.bend_stiffness * np.sum((kappa - kappa0) ** 2 * self.joint_length))
+        return float(0.5 * self.ds * (sigma**2 * self.shear_axial[:, None]).sum()
+                     + 0.5 * self.bend_stiffness * ((kappa - kappa0) ** 2 * self.joint_length).sum())
 
     def gravitational_energy(self, p: np.ndarray) -> float:
-        return float(-np.sum(self.node_mass[1:, None] * p[1:] * self.gravity))
+        return float(-(self.node_mass[1:, None] * p[1:] * self.gravity).sum())
 
     def kinetic_energy(self, v: np.ndarray, omega: np.ndarray) -> float:
-        return float(0.5 * np.sum(self.node_mass[1:, None] * v[1:] ** 2) + 0.5 * self.rotary_inertia * np.sum(omega**2))
+        return float(0.5 * (self.node_mass[1:, None] * v[1:] ** 2).sum() + 0.5 * self.rotary_inertia * (omega**2).sum())
 
     def energy(self, st: State) -> dict:
         return {"elastic": self.elastic_energy(st.p, st.theta), "kinetic": self.kinetic_energy(st.v, st.omega),
                 "gravitational": self.gravitational_energy(st.p)}
 
     # --- the discrete gradient and its Jacobian -------------------------------------------
+    # Unknowns x = (y_1..y_N, z_1..z_N, θ_0..θ_{N−1}); the clamped node 0 is not among them.
+    # Written for few numpy calls: the arrays are tiny and call overhead is the whole cost.
     def _pack(self, p: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        return np.concatenate([p[1:].ravel(), theta])
+        return np.concatenate([p[1:, 0], p[1:, 1], theta])
 
     def _unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         N = self.elements
-        return np.vstack([np.zeros((1, 2)), x[: 2 * N].reshape(N, 2)]), x[2 * N:]
+        p = np.zeros((N + 1, 2))
+        p[1:] = x[: 2 * N].reshape(2, N).T
+        return p, x[2 * N:]
 
-    def _force(self, p0, th0, sig0, kap0, p1, th1, kappa0, k_rate, jacobian: bool):
-        """F(q0, q1) on the free unknowns and, with `jacobian`, ∂F/∂q1 (dense, free × free).
+    def _chords(self, x: np.ndarray) -> np.ndarray:
+        """r = (p_{e+1} − p_e)/h_s per element, (2, N)."""
+        pos = x[: 2 * self.elements].reshape(2, self.elements)
+        r = pos.copy()
+        r[:, 1:] -= pos[:, :-1]
+        return r / self.ds
 
-        k_rate = τ_r/h: the strain-rate part of the internal force is S·k_rate·Δσ. Written for
-        few numpy calls (the arrays are tiny; call overhead is the cost).
-        """
-        ds, S = self.ds, self.shear_axial[:, None]
-        r0 = (p0[1:] - p0[:-1]).T / ds  # (2, N): rows y, z
-        r1 = (p1[1:] - p1[:-1]).T / ds
-        ang = np.stack([th1, 0.5 * (th1 + th0), 0.5 * (th1 - th0)])  # θ1, mid m, half-increment ψ
+    def _curvatures(self, theta: np.ndarray) -> np.ndarray:
+        kappa = theta.copy()
+        kappa[1:] -= theta[:-1]
+        return kappa / self.joint_length
+
+    def _constants(self, x0: np.ndarray, kappa0: float, k_rate: float) -> tuple:
+        """What F(q0, ·) needs of q0. k_rate = τ_r/h: the internal force is S(σ̄ + k_rate Δσ)."""
+        N = self.elements
+        r0, th0 = self._chords(x0), x0[2 * N:]
+        c0, s0 = np.cos(th0), np.sin(th0)
+        sig0 = np.array([c0 * r0[0] - s0 * r0[1], s0 * r0[0] + c0 * r0[1] - 1.0])
+        n0 = self.shear_axial[:, None] * (0.5 - k_rate) * sig0
+        m0 = self.bend_stiffness * ((0.5 - k_rate) * self._curvatures(th0) - kappa0)
+        return r0, th0, n0, m0, 0.5 + k_rate
+
+    def _force(self, q0: tuple, x: np.ndarray, jacobian: bool):
+        """F(q0, q1) on the unknowns and, with `jacobian`, ∂F/∂q1 (dense)."""
+        N, ds = self.elements, self.ds
+        Sy, Sz = self.shear_axial
+        r0, th0, n0, m0, a = q0
+        r1, th1 = self._chords(x), x[2 * N:]
+        ang = np.concatenate([th1, 0.5 * (th1 + th0), 0.5 * (th1 - th0)])  # θ1, mid m, half-increment ψ
         cos, sin = np.cos(ang), np.sin(ang)
-        (c1, cm, cp), (s1, sm, sp) = cos, sin
-        sig1 = np.stack([c1 * r1[0] - s1 * r1[1], s1 * r1[0] + c1 * r1[1] - 1.0])  # (shear, axial)
-        n = S * (0.5 * (sig0 + sig1) + k_rate * (sig1 - sig0))  # body-frame internal force n̂
-        # Q(m) = [[cm, sm], [−sm, cm]] (columns d2, d3); Q'(m) = [[−sm, cm], [−cm, −sm]]
-        Qn = np.stack([cm * n[0] + sm * n[1], cm * n[1] - sm * n[0]])
-        Qpn = np.stack([cm * n[1] - sm * n[0], -cm * n[0] - sm * n[1]])
-        rb = 0.5 * (r0 + r1)
-        psi = ang[2]
-        sc = np.sinc(psi / np.pi)
-        n_glob = cp * Qn  # the discrete internal force, global frame (2, N)
-        rQpn = rb[0] * Qpn[0] + rb[1] * Qpn[1]
-        kap1 = np.diff(th1, prepend=0.0) / self.joint_length
-        moment = self.bend_stiffness * (0.5 * (kap0 + kap1) - kappa0 + k_rate * (kap1 - kap0))
-        f_pos = np.zeros((2, self.elements + 1))
-        f_pos[:, 1:] += n_glob
-        f_pos[:, :-1] -= n_glob
-        f_pos -= self._weight
+        c1, cm, cp = cos[:N], cos[N:2 * N], cos[2 * N:]
+        s1, sm, sp = sin[:N], sin[N:2 * N], sin[2 * N:]
+        psi = ang[2 * N:]
+        sig1y = c1 * r1[0] - s1 * r1[1]  # shear
+        sig1z = s1 * r1[0] + c1 * r1[1] - 1.0  # axial
+        ny = n0[0] + a * Sy * sig1y  # body-frame internal force n̂ = S(σ̄ + k_rate Δσ)
+        nz = n0[1] + a * Sz * sig1z
+        # Q(m) n̂ with Q(m) = [d2 d3] = [[cm, sm], [−sm, cm]]; Q'(m) n̂ = (Qn_z, −Qn_y)
+        Qn_y = cm * ny + sm * nz
+        Qn_z = cm * nz - sm * ny
+        rb_y, rb_z = 0.5 * (r0[0] + r1[0]), 0.5 * (r0[1] + r1[1])
+        at_rest = psi == 0.0
+        sc = sp / np.where(at_rest, 1.0, psi) + at_rest  # sin ψ / ψ (1 at ψ = 0)
+        rQpn = rb_y * Qn_z - rb_z * Qn_y  # r̄ᵀ Q'(m) n̂
+        # the discrete internal force cos ψ Q(m) n̂ pulls node e+1 and pushes node e; gravity
+        f = np.array([cp * Qn_y, cp * Qn_z])
+        f[:, :-1] -= f[:, 1:].copy()
+        f -= self._weight
+        moment = m0 + a * self.bend_stiffness * self._curvatures(th1)
         f_th = ds * sc * rQpn + moment
         f_th[:-1] -= moment[1:]
-        F = np.concatenate([f_pos[:, 1:].T.ravel(), f_th])
+        F = np.concatenate([f.ravel(), f_th])
         if not jacobian:
-            return F, sig1, kap1
-        a = 0.5 + k_rate  # ∂(σ̄ + k_rate Δσ)/∂σ1
-        # ∂n̂/∂r1 = a S Q1ᵀ (rows: n̂ component, cols: r component); ∂n̂/∂θ1 = a S Q1'ᵀ r1
-        dn_dr = a * S[:, :, None] * np.array([[c1, -s1], [s1, c1]])  # (2, 2, N)
-        dn_dt = a * S * np.stack([-s1 * r1[0] - c1 * r1[1], c1 * r1[0] - s1 * r1[1]])  # (2, N)
-        Qm = np.array([[cm, sm], [-sm, cm]])  # (2, 2, N)
-        Qpm = np.array([[-sm, cm], [-cm, -sm]])
-        Dr = cp * np.einsum("ikn,kjn->ijn", Qm, dn_dr)  # ∂ñ/∂r1
-        Dt = 0.5 * (cp * Qpn - sp * Qn) + cp * np.einsum("ikn,kn->in", Qm, dn_dt)  # ∂ñ/∂θ1
-        rQp = np.einsum("in,ikn->kn", rb, Qpm)  # r̄ᵀ Q'(m)
-        gr = sc * (0.5 * Qpn + np.einsum("kn,kjn->jn", rQp, dn_dr))  # ∂g/∂r1, g = sinc ψ r̄ᵀQ'(m) n̂
-        small = np.abs(psi) < 1e-4
-        psi_safe = np.where(small, 1.0, psi)
-        dsc = np.where(small, -psi / 3, (cp - sc) / psi_safe)  # d sinc/dψ
-        gt = 0.5 * dsc * rQpn + sc * (-0.5 * (rb[0] * Qn[0] + rb[1] * Qn[1]) + np.sum(rQp * dn_dt, axis=0))
-        blk = np.empty((5, 5, self.elements))  # rows/cols: p_e (2), p_{e+1} (2), θ_e
-        Dr_s = Dr / ds
-        blk[0:2, 0:2] = Dr_s
-        blk[0:2, 2:4] = -Dr_s
-        blk[2:4, 0:2] = -Dr_s
-        blk[2:4, 2:4] = Dr_s
-        blk[0:2, 4] = -Dt
-        blk[2:4, 4] = Dt
-        blk[4, 0:2] = -gr
-        blk[4, 2:4] = gr
-        blk[4, 4] = ds * gt
-        n_all = self._n_all
-        J = np.bincount(self._assembly, np.concatenate([blk.ravel(), a * self._joint_weights]),
-                        n_all * n_all).reshape(n_all, n_all)
-        return F, sig1, kap1, J[2:, 2:]
+            return F
+        # n̂ derivatives: ∂n̂/∂r1 = a S Q1ᵀ, ∂n̂/∂θ1 = a S Q1'ᵀ r1
+        ny_ry, ny_rz, nz_ry, nz_rz = a * Sy * c1, -a * Sy * s1, a * Sz * s1, a * Sz * c1
+        ny_t, nz_t = -a * Sy * (sig1z + 1.0), a * Sz * sig1y
+        # ñ = cos ψ Q(m) n̂: ∂/∂r1 (Dr) and ∂/∂θ1 (Dt)
+        Dr_yy, Dr_yz = cp * (cm * ny_ry + sm * nz_ry), cp * (cm * ny_rz + sm * nz_rz)
+        Dr_zy, Dr_zz = cp * (cm * nz_ry - sm * ny_ry), cp * (cm * nz_rz - sm * ny_rz)
+        Dt_y = 0.5 * (cp * Qn_z - sp * Qn_y) + cp * (cm * ny_t + sm * nz_t)
+        Dt_z = -0.5 * (cp * Qn_y + sp * Qn_z) + cp * (cm * nz_t - sm * ny_t)
+        # g = sinc ψ · r̄ᵀQ'(m) n̂ (θ-force per unit length): ∂/∂r1 (gr), ∂/∂θ1 (gt)
+        rQp_y, rQp_z = -rb_y * sm - rb_z * cm, rb_y * cm - rb_z * sm  # r̄ᵀ Q'(m)
+        gr_y = sc * (0.5 * Qn_z + rQp_y * ny_ry + rQp_z * nz_ry)
+        gr_z = sc * (-0.5 * Qn_y + rQp_y * ny_rz + rQp_z * nz_rz)
+        small = np.abs(psi) < 1e-3
+        dsc = np.where(small, -psi / 3, (cp - sc) / np.where(small, 1.0, psi))  # d(sin ψ/ψ)/dψ
+        gt = 0.5 * dsc * rQpn + sc * (-0.5 * (rb_y * Qn_y + rb_z * Qn_z) + rQp_y * ny_t + rQp_z * nz_t)
+        base = np.array([Dr_yy, Dr_yz, Dr_zy, Dr_zz, Dt_y, Dt_z, gr_y, gr_z, gt])
+        values = np.concatenate([(base[self._block_source] * self._block_factor).ravel(),
+                                 a * self._joint_weights])
+        n = 3 * N
+        return F, np.bincount(self._assembly, values, n * n + 1)[:-1].reshape(n, n)
 
     # --- statics, linear modes, one time step --------------------------------------------
     def straight(self) -> State:
@@ -247,9 +281,9 @@ class PlanarRod:
 
     def gradient(self, st: State, kappa0: float = 0.0, jacobian: bool = False):
         """∇V at `st` (and the Hessian): the discrete gradient at q0 = q1, where ∂F/∂q1 = ½ Hessian."""
-        sig, kap = self.strains(st.p, st.theta)
-        out = self._force(st.p, st.theta, sig, kap, st.p, st.theta, kappa0, 0.0, jacobian)
-        return (out[0], 2 * out[3]) if jacobian else out[0]
+        x = self._pack(st.p, st.theta)
+        out = self._force(self._constants(x, kappa0, 0.0), x, jacobian)
+        return (out[0], 2 * out[1]) if jacobian else out
 
     def equilibrium(self, bend: float = 0.0, tol: float = 1e-12, max_iter: int = 50) -> State:
         """Static equilibrium under the tendon drive (reference curvature bend/L) and gravity."""
@@ -278,17 +312,17 @@ class PlanarRod:
         """Kelvin–Voigt retardation time τ_r giving the first bending mode this damping ratio (ζ = τ_r ω / 2)."""
         return 2 * damping_ratio / (2 * math.pi * self.modes()[0][0])
 
-    def _predict(self, st: State, sig0: np.ndarray, dt: float) -> np.ndarray:
+    def _predict(self, st: State, dt: float) -> np.ndarray:
         """Guess q1: angles advanced by ω dt, nodes re-chained from them with the strains kept.
 
         Advancing nodes along straight lines would stretch the stiff elements by ~(ω dt)²/2 and
         send Newton far off; rotating the elements keeps the guess near the constraint manifold.
         """
+        sig0 = self.strains(st.p, st.theta)[0]
         th = st.theta + dt * st.omega
         c, s = np.cos(th), np.sin(th)
-        r = np.stack([c * sig0[0] + s * (1 + sig0[1]), -s * sig0[0] + c * (1 + sig0[1])], axis=1)
-        p = np.vstack([np.zeros((1, 2)), np.cumsum(r * self.ds, axis=0)])
-        return self._pack(p, th)
+        r = np.array([c * sig0[0] + s * (1 + sig0[1]), -s * sig0[0] + c * (1 + sig0[1])])
+        return np.concatenate([(r * self.ds).cumsum(axis=1).ravel(), th])
 
     def step(self, st: State, dt: float, retardation: float = 0.0, tol: float = 1e-7,
              max_iter: int = 40) -> tuple[State, int]:
@@ -301,23 +335,21 @@ class PlanarRod:
         """
         x0 = self._pack(st.p, st.theta)
         v0 = self._pack(st.v, st.omega)
-        sig0, kap0 = self.strains(st.p, st.theta)
         mass_term = 2.0 / dt**2 * self._mass_diag
-        k_rate = retardation / dt
-        idx = np.arange(x0.size)
+        target = x0 + dt * v0
+        q0 = self._constants(x0, 0.0, retardation / dt)
+        diagonal = np.arange(x0.size) * (x0.size + 1)
         scale = self._scale
 
-        def residual(x, jacobian):
-            p1, th1 = self._unpack(x)
-            out = self._force(st.p, st.theta, sig0, kap0, p1, th1, 0.0, k_rate, jacobian)
-            return (mass_term * (x - x0 - dt * v0) + out[0],) + ((out[3],) if jacobian else ())
+        def residual(x):
+            return mass_term * (x - target) + self._force(q0, x, False)
 
-        x = self._predict(st, sig0, dt)
+        x = self._predict(st, dt)
         for it in range(1, max_iter + 1):
-            R, J = residual(x, True)
-            J[idx, idx] += mass_term
-            dx = np.linalg.solve(J, R)
-            size = np.max(np.abs(dx) / scale)
+            F, J = self._force(q0, x, True)
+            J.flat[diagonal] += mass_term
+            dx = np.linalg.solve(J, mass_term * (x - target) + F)
+            size = (np.abs(dx) / scale).max()
             if size < tol:
                 x -= dx
                 break
@@ -327,7 +359,7 @@ class PlanarRod:
             lam = 1.0
             while lam > 1e-3:
                 trial = x - lam * dx
-                if np.max(np.abs(np.linalg.solve(J, residual(trial, False)[0])) / scale) <= (1 - lam / 4) * size:
+                if (np.abs(np.linalg.solve(J, residual(trial))) / scale).max() <= (1 - lam / 4) * size:
                     break
                 lam /= 2
             x = trial

@@ -26,9 +26,9 @@ def test_discrete_gradient_is_exact_and_its_jacobian_is_right():
     x0 = rod._pack(st.p, st.theta)
     x1 = x0 + rng.normal(size=x0.size) * np.r_[np.full(20, 0.5), np.full(10, 0.3)]  # a large, arbitrary step
     p1, th1 = rod._unpack(x1)
-    sig0, kap0 = rod.strains(st.p, st.theta)
-    F, _, _, J = rod._force(st.p, st.theta, sig0, kap0, p1, th1, 0.0, 0.3, True)
-    undamped = rod._force(st.p, st.theta, sig0, kap0, p1, th1, 0.0, 0.0, False)[0]
+    q0 = rod._constants(x0, 0.0, 0.3)  # with damping: k_rate = τ_r/h = 0.3
+    F, J = rod._force(q0, x1, True)
+    undamped = rod._force(rod._constants(x0, 0.0, 0.0), x1, False)
     dV = (rod.elastic_energy(p1, th1) + rod.gravitational_energy(p1)
           - rod.elastic_energy(st.p, st.theta) - rod.gravitational_energy(st.p))
     assert undamped @ (x1 - x0) == pytest.approx(dV, rel=1e-12)
@@ -37,9 +37,7 @@ def test_discrete_gradient_is_exact_and_its_jacobian_is_right():
     for i in range(x1.size):
         e = np.zeros(x1.size)
         e[i] = 1e-6
-        fa = rod._force(st.p, st.theta, sig0, kap0, *rod._unpack(x1 + e), 0.0, 0.3, False)[0]
-        fb = rod._force(st.p, st.theta, sig0, kap0, *rod._unpack(x1 - e), 0.0, 0.3, False)[0]
-        numeric[:, i] = (fa - fb) / 2e-6
+        numeric[:, i] = (rod._force(q0, x1 + e, False) - rod._force(q0, x1 - e, False)) / 2e-6
     assert np.abs(J - numeric).max() < 1e-7 * np.abs(J).max()
 
 

@@ -324,7 +324,7 @@ class PlanarRod:
         r = np.array([c * sig0[0] + s * (1 + sig0[1]), -s * sig0[0] + c * (1 + sig0[1])])
         return np.concatenate([(r * self.ds).cumsum(axis=1).ravel(), th])
 
-    def step(self, st: State, dt: float, retardation: float = 0.0, tol: float = 1e-7,
+    def step(self, st: State, dt: float, retardation: float = 0.0, tol: float = 1e-5,
              max_iter: int = 40) -> tuple[State, int]:
         """One discrete-gradient step of length dt (κ0 = 0: the drive is released).
 

@@ -64,8 +64,7 @@ def run_case(case: Case) -> dict:
     tr = simulate(rod, bent, case.duration, rod.retardation_for(case.damping_ratio))
     releasable = tr.total[0] - e_min
     out = {"case": case, "trajectory": tr, "e_min": e_min, "releasable": releasable, "f1_model": f1,
-           "f1_euler_bernoulli": euler_bernoulli_f1(params), "rest_tip": rest.tip, "rest_tip_angle": rest.theta,
-           "bent_tip": bent.tip}
+           "f1_euler_bernoulli": euler_bernoulli_f1(params), "bent": bent.p, "rest": rest.p}
     fraction = (tr.total - e_min) / releasable
     out["fraction"] = fraction
     out["drift"] = float(np.max(np.abs(tr.total - tr.total[0])) / releasable)
@@ -81,7 +80,7 @@ def run_case(case: Case) -> dict:
 def _decay(tr, fraction: np.ndarray, f1: float, zeta: float) -> dict:
     """Fitted energy decay rate, and log decrement / frequency from the tip's late small oscillations."""
     fit = (tr.t > 5 / f1) & (fraction > 1e-7)  # after five periods the more damped higher modes are gone
-    rate = -np.polyfit(tr.t[fit], np.log(fraction[fit]), 1)[0]
+    slope, intercept = np.polyfit(tr.t[fit], np.log(fraction[fit]), 1)
     # Small-amplitude window: from where the releasable energy is below 1e-3 (amplitude ~3 %).
     start = int(np.argmax(fraction < 1e-3))
     late = slice(start, None) if start > 0 else slice(len(tr.t) // 2, None)
@@ -90,8 +89,10 @@ def _decay(tr, fraction: np.ndarray, f1: float, zeta: float) -> dict:
     f_measured = (len(crossings) - 1) / (crossings[-1] - crossings[0]) if len(crossings) > 2 else float("nan")
     peaks = [np.max(angle[(t >= a) & (t < b)]) for a, b in zip(crossings[:-1], crossings[1:])]
     peaks = np.array([p for p in peaks if p > 0])
-    decrement = float(np.mean(np.log(peaks[:-1] / peaks[1:]))) if len(peaks) > 2 else float("nan")
-    return {"decay_rate": float(rate), "decay_rate_linear": 2 * zeta * 2 * math.pi * f1,
+    # δ = ln(A_k / A_{k+1}), fitted over all the cycles: single ratios are noisy, the peaks being
+    # sampled at the steps (20 per period)
+    decrement = float(-np.polyfit(np.arange(len(peaks)), np.log(peaks), 1)[0]) if len(peaks) > 2 else float("nan")
+    return {"decay_rate": float(-slope), "decay_amplitude": float(np.exp(intercept)), "decay_rate_linear": 2 * zeta * 2 * math.pi * f1,
             "log_decrement": decrement, "zeta_from_decrement": decrement / math.hypot(2 * math.pi, decrement),
             "f1_measured": float(f_measured),
             "fraction_at": {s: float(np.interp(s, tr.t, fraction)) for s in (0.01, 0.1, 1.0, 5.0, 10.0)
@@ -139,7 +140,8 @@ def run(quick: bool = False) -> Result:
                           r["trajectory"].steps, float(np.min(np.diff(r["trajectory"].t))),
                           float(np.max(np.diff(r["trajectory"].t))),
                           float(r["trajectory"].newton_iterations.mean()), r["trajectory"].wall_time,
-                          r["releasable"], r["drift"], r["f1_model"], r["f1_euler_bernoulli"]] for r in results]))
+                          r["releasable"], r["drift"] if r["case"].damping_ratio == 0 else "",
+                          r["f1_model"], r["f1_euler_bernoulli"]] for r in results]))
 
     figures = _figures(results, und, dam)
     numbers = _numbers(results, und, dam, wall)
@@ -158,11 +160,11 @@ def _figures(results, und, dam) -> list[Figure]:
     iu = _window(und, periods)
     id_ = _window(dam, min(td.t[-1], 2.0))
     figs = [
-        Figure("energy-undamped", f"Undamped, E = {und['case'].modulus:g} N/mm²: release at 130°, first 3 periods",
-               "time (s)", "energy (mJ)",
-               [Series("elastic", tu.t[iu], tu.elastic[iu]), Series("kinetic", tu.t[iu], tu.kinetic[iu]),
-                Series("gravitational (datum: clamp height)", tu.t[iu], tu.gravitational[iu]),
-                Series("total", tu.t[iu], tu.total[iu], color="k", width=3)], y_si_prefix=False),
+        Figure("energy-undamped", f"Undamped, E = {und['case'].modulus:g} N/mm²: release at 130°, first 3 periods "
+               "(the jitter: higher modes rung by the release)", "time (ms)", "energy (mJ)",
+               [Series("elastic", tu.t[iu] * 1e3, tu.elastic[iu]), Series("kinetic", tu.t[iu] * 1e3, tu.kinetic[iu]),
+                Series("gravitational (datum: clamp height)", tu.t[iu] * 1e3, tu.gravitational[iu]),
+                Series("total", tu.t[iu] * 1e3, tu.total[iu], color="k", width=3)], y_si_prefix=False),
         Figure("energy-damped", f"Damped (ζ1 = {DAMPING_RATIO:g}), E = {dam['case'].modulus:g} N/mm²: "
                "elastic ⇄ kinetic while the total decays (first 2 s)", "time (s)", "energy (mJ)",
                [Series("elastic", td.t[id_], td.elastic[id_], width=1),
@@ -171,12 +173,13 @@ def _figures(results, und, dam) -> list[Figure]:
                 Series("total", td.t[id_], td.total[id_], color="k", width=3)], y_si_prefix=False),
     ]
     ia, ib = _thin(len(tu.t)), _thin(len(td.t))
-    fit_rate = dam.get("decay_rate", float("nan"))
+    fit_rate, fit_amp = dam["decay_rate"], dam["decay_amplitude"]
     figs.append(Figure("energy-total", "Releasable energy (E − E_min)/(E(0) − E_min): constant undamped, "
                        "decaying damped", "time (s)", "fraction of the releasable energy",
                        [Series("undamped", tu.t[ia], und["fraction"][ia], width=3),
                         Series("damped", td.t[ib], dam["fraction"][ib], width=2),
-                        Series(f"exp(−{fit_rate:.2f} t), fitted", td.t[ib], np.exp(-fit_rate * td.t[ib]), width=1)],
+                        Series(f"{fit_amp:.2f}·exp(−{fit_rate:.2f} t), fitted after 5 periods", td.t[ib],
+                               fit_amp * np.exp(-fit_rate * td.t[ib]), width=1)],
                        y_si_prefix=False))
     err = []
     for r in results:
@@ -188,11 +191,13 @@ def _figures(results, und, dam) -> list[Figure]:
                        "time (first-mode periods)", "relative energy error", err))
     iu2, id2 = _window(und, 2 / und["f1_model"]), _window(dam, 2 / dam["f1_model"])
     il = slice(int(np.searchsorted(td.t, td.t[-1] - 2 / dam["f1_model"])), None)
-    figs.append(Figure("energy-tip", "Tip path: first 2 periods after release (undamped, damped), "
-                       "damped last 2 periods (at rest, sagging)", "z (mm)", "y (mm)",
-                       [Series("undamped", tu.tip[iu2, 1], tu.tip[iu2, 0], width=2),
-                        Series("damped", td.tip[id2, 1], td.tip[id2, 0], width=1),
-                        Series("damped, last 2 periods", td.tip[il, 1], td.tip[il, 0], kind="scatter", width=4)],
+    figs.append(Figure("energy-tip", "Tip path over the first 2 periods after release; rod bent at t = 0 and at rest",
+                       "z (mm)", "y (mm)",
+                       [Series("rod at t = 0 (drive + gravity)", und["bent"][:, 1], und["bent"][:, 0], color="k", width=3),
+                        Series("rod at rest (gravity)", und["rest"][:, 1], und["rest"][:, 0], color="#7f7f7f", width=3),
+                        Series("tip, undamped", tu.tip[iu2, 1], tu.tip[iu2, 0], width=2),
+                        Series("tip, damped", td.tip[id2, 1], td.tip[id2, 0], width=1),
+                        Series("tip, damped, last 2 periods", td.tip[il, 1], td.tip[il, 0], kind="scatter", width=4)],
                        equal_aspect=True, y_si_prefix=False))
     return figs
 
@@ -202,12 +207,14 @@ def _numbers(results, und, dam, wall) -> dict:
     for r in results:
         k, tr = r["case"].key, r["trajectory"]
         n[k] = {"modulus_N_per_mm2": r["case"].modulus, "duration_s": r["case"].duration,
-                "relative_energy_error": float(f"{r['drift']:.3g}"), "releasable_mJ": round(r["releasable"], 4),
+                "releasable_mJ": round(r["releasable"], 4),
                 "steps": tr.steps, "dt_max_s": float(f"{np.max(np.diff(tr.t)):.3g}"),
                 "dt_min_s": float(f"{np.min(np.diff(tr.t)):.3g}"),
                 "newton_per_step": round(float(tr.newton_iterations.mean()), 2), "wall_s": round(tr.wall_time, 1),
                 "f1_model_Hz": round(r["f1_model"], 2), "f1_euler_bernoulli_Hz": round(r["f1_euler_bernoulli"], 2)}
-        if r["case"].damping_ratio > 0:
+        if r["case"].damping_ratio == 0:
+            n[k]["relative_energy_error"] = float(f"{r['drift']:.3g}")
+        else:
             n[k].update({"max_energy_rise": float(f"{r['max_rise']:.2g}"),
                          "decay_rate_per_s": round(r["decay_rate"], 3),
                          "decay_rate_linear_per_s": round(r["decay_rate_linear"], 3),
@@ -222,7 +229,8 @@ def _summary(results, und, dam, numbers, quick) -> str:
         tr = r["trajectory"]
         return (f"| {r['case'].label} | {r['case'].duration:g} s | {tr.steps} | "
                 f"{np.min(np.diff(tr.t)) * 1e6:.1f}–{np.max(np.diff(tr.t)) * 1e6:.1f} µs | "
-                f"{tr.newton_iterations.mean():.2f} | {tr.wall_time:.1f} s | {r['drift']:.1e} |")
+                f"{tr.newton_iterations.mean():.2f} | {tr.wall_time:.1f} s | "
+                + (f"{r['drift']:.1e} |" if r["case"].damping_ratio == 0 else "— (decays) |"))
 
     tu = und["trajectory"]
     grav = tu.gravitational
@@ -246,7 +254,7 @@ def _summary(results, und, dam, numbers, quick) -> str:
         "",
         f"Damped (ζ1 = {DAMPING_RATIO:g}): releasable energy left "
         + ", ".join(f"{v:.3g} at {s:g} s" for s, v in dam["fraction_at"].items())
-        + f"; never rises (largest step-to-step rise {dam['max_rise']:.1e}). Fitted decay rate "
+        + f"; it never rises (largest step-to-step change {dam['max_rise']:.1e}). Fitted decay rate "
         f"{dam['decay_rate']:.3f} /s (linear first mode 2ζ1ω1 = {dam['decay_rate_linear']:.3f} /s); logarithmic "
         f"decrement of the late tip oscillation {dam['log_decrement']:.5f} (ζ = {dam['zeta_from_decrement']:.5f}).",
         "",

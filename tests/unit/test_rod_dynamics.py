@@ -47,8 +47,8 @@ def test_undamped_release_conserves_energy_to_1e3_of_the_releasable_energy():
     tr = simulate(rod, start, 0.03, 0.0)  # 2.5 first-mode periods, the violent part right after release
     assert tr.kinetic.max() > 0.9 * tr.elastic[0], "elastic energy really turned into kinetic"
     assert np.max(np.abs(tr.total - tr.total[0])) / releasable(rod, start) < 1e-3
-    # and far below the bound: the scheme conserves to the Newton tolerance, not to O(h²)
-    assert np.max(np.abs(tr.total - tr.total[0])) / releasable(rod, start) < 1e-9
+    # and far below it: the scheme conserves to the Newton tolerance (~1e-8 here), not to O((ωh)²)
+    assert np.max(np.abs(tr.total - tr.total[0])) / releasable(rod, start) < 1e-7
 
 
 def test_damped_energy_never_rises_and_decays_at_the_first_mode_rate():

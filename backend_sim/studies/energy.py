@@ -11,8 +11,8 @@ the *releasable* energy E(0) − E_min, where E_min is the energy of the rod at 
 state the damped rod settles to). That ratio does not depend on the datum.
 
 Two moduli. The seed's E = 19 GPa makes the first bending mode ring at 1.14 kHz, so 10 s is 11 400 periods
-of a rod whose 33 J of elastic energy throws its tip at ~200 m/s; the release also rings the higher and the
-shear modes, which the steps must follow. That is about an hour of this integrator for the undamped 10 s.
+of a rod whose 33 J of elastic energy (1.3 g of rod) moves it at ~200 m/s; the release also rings the higher
+and the shear modes, which the steps must follow: hours of this integrator for the undamped 10 s.
 The 10 s runs therefore use the effective modulus the force-map study identifies (E_eff ≈ 104 N/mm², first
 mode 84 Hz, 840 periods), and the seed's modulus is run over the first 50 ms (57 periods). Without gravity
 the motion is the same at both moduli on a clock scaled by √E; gravity holds 1e-5 (19 GPa) or 2e-3
@@ -33,7 +33,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from backend_sim.rod import Loads, RodParams, solve
-from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate
+from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate, tip_angle
 from backend_sim.studies.report import Figure, Result, Series, Table
 
 SEED_MODULUS = 19e3  # N/mm²
@@ -73,18 +73,18 @@ def run_case(case: Case) -> dict:
     ref = solve(params, Loads(bend=BEND, gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
     out["bent_tip_vs_rod_solve_mm"] = float(np.linalg.norm(bent.tip - ref.tip_position[1:]))
     if case.damping_ratio > 0:
-        out.update(_decay(tr, fraction, f1, case.damping_ratio))
+        out.update(_decay(tr, fraction, f1, case.damping_ratio, tip_angle(rest)))
     return out
 
 
-def _decay(tr, fraction: np.ndarray, f1: float, zeta: float) -> dict:
+def _decay(tr, fraction: np.ndarray, f1: float, zeta: float, rest_angle: float) -> dict:
     """Fitted energy decay rate, and log decrement / frequency from the tip's late small oscillations."""
     fit = (tr.t > 5 / f1) & (fraction > 1e-7)  # after five periods the more damped higher modes are gone
     slope, intercept = np.polyfit(tr.t[fit], np.log(fraction[fit]), 1)
     # Small-amplitude window: from where the releasable energy is below 1e-3 (amplitude ~3 %).
     start = int(np.argmax(fraction < 1e-3))
     late = slice(start, None) if start > 0 else slice(len(tr.t) // 2, None)
-    t, angle = tr.t[late], tr.tip_angle[late] - tr.tip_angle[-1]
+    t, angle = tr.t[late], tr.tip_angle[late] - rest_angle
     crossings = t[1:][(angle[:-1] < 0) & (angle[1:] >= 0)]
     f_measured = (len(crossings) - 1) / (crossings[-1] - crossings[0]) if len(crossings) > 2 else float("nan")
     peaks = [np.max(angle[(t >= a) & (t < b)]) for a, b in zip(crossings[:-1], crossings[1:])]
@@ -269,9 +269,11 @@ def _summary(results, und, dam, numbers, quick) -> str:
     ]
     if "19GPa-undamped" in numbers:
         s = numbers["19GPa-undamped"]
-        lines += ["", f"At the seed's 19 GPa the first mode is {s['f1_model_Hz']:.0f} Hz; over 50 ms "
-                  f"({50e-3 * s['f1_model_Hz']:.0f} periods) the undamped error is {s['relative_energy_error']:.1e}. "
-                  "10 s at 19 GPa is 11 400 periods: about an hour of this integrator undamped, so the 10 s runs use E_eff."]
+        span = s["duration_s"]
+        lines += ["", f"At the seed's 19 GPa the first mode is {s['f1_model_Hz']:.0f} Hz; over {span * 1e3:g} ms "
+                  f"({span * s['f1_model_Hz']:.0f} periods) the undamped error is {s['relative_energy_error']:.1e}. "
+                  f"10 s at 19 GPa is {10 * s['f1_model_Hz']:.0f} periods, ≈ {10 / span * s['wall_s'] / 3600:.1f} h "
+                  "of this integrator undamped at the rate measured here, so the 10 s runs use E_eff."]
     return "\n".join(lines)
 
 

@@ -92,8 +92,8 @@ def _decay(tr, fraction: np.ndarray, f1: float, zeta: float, rest_angle: float) 
     # δ = ln(A_k / A_{k+1}), fitted over all the cycles: single ratios are noisy, the peaks being
     # sampled at the steps (20 per period)
     decrement = float(-np.polyfit(np.arange(len(peaks)), np.log(peaks), 1)[0]) if len(peaks) > 2 else float("nan")
-    return {"decay_rate": float(-slope), "decay_amplitude": float(np.exp(intercept)), "decay_rate_linear": 2 * zeta * 2 * math.pi * f1,
-            "log_decrement": decrement, "zeta_from_decrement": decrement / math.hypot(2 * math.pi, decrement),
+    return {"decay_rate": float(-slope), "decay_amplitude": float(np.exp(intercept)),
+            "decay_rate_linear": 2 * zeta * 2 * math.pi * f1, "log_decrement": decrement, "zeta_from_decrement": decrement / math.hypot(2 * math.pi, decrement),
             "f1_measured": float(f_measured),
             "fraction_at": {s: float(np.interp(s, tr.t, fraction)) for s in (0.01, 0.1, 1.0, 5.0, 10.0)
                             if s <= tr.t[-1]}}

@@ -67,9 +67,6 @@ class State:
     def tip(self) -> np.ndarray:
         return self.p[-1]
 
-    def copy(self) -> "State":
-        return State(self.p.copy(), self.theta.copy(), self.v.copy(), self.omega.copy())
-
 
 @dataclass
 class Trajectory:
@@ -78,7 +75,7 @@ class Trajectory:
     kinetic: np.ndarray
     gravitational: np.ndarray  # datum: the clamp height (y = 0)
     tip: np.ndarray  # (K, 2) tip (y, z), mm
-    tip_angle: np.ndarray  # (K,) rad, last element
+    tip_angle: np.ndarray  # (K,) rad, the tip tangent (tip_angle())
     newton_iterations: np.ndarray  # (steps,)
     dt_max: float  # s, the step cap
     retardation: float  # τ_r, s
@@ -146,7 +143,8 @@ class PlanarRod:
         jr = np.array([th_prev, th_prev, th, th])
         jc = np.array([th_prev, th, th_prev, th])
         joint_flat = np.where((jr == clamped) | (jc == clamped), n * n, jr * n + jc)
-        self._joint_weights = ((self.bend_stiffness / self.joint_length) * np.array([[1.0], [-1.0], [-1.0], [1.0]])).ravel()
+        joint_signs = np.array([[1.0], [-1.0], [-1.0], [1.0]])
+        self._joint_weights = (self.bend_stiffness / self.joint_length * joint_signs).ravel()
         self._assembly = np.concatenate([elem_flat.ravel(), joint_flat.ravel()])
         self._weight = self.node_mass[1:] * self.gravity[:, None]  # (2, N): node weights = −∇(gravitational energy)
         self._scale = np.concatenate([np.full(2 * N, params.length), np.ones(N)])  # Newton update norm

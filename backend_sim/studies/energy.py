@@ -93,7 +93,8 @@ def _decay(tr, fraction: np.ndarray, f1: float, zeta: float, rest_angle: float) 
     # sampled at the steps (20 per period)
     decrement = float(-np.polyfit(np.arange(len(peaks)), np.log(peaks), 1)[0]) if len(peaks) > 2 else float("nan")
     return {"decay_rate": float(-slope), "decay_amplitude": float(np.exp(intercept)),
-            "decay_rate_linear": 2 * zeta * 2 * math.pi * f1, "log_decrement": decrement, "zeta_from_decrement": decrement / math.hypot(2 * math.pi, decrement),
+            "decay_rate_linear": 2 * zeta * 2 * math.pi * f1, "log_decrement": decrement,
+            "zeta_from_decrement": decrement / math.hypot(2 * math.pi, decrement),
             "f1_measured": float(f_measured),
             "fraction_at": {s: float(np.interp(s, tr.t, fraction)) for s in (0.01, 0.1, 1.0, 5.0, 10.0)
                             if s <= tr.t[-1]}}
@@ -193,7 +194,8 @@ def _figures(results, und, dam) -> list[Figure]:
     il = slice(int(np.searchsorted(td.t, td.t[-1] - 2 / dam["f1_model"])), None)
     figs.append(Figure("energy-tip", "Tip path over the first 2 periods after release; rod bent at t = 0 and at rest",
                        "z (mm)", "y (mm)",
-                       [Series("rod at t = 0 (drive + gravity)", und["bent"][:, 1], und["bent"][:, 0], color="k", width=3),
+                       [Series("rod at t = 0 (drive + gravity)", und["bent"][:, 1], und["bent"][:, 0], color="k",
+                               width=3),
                         Series("rod at rest (gravity)", und["rest"][:, 1], und["rest"][:, 0], color="#7f7f7f", width=3),
                         Series("tip, undamped", tu.tip[iu2, 1], tu.tip[iu2, 0], width=2),
                         Series("tip, damped", td.tip[id2, 1], td.tip[id2, 0], width=1),

@@ -88,9 +88,8 @@ def test_first_mode_frequency_matches_euler_bernoulli_within_the_shear_and_mesh_
 
 
 def test_static_states_match_the_shooting_solver():
-    gravity = Loads(gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0]))
     rod = PlanarRod(SOFT)
-    ref = solve(SOFT, Loads(bend=BEND, gravity=gravity.gravity))
+    ref = solve(SOFT, Loads(bend=BEND, gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
     assert np.linalg.norm(rod.equilibrium(BEND).tip - ref.tip_position[1:]) < 0.005 * SOFT.length
     assert math.degrees(tip_angle(rod.equilibrium(BEND))) == pytest.approx(130.0, abs=0.5)
 

@@ -303,9 +303,11 @@ class Camera:
         d = self._rays.T  # (P, 3) view
         bgr = np.zeros((len(tr.t), 3), np.float32)
         hit = (tr.kind == CONE) | (tr.kind == SPHERE)
-        albedo, irradiance, cos_inc = self._wall(self._rays[:, hit], tr.t[hit], tr.kind[hit], tr.shape[hit], o, R)
-        gain = self._auto_exposure(irradiance)
-        bgr[hit] = _tone(albedo, gain * irradiance, cos_inc)
+        gain = self.exposure
+        if hit.any():
+            albedo, irradiance, cos_inc = self._wall(self._rays[:, hit], tr.t[hit], tr.kind[hit], tr.shape[hit], o, R)
+            gain = self._auto_exposure(irradiance)
+            bgr[hit] = _tone(albedo, gain * irradiance, cos_inc)
         self._shade_nodule(d, tr.t, hit | (tr.kind == OPEN), o, R, gain, bgr)
         if forceps_protrusion_mm > 0.0:
             self._shade_forceps(d, tr.t, forceps_protrusion_mm, jaw_opening_mm, gain, bgr)

@@ -1,0 +1,167 @@
+"""The camera renderer: geometry against the phantom's lumen, what the image shows where, and its errors."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from backend_sim.camera import CONE, SPHERE, OUTSIDE, Camera, _pose, encode_jpeg, view_along
+from console.airway import Airway, Nodule
+
+ANTERIOR = np.array([0.0, 1.0, 0.0])
+DOWN = np.array([0.0, 0.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def airway():
+    return Airway.load()
+
+
+@pytest.fixture(scope="module")
+def cam(airway):
+    return Camera(airway)
+
+
+def carina_view(airway):
+    node = airway.branch("trachea").points[-1]
+    return node - 15.0 * DOWN, DOWN, ANTERIOR
+
+
+def gray(img):
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(float)
+
+
+def window(img, xy, half=6):
+    x, y = int(round(xy[0])), int(round(xy[1]))
+    return gray(img)[y - half: y + half + 1, x - half: x + half + 1].mean()
+
+
+def opening_pixels(cam, airway, pose):
+    """Where a point 20 mm down each main bronchus projects: inside its dark opening."""
+    node = airway.branch("trachea").points[-1]
+    return {n: cam.project(*pose, node + 20.0 * airway.branch(n).direction) for n in ("RMB", "LMB")}
+
+
+def test_frames_are_deterministic_and_sized(airway, cam):
+    pose = carina_view(airway)
+    a = cam.render(*pose)
+    assert a.shape == (400, 400, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, cam.render(*pose))
+    assert np.array_equal(a, Camera(airway).render(*pose))
+
+
+def test_frames_change_as_the_tip_moves_and_turns(airway, cam):
+    p, d, u = carina_view(airway)
+    a = cam.render(p, d, u)
+    moved = cam.render(p + 3.0 * DOWN, d, u)
+    turned = cam.render(p, d + np.array([0.2, 0.0, 0.0]), u)
+    assert np.abs(a.astype(int) - moved).mean() > 3
+    assert np.abs(a.astype(int) - turned).mean() > 3
+
+
+def test_wall_hits_lie_on_the_phantom_lumen_boundary(airway, cam):
+    # Just before the hit the ray is inside the lumen (Airway.inside), just after it is not.
+    for pose in (carina_view(airway), view_along(airway, "RMB", 8.0), view_along(airway, "RB2", 3.0)):
+        o, R = _pose(*pose)
+        tr = cam._trace(o, R)
+        hit = (tr.kind == CONE) | (tr.kind == SPHERE)
+        rays = cam._rays.T[hit] @ R.T
+        before = airway.inside(o + rays * (tr.t[hit, None] - 0.05))
+        after = airway.inside(o + rays * (tr.t[hit, None] + 0.05))
+        assert hit.mean() > 0.9
+        assert before.mean() > 0.999 and (~after).mean() > 0.999
+
+
+def test_main_bronchi_openings_are_dark_where_their_directions_point(airway, cam):
+    pose = carina_view(airway)
+    img = cam.render(*pose)
+    openings = opening_pixels(cam, airway, pose)
+    # Patient's right on the image's right with anterior up, looking caudally.
+    assert openings["RMB"][0] > 200 > openings["LMB"][0]
+    yy, xx = np.mgrid[0:400, 0:400]
+    rho = np.hypot(xx - 199.5, yy - 199.5) / 200
+    ring = gray(img)[(rho > 0.8) & (rho < 0.9)].mean()  # the near tracheal wall
+    for name, xy in openings.items():
+        assert window(img, xy) < 0.5 * ring, name
+
+
+def test_rolling_the_camera_rotates_the_image(airway, cam):
+    p, d, u = carina_view(airway)
+    right = np.cross(d, u)
+    a = cam.render(p, d, u)
+    rolled = cam.render(p, d, right)  # what was on the right is now at the top
+    assert np.abs(np.rot90(a).astype(int) - rolled).mean() < 2.0
+    assert np.abs(a.astype(int) - rolled).mean() > 10
+    for name, xy in opening_pixels(cam, airway, (p, d, right)).items():
+        assert window(rolled, xy) < window(a, xy) - 20, name  # the opening moved there
+
+
+def test_forceps_show_only_when_protruding_and_enter_lower_right(airway, cam):
+    pose = view_along(airway, "BI", 4.0)
+    bare = cam.render(*pose)
+    assert np.array_equal(bare, cam.render(*pose, forceps_protrusion_mm=0.0, jaw_opening_mm=10.0))
+    out = cam.render(*pose, forceps_protrusion_mm=8.0)
+    changed = np.abs(out.astype(int) - bare).sum(axis=2) > 30
+    assert changed.mean() > 0.01
+    ys, xs = np.nonzero(changed)
+    assert xs.mean() > 220 and ys.mean() > 220
+    opened = cam.render(*pose, forceps_protrusion_mm=8.0, jaw_opening_mm=15.0)
+    assert np.abs(opened.astype(int) - out).sum(axis=2).max() > 100
+
+
+def test_lens_maps_the_axis_to_the_centre_and_the_half_fov_to_the_rim(airway, cam):
+    p, d, u = carina_view(airway)
+    assert np.allclose(cam.project(p, d, u, p + 10 * d), [200, 200])
+    off = math.radians(59.9)  # toward the image's top: along up
+    xy = cam.project(p, d, u, p + 10 * (math.cos(off) * d + math.sin(off) * u))
+    assert np.allclose(xy, [200, 200 - 200 * 59.9 / 60], atol=0.01)  # equidistant: radius ∝ angle
+    assert np.isnan(cam.project(p, d, u, p - d)).all()
+
+
+def test_lens_against_the_wall_is_a_red_out(airway, cam):
+    o, R = _pose(np.array([12.0, 0.0, 60.0]), DOWN, ANTERIOR)  # the trachea is 9 mm in radius
+    assert (cam._trace(o, R).kind == OUTSIDE).all()
+    img = cam.render(np.array([12.0, 0.0, 60.0]), DOWN, ANTERIOR)
+    centre = img[200, 200].astype(int)
+    assert centre[2] > 2 * centre[1]
+
+
+def test_nodule_is_seen_down_the_airway_that_ends_in_it(airway, cam):
+    b = airway.branch(airway.nodule.branch)
+    pose = (b.point_at(b.length - 6.0), b.direction, ANTERIOR)
+    x, y = np.round(cam.project(*pose, airway.nodule.center)).astype(int)
+    img = cam.render(*pose)
+    elsewhere = Nodule(airway.nodule.center + np.array([0.0, 0.0, 200.0]), airway.nodule.radius, b.id)
+    without = Camera(Airway(airway.branches, elsewhere)).render(*pose)
+    assert window(img, (x, y), 4) > window(without, (x, y), 4) + 60  # the airway's open end is dark
+    blue, green, red = img[y, x].astype(int)
+    assert blue > 0.8 * red  # pale grey-white, not mucosa red
+
+
+def test_jpeg_round_trip(airway, cam):
+    img = cam.render(*carina_view(airway))
+    jpeg = encode_jpeg(img, quality=80)
+    assert jpeg[:2] == b"\xff\xd8"
+    back = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert back.shape == img.shape
+    assert np.abs(back.astype(int) - img).mean() < 4
+
+
+@pytest.mark.parametrize("position, direction, up, message", [
+    ((0, 0, 60), (0, 0, 0), (0, 1, 0), "direction must not be zero"),
+    ((0, 0, 60), (0, 0, 1), (0, 0, 2), "not parallel to direction"),
+    ((0, 0, 60), (0, 0, 1), (0, 0, 0), "not parallel to direction"),
+    ((0, math.nan, 60), (0, 0, 1), (0, 1, 0), "position must be 3 finite numbers"),
+    ((0, 0), (0, 0, 1), (0, 1, 0), "position must be 3 finite numbers"),
+])
+def test_bad_poses_are_refused_clearly(cam, position, direction, up, message):
+    with pytest.raises(ValueError, match=message):
+        cam.render(position, direction, up)
+
+
+def test_bad_camera_settings_are_refused(airway):
+    with pytest.raises(ValueError, match="fov_deg"):
+        Camera(airway, fov_deg=180)
+    with pytest.raises(ValueError, match="distortion"):
+        Camera(airway, distortion=1.5)

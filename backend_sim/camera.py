@@ -41,6 +41,7 @@ JAW_LENGTH_MM = 2.5
 JAW_STROKE_MM = 15.0  # the jaw drive's stroke (docs/protocol.md) ...
 JAW_FULL_OPEN_DEG = 45.0  # ... opens each jaw by up to this much
 RED_OUT_BGR = (40, 55, 170)  # the lens pressed against the mucosa
+DEPTH_RADII = 12.0  # how far to model the tree, in lumen radii at the camera (see Camera._nearby)
 AGC_TARGET = 1.0  # exposure (before the albedo) of the brightest tenth of the wall
 
 
@@ -60,7 +61,7 @@ class Camera:
     """Renders (height, width, 3) uint8 BGR frames of the airway seen from a tip pose."""
 
     def __init__(self, airway: Airway, width: int = 400, height: int = 400, fov_deg: float = 120.0,
-                 distortion: float = 1.0, internal: int = 200, depth_mm: float = 70.0,
+                 distortion: float = 1.0, internal: int = 160, depth_mm: float = 70.0,
                  exposure: float = 60.0, seed: int = 7):
         if not (0.0 < fov_deg < 180.0):
             raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
@@ -156,15 +157,17 @@ class Camera:
         self._ringed = np.array([b.kind in ("trachea", "main") for b in bs])
 
     def _nearby(self, position: np.ndarray) -> tuple[int, set[int]]:
-        """The branch the camera is in, and every branch that starts within depth_mm of the camera
-        along the tree (up and down)."""
+        """The branch the camera is in, and every branch that starts within reach of the camera along
+        the tree (up and down): depth_mm, or less in a narrow airway, where walls beyond DEPTH_RADII
+        lumen radii get under 1/DEPTH_RADII² of the near wall's light and show black anyway."""
         near = self.airway.nearest(position)
         here, s = int(near.branch), float(near.s)
+        depth = min(self.depth_mm, DEPTH_RADII * float(near.radius))
         bs = self.airway.branches
         reach = {here}
 
         def down(b: int, start: float):
-            if start <= self.depth_mm:
+            if start <= depth:
                 reach.add(b)
                 for c in bs[b].children:
                     down(c, start + self._len[b])
@@ -172,7 +175,7 @@ class Camera:
         for c in bs[here].children:
             down(c, self._len[here] - s)
         child, to_joint = here, s  # up the tree: the division at child's start is to_joint away
-        while bs[child].parent is not None and to_joint <= self.depth_mm:
+        while bs[child].parent is not None and to_joint <= depth:
             p = bs[child].parent
             reach.add(p)
             for sibling in bs[p].children:
@@ -245,7 +248,7 @@ class Camera:
         mc = len(cones)
         a, u = frame["a"][cones], frame["u"][cones]
         c = frame["end"][spheres]
-        prod = np.concatenate([u, -a, c]) @ d  # d·u, d·(o − a), d·c
+        prod = _times_rays(np.concatenate([u, -a, c]), d)  # d·u, d·(o − a), d·c
         du, dw, dc = prod[:mc], prod[mc:2 * mc], prod[2 * mc:]
         col = lambda x: np.asarray(x, np.float32)[:, None]
         h0 = col(-np.einsum("ij,ij->i", a, u))
@@ -371,7 +374,7 @@ class Camera:
         c = ((nod.center - o) @ R).astype(np.float32)
         if np.linalg.norm(c) - nod.radius > self.depth_mm:
             return
-        dc = d @ c
+        dc = _ray_dot(d, c)
         disc = dc * dc - (c @ c - nod.radius ** 2)
         t_hit = dc - np.sqrt(np.maximum(disc, 0.0))
         seen = reached & (disc > 0) & (t_hit > 0) & (t_hit < t_exit + 0.5)
@@ -431,6 +434,18 @@ def _pose(position, direction, up) -> tuple[np.ndarray, np.ndarray]:
     return o, np.column_stack([right, -u_perp, d])
 
 
+def _times_rays(vectors: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """vectors (m, 3) · rays (3, n) -> (m, n), written out: a product with an inner size of 3 gains
+    nothing from BLAS, and OpenBLAS's threads made frames 3x slower now and then on a busy machine."""
+    v = vectors.astype(np.float32)
+    return v[:, 0:1] * d[0] + v[:, 1:2] * d[1] + v[:, 2:3] * d[2]
+
+
+def _ray_dot(d: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rows of d (n, 3) · one vector, written out for the same reason."""
+    return d[:, 0] * v[0] + d[:, 1] * v[1] + d[:, 2] * v[2]
+
+
 def _tone(albedo, energy, cos_inc, shine: float = 0.45, sharpness: float = 60):
     """Display colour: light on the surface, 1 − e^−E (a soft shoulder instead of clipping), display
     gamma, plus a specular glint where the surface faces the lens (wet mucosa, polished steel)."""
@@ -444,22 +459,22 @@ def _capsule_entry(d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.float32):
     axis = b - a
     length = float(np.linalg.norm(axis))
     u = axis / length
-    du = d @ u
+    du = _ray_dot(d, u)
     A = np.maximum(1 - du * du, 1e-9)
     w0 = -a
-    B = d @ w0 - du * (w0 @ u)
+    B = _ray_dot(d, w0) - du * (w0 @ u)
     C = w0 @ w0 - (w0 @ u) ** 2 - r * r
     disc = B * B - A * C
     t = np.where(disc > 0, (-B - np.sqrt(np.maximum(disc, 0))) / A, np.inf)
     h = (w0 @ u) + t * du
     t = np.where((h >= 0) & (h <= length) & (t > 0), t, np.inf)
     for centre in (a, b):
-        dc = d @ centre
+        dc = _ray_dot(d, centre)
         disc = dc * dc - (centre @ centre - r * r)
         ts = np.where(disc > 0, dc - np.sqrt(np.maximum(disc, 0)), np.inf)
         t = np.minimum(t, np.where(ts > 0, ts, np.inf))
     p = d * np.where(np.isfinite(t), t, 0)[:, None]
-    h = np.clip((p - a) @ u, 0, length)
+    h = np.clip(_ray_dot(p - a, u), 0, length)
     n = p - (a + h[:, None] * u)
     return t.astype(np.float32), n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
 

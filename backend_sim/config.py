@@ -47,6 +47,19 @@ class RodConfig:
 
 
 @dataclass(frozen=True)
+class CameraConfig:
+    """The bronchoscope camera (backend_sim.camera), rendered from the tip pose in its own process."""
+
+    width: int
+    height: int
+    fps: float
+    fov_deg: float
+    jpeg_quality: int
+    entry_z: float  # mm: airway-frame z of the bending section's base at axial 0 (the scope enters the trachea)
+    channel_length: float  # mm of forceps delivery before the forceps leaves the working channel
+
+
+@dataclass(frozen=True)
 class SimConfig:
     robot_id: str
     listen: str
@@ -61,6 +74,7 @@ class SimConfig:
     coil_turns_at_max: float
     axes: dict[str, AxisConfig]
     rod: RodConfig
+    camera: CameraConfig
 
     @classmethod
     def load(cls, override_file: str | Path | None = None, **overrides) -> "SimConfig":
@@ -88,6 +102,13 @@ class SimConfig:
         if not 0 < rod.force_warning <= rod.force_limit:
             raise ConfigError("rod: need 0 < force_warning <= force_limit")
         raw["rod"] = rod
+        camera = CameraConfig(**raw["camera"])
+        for key in ("width", "height", "fps", "fov_deg", "channel_length"):
+            if getattr(camera, key) <= 0:
+                raise ConfigError(f"camera.{key} must be > 0")
+        if not 1 <= camera.jpeg_quality <= 100:
+            raise ConfigError("camera.jpeg_quality must be in 1..100")
+        raw["camera"] = camera
         for key in ("loop_hz", "telemetry_hz", "status_hz", "watchdog_ms", "estop_decel_factor"):
             if raw[key] <= 0:
                 raise ConfigError(f"{key} must be > 0")

@@ -135,6 +135,8 @@ class SimServer:
         joints_pub = session.declare_publisher(k.joints, congestion_control=zenoh.CongestionControl.DROP, express=True)
         status_pub = session.declare_publisher(k.status, express=True)
         tip_pub = session.declare_publisher(k.tip, congestion_control=zenoh.CongestionControl.DROP, express=True)
+        camera_pub = session.declare_publisher(k.camera, congestion_control=zenoh.CongestionControl.DROP,
+                                               express=True)
         declared = [
             session.declare_subscriber(k.sim_contact, self._on_contact),
             session.declare_subscriber(k.jog, self._on_command(p.Jog, k.jog)),
@@ -156,9 +158,13 @@ class SimServer:
         next_tick = last_tick = time.monotonic()
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
-        tip_seq = 0
-        rod = _RodWorker(self.cfg.rod)
-        next_rod = time.monotonic()
+        tip_seq = frame_seq = 0
+        rod = _Worker("rod-model", _rod_handler, self.cfg.rod)
+        cam_cfg = self.cfg.camera
+        camera = _Worker("camera", _camera_handler, cam_cfg)
+        entry = np.array([0.0, 0.0, cam_cfg.entry_z])  # robot frame → airway frame (until the lumen model)
+        next_rod = next_frame = time.monotonic()
+        last_tip = None
         try:
             while not self._stop.is_set():
                 self._wake.clear()
@@ -190,6 +196,7 @@ class SimServer:
                     next_rod = max(next_rod + 1.0 / self.cfg.rod.rate_hz, now)
                 tip = rod.answer()
                 if tip is not None:
+                    last_tip = tip
                     tip_seq += 1
                     c.set_contact_force(tip.force)
                     tip_pub.put(p.encode(p.TipState(
@@ -197,6 +204,18 @@ class SimServer:
                         direction=tip.direction.tolist(), bend=tip.bend_deg, contact_force=tip.contact_force.tolist(),
                         force=tip.force, deflection=tip.deflection, solve_ms=tip.solve_ms,
                         shape=np.round(tip.shape, 4).tolist())))
+                if camera.idle and last_tip is not None and now >= next_frame:
+                    axes = c.axes
+                    protrusion = max(0.0, axes["forceps"].measured - cam_cfg.channel_length)
+                    camera.ask(last_tip.position + entry, last_tip.direction, last_tip.up, protrusion,
+                               axes["jaw"].measured)
+                    next_frame = max(next_frame + 1.0 / cam_cfg.fps, now)
+                frame = camera.answer()
+                if frame is not None:
+                    frame_seq += 1
+                    camera_pub.put(p.encode(p.CameraFrame(v=p.PROTOCOL_VERSION, seq=frame_seq, stamp=frame[0],
+                                                          width=cam_cfg.width, height=cam_cfg.height,
+                                                          jpeg=frame[1])))
                 status_due = now >= next_status
                 if status_due or c.status_changed:
                     if n_periods > 10:
@@ -210,39 +229,58 @@ class SimServer:
                     self._wake.wait(delay)
         finally:
             rod.close()
+            camera.close()
             token.undeclare()
             for d in declared:
                 d.undeclare()
             joints_pub.undeclare()
             status_pub.undeclare()
             tip_pub.undeclare()
+            camera_pub.undeclare()
             log.info("simulated robot %r stopped", self.cfg.robot_id)
 
 
-def _rod_process(conn, cfg) -> None:
-    """The rod model in a process of its own: a solve holds the GIL for milliseconds, which on a thread
-    stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms (measured). Answers the newest request."""
-    model = TipModel(cfg)
+def _rod_handler(cfg):
+    return TipModel(cfg).sample
+
+
+def _camera_handler(cfg):
+    from backend_sim.camera import Camera, encode_jpeg
+    from console.airway import Airway
+
+    camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg)
+
+    def frame(position, direction, up, protrusion_mm, jaw_mm):
+        stamp = time.time()  # capture: the render starts from this pose
+        return stamp, encode_jpeg(camera.render(position, direction, up, protrusion_mm, jaw_mm), cfg.jpeg_quality)
+    return frame
+
+
+def _worker_process(conn, make_handler, cfg) -> None:
+    """A model in a process of its own, answering the newest request: a rod solve or a frame holds the
+    GIL for milliseconds, which on a thread stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms
+    (measured)."""
+    handle = make_handler(cfg)
     while True:
         try:
             request = conn.recv()
             while conn.poll():
                 request = conn.recv()
-            conn.send(model.sample(*request))
+            conn.send(handle(*request))
         except (EOFError, OSError, KeyboardInterrupt):  # the simulator is gone
             return
-        except Exception:  # a model failure must not stop the robot: no answer, the last shape stays
-            logging.getLogger("backend_sim.rod").exception("rod model failed")
+        except Exception:  # a model failure must not stop the robot: no answer this time
+            logging.getLogger("backend_sim.worker").exception("%s failed", make_handler.__name__)
             conn.send(None)
 
 
-class _RodWorker:
-    """The loop's side of the rod process: one request in flight, polled without blocking."""
+class _Worker:
+    """The loop's side of a model process: one request in flight, polled without blocking."""
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, name: str, make_handler, cfg) -> None:
         ctx = multiprocessing.get_context("spawn")  # the same on Linux, Windows and frozen
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_rod_process, args=(child, cfg), daemon=True, name="rod-model")
+        self._proc = ctx.Process(target=_worker_process, args=(child, make_handler, cfg), daemon=True, name=name)
         self._proc.start()
         child.close()
         self.idle = True

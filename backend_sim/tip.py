@@ -27,6 +27,7 @@ def _rz(alpha: float) -> np.ndarray:
 class TipSample:
     position: np.ndarray  # mm, robot frame
     direction: np.ndarray  # unit tangent, robot frame
+    up: np.ndarray  # unit, ⟂ direction: the bend's side of the tip (the camera's image top)
     bend_deg: float
     contact_force: np.ndarray  # N, robot frame
     force: float  # N
@@ -62,9 +63,10 @@ class TipModel:
             if np.any(F):
                 at = self.params.length if contact_at < 0 else min(contact_at, self.params.length)
                 loaded = self._solve("loaded", Loads(gravity=gravity, bend=beta, point_forces=[(at, Rz.T @ F)]))
-            self._cache = (inputs, Rz @ free.tip_position, loaded.p @ Rz.T, Rz @ loaded.tip_frame[:, 2])
-        _, free_tip, shape, direction = self._cache
+            self._cache = (inputs, Rz @ free.tip_position, loaded.p @ Rz.T, Rz @ loaded.tip_frame[:, 2],
+                           Rz @ loaded.tip_frame[:, 1])
+        _, free_tip, shape, direction, up = self._cache
         base = np.array([0.0, 0.0, axial])
-        return TipSample(position=shape[-1] + base, direction=direction, bend_deg=bend_deg, contact_force=F,
+        return TipSample(position=shape[-1] + base, direction=direction, up=up, bend_deg=bend_deg, contact_force=F,
                          force=float(np.linalg.norm(F)), deflection=float(np.linalg.norm(shape[-1] - free_tip)),
                          solve_ms=(time.perf_counter() - t0) * 1e3, shape=shape + base)

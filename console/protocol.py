@@ -91,6 +91,10 @@ class Keys:
         return f"{self.prefix}/state/tip"
 
     @property
+    def camera(self) -> str:
+        return f"{self.prefix}/state/camera"
+
+    @property
     def sim_contact(self) -> str:  # simulator only: the contact force to load the rod model with
         return f"{self.prefix}/sim/contact"
 
@@ -230,6 +234,17 @@ class TipState(msgspec.Struct):
     deflection: float  # tip displacement the contact force causes, mm
     solve_ms: float  # time the model took for this sample
     shape: list[list[float]] = []  # the section's centerline base → tip, mm, robot frame
+
+
+class CameraFrame(msgspec.Struct):
+    """One bronchoscope video frame."""
+
+    v: int
+    seq: int  # frame number
+    stamp: float  # capture time, slave clock, UNIX seconds
+    width: int
+    height: int
+    jpeg: bytes
 
 
 class Contact(msgspec.Struct):

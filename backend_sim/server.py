@@ -38,8 +38,9 @@ class SimServer:
             v=p.PROTOCOL_VERSION, robot_id=cfg.robot_id, software=SOFTWARE,
             axes=[self.limits[n] for n in p.AXES], telemetry_hz=cfg.telemetry_hz,
             watchdog_ms=cfg.watchdog_ms, max_validity_ms=p.MAX_JOG_VALIDITY_MS,
-            coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop", "tip"],
+            coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop", "tip", "camera"],
             force_warning=cfg.rod.force_warning, force_limit=cfg.rod.force_limit,
+            channel_length=cfg.camera.channel_length,
         )
         self._info_bytes = p.encode(self.info)
         self._events: deque = deque()  # (kind, arrival, payload...) from zenoh threads

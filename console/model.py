@@ -19,6 +19,7 @@ from console import protocol as p
 from console.config import ConsoleConfig
 from console.events import Signal
 from console.link import Link
+from console.video import VideoFeed
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,7 @@ class ConsoleModel:
         self.axes: dict[str, p.AxisState] = {}
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
+        self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -83,6 +85,7 @@ class ConsoleModel:
         on_tip = self._hand_on("tip", p.TipState, k.tip)
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
         self.link.subscribe(k.tip, lambda key, payload: on_tip(payload))
+        self.link.subscribe(k.camera, lambda key, payload: self._on_camera(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
         self.link.declare_token(k.master_alive(self.master_id))
@@ -94,6 +97,7 @@ class ConsoleModel:
         if self._ticker:
             self._ticker.join(timeout=1.0)
         self.link.close()
+        self.video.close()
 
     # -- link callbacks (link threads): decode, timestamp and hand on -----------------------------
     def _hand_on(self, tag: str, kind: type, what: str):
@@ -107,6 +111,12 @@ class ConsoleModel:
             except p.ProtocolError as exc:
                 self._inbox.append(("bad", self._clock(), f"{what}: {exc}"))
         return callback
+
+    def _on_camera(self, payload: bytes) -> None:
+        try:
+            self.video.offer(p.decode(p.CameraFrame, payload))
+        except p.ProtocolError as exc:
+            self._inbox.append(("bad", self._clock(), f"camera frame: {exc}"))
 
     def _on_slave_alive(self, key: str, alive: bool) -> None:
         self._inbox.append(("slave_alive", self._clock(), alive))

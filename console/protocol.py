@@ -267,6 +267,7 @@ class RobotInfo(msgspec.Struct):
     capabilities: list[str]
     force_warning: float = 0.15  # N: the console warns at this tip contact force
     force_limit: float = 0.2  # N: the slave blocks advance at this force (DESIGN.md §3)
+    channel_length: float = 0.0  # mm of forceps delivery inside the working channel (0: unknown)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from console import commands as c
 from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
+from ui.camera_view import CameraView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
 
 
@@ -156,7 +157,14 @@ class MainWindow(QtWidgets.QMainWindow):
         body.setSpacing(12)
         left = QtWidgets.QVBoxLayout()
         left.setSpacing(12)
-        left.addWidget(self._build_axes(), 1)
+        left.addLayout(self._build_view_switch())
+        self.left_views = QtWidgets.QStackedWidget()
+        self.camera_view = CameraView(model)
+        self.left_views.addWidget(self.camera_view)
+        axes = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
+        axes.setWidget(self._build_axes())  # scrolls only on screens smaller than the Surface Pro's
+        self.left_views.addWidget(axes)
+        left.addWidget(self.left_views, 1)
         left.addWidget(self._build_robot_controls())
         body.addLayout(left, 11)
         body.addWidget(self._build_jog_pad(), 9)
@@ -210,6 +218,22 @@ class MainWindow(QtWidgets.QMainWindow):
         messages.addWidget(self.notice, 1)
         outer.addLayout(messages)
         return strip
+
+    def _build_view_switch(self) -> QtWidgets.QHBoxLayout:
+        """Camera or axes in the left pane (the camera by default)."""
+        row = QtWidgets.QHBoxLayout()
+        group = QtWidgets.QButtonGroup(self)
+        self.view_buttons = {}
+        for i, name in enumerate(("Camera", "Axes")):
+            b = QtWidgets.QPushButton(name, objectName="preset", checkable=True)
+            b.setChecked(i == 0)
+            b.setFocusPolicy(QtCore.Qt.NoFocus)
+            group.addButton(b, i)
+            row.addWidget(b)
+            self.view_buttons[name] = b
+        group.idClicked.connect(lambda i: self.left_views.setCurrentIndex(i))
+        row.addStretch(1)
+        return row
 
     def _build_axes(self) -> QtWidgets.QFrame:
         frame, box = _panel("AXES")
@@ -292,6 +316,8 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._dirty:
             self._dirty = False
             self.refresh()
+        if self.left_views.currentWidget() is self.camera_view:
+            self.camera_view.refresh()  # every view tick: frames and their age arrive without model changes
 
     def refresh(self) -> None:
         m = self.model

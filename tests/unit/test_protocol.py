@@ -86,3 +86,30 @@ def test_keys_live_under_the_robot_prefix():
     assert k.jog == "tbr/r7/cmd/jog" and k.info == "tbr/r7/info" and k.master_alive("c1") == "tbr/r7/alive/master/c1"
     with pytest.raises(ValueError):
         p.Keys("a/b")
+
+
+def test_video_feed_keeps_the_newest_frame_and_counts_what_it_drops():
+    import time
+
+    import cv2
+    import numpy as np
+
+    from console.video import VideoFeed
+
+    feed = VideoFeed()
+    try:
+        img = np.zeros((40, 40, 3), np.uint8)
+        jpeg = cv2.imencode(".jpg", img)[1].tobytes()
+        for seq in range(1, 201):  # a burst faster than decoding
+            feed.offer(p.CameraFrame(v=1, seq=seq, stamp=time.time(), width=40, height=40, jpeg=jpeg))
+        deadline = time.time() + 2
+        while (feed.latest is None or feed.latest.seq != 200) and time.time() < deadline:
+            time.sleep(0.01)
+        assert feed.latest.seq == 200, "the newest frame is the one shown"
+        assert feed.received == 200 and feed.decoded + feed.dropped == 200
+        feed.offer(p.CameraFrame(v=1, seq=201, stamp=time.time(), width=40, height=40, jpeg=b"not a jpeg"))
+        while feed.bad == 0 and time.time() < deadline:
+            time.sleep(0.01)
+        assert feed.bad == 1 and feed.latest.seq == 200, "a bad frame is counted and changes nothing"
+    finally:
+        feed.close()

@@ -1,0 +1,148 @@
+"""The bronchoscope video with the console's overlays (drawn here, never baked into the frames):
+centre mark, bend direction and angle, roll, forceps state, contact force, fps and frame age with a
+stale-video warning."""
+
+from __future__ import annotations
+
+import math
+
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from console.model import ConsoleModel
+from console.video import STALE_MS
+
+_FONT = "DejaVu Sans"
+_LEVEL_COLOR = {"ok": "#3fb950", "warning": "#d29922", "limit": "#f85149"}
+
+
+class CameraView(QtWidgets.QWidget):
+    def __init__(self, model: ConsoleModel, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent)
+        self.model = model
+        self.setMinimumSize(360, 360)
+        self.painted_seq = -1  # the frame number last painted
+        self._image: QtGui.QImage | None = None
+        self._image_seq = -1
+
+    def refresh(self) -> None:
+        """Called at the window's view rate: repaint for a new frame, or to age the readouts."""
+        self.update()
+
+    def _frame(self) -> QtGui.QImage | None:
+        pic = self.model.video.latest
+        if pic is None:
+            return None
+        if pic.seq != self._image_seq:
+            h, w, _ = pic.image.shape
+            self._image = QtGui.QImage(pic.image.data, w, h, 3 * w, QtGui.QImage.Format_BGR888).copy()
+            self._image_seq = pic.seq
+        return self._image
+
+    def paintEvent(self, _e: QtGui.QPaintEvent) -> None:
+        qp = QtGui.QPainter(self)
+        qp.setRenderHint(QtGui.QPainter.Antialiasing)
+        qp.fillRect(self.rect(), QtGui.QColor("#000000"))
+        side = min(self.width() - 40, self.height())
+        box = QtCore.QRectF((self.width() - 40 - side) / 2, (self.height() - side) / 2, side, side)
+        image = self._frame()
+        if image is not None:
+            qp.drawImage(box, image)
+            self.painted_seq = self._image_seq
+        m = self.model
+        self._centre_mark(qp, box)
+        if m.connected and m.axes:
+            self._bend(qp, box, m.axes["bend"].measured)
+            self._roll(qp, box, m.axes["rotation"].measured)
+            self._forceps(qp, box, m)
+        self._force(qp, QtCore.QRectF(self.width() - 30, box.top() + 20, 14, box.height() - 40), m)
+        self._video_health(qp, box, m)
+        qp.end()
+
+    def _text(self, qp, x, y, text, color="#f0f4f8", size=13, bold=False, align=QtCore.Qt.AlignLeft) -> None:
+        qp.setFont(QtGui.QFont(_FONT, size, QtGui.QFont.Bold if bold else QtGui.QFont.Normal))
+        rect = QtCore.QRectF(x, y, 10000, 24)
+        if align == QtCore.Qt.AlignRight:
+            rect.moveRight(x)
+        qp.setPen(QtGui.QColor(0, 0, 0, 200))  # a shadow keeps text legible on the bright mucosa
+        qp.drawText(rect.translated(1, 1), align | QtCore.Qt.AlignVCenter, text)
+        qp.setPen(QtGui.QColor(color))
+        qp.drawText(rect, align | QtCore.Qt.AlignVCenter, text)
+
+    def _centre_mark(self, qp, box) -> None:
+        c = box.center()
+        qp.setPen(QtGui.QPen(QtGui.QColor(255, 255, 255, 170), 1.5))
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            qp.drawLine(c + QtCore.QPointF(6 * dx, 6 * dy), c + QtCore.QPointF(16 * dx, 16 * dy))
+
+    def _bend(self, qp, box, bend_deg: float) -> None:
+        # The image's top is the bend's side (the simulator's camera up): the arrow shows how far and which way.
+        c = box.center()
+        length = box.height() * 0.3 * min(1.0, abs(bend_deg) / 160.0)
+        sign = -1.0 if bend_deg >= 0 else 1.0
+        tip = c + QtCore.QPointF(0, sign * (22 + length))
+        qp.setPen(QtGui.QPen(QtGui.QColor("#e3b341"), 3))
+        qp.drawLine(c + QtCore.QPointF(0, sign * 22), tip)
+        qp.drawLine(tip, tip + QtCore.QPointF(-7, -sign * 9))
+        qp.drawLine(tip, tip + QtCore.QPointF(7, -sign * 9))
+        self._text(qp, tip.x() + 10, tip.y() - 12, f"bend {bend_deg:+.0f}°", "#e3b341", 13, True)
+
+    def _roll(self, qp, box, rotation_deg: float) -> None:
+        # The horizon: where the patient's anterior lies in the image, turned by the scope's rotation.
+        c, r = box.center(), box.width() / 2
+        a = math.radians(rotation_deg)
+        ux, uy = math.sin(a), -math.cos(a)
+        qp.setPen(QtGui.QPen(QtGui.QColor("#79c0ff"), 3))
+        for sgn in (1, -1):
+            qp.drawLine(c + QtCore.QPointF(sgn * uy * (r - 26), -sgn * ux * (r - 26)),
+                        c + QtCore.QPointF(sgn * uy * (r - 6), -sgn * ux * (r - 6)))
+        mark = c + QtCore.QPointF(ux * (r - 14), uy * (r - 14))
+        qp.setBrush(QtGui.QColor("#79c0ff"))
+        qp.drawEllipse(mark, 5, 5)
+        self._text(qp, box.left() + 8, box.top() + 6, f"roll {rotation_deg:+.0f}°", "#79c0ff", 13, True)
+
+    def _forceps(self, qp, box, m: ConsoleModel) -> None:
+        delivered, jaw = m.axes["forceps"].measured, m.axes["jaw"].measured
+        channel = m.info.channel_length if (m.info and m.info.channel_length > 0) else None
+        if channel is None:
+            out = ""
+        elif delivered <= channel:
+            out = f"   in the channel (exits at {channel:.0f} mm)"
+        else:
+            out = f"   +{delivered - channel:.1f} mm beyond the tip"
+        self._text(qp, box.left() + 8, box.bottom() - 30,
+                   f"forceps {delivered:.0f} mm{out}   jaw {jaw:.1f} mm", "#f0f4f8", 13)
+
+    def _force(self, qp, bar, m: ConsoleModel) -> None:
+        qp.setPen(QtCore.Qt.NoPen)
+        qp.setBrush(QtGui.QColor("#21262d"))
+        qp.drawRoundedRect(bar, 4, 4)
+        tip, info = m.tip, m.info
+        if tip is None or info is None:
+            return
+        full = 1.25 * info.force_limit
+        h = bar.height() * min(1.0, tip.force / full)
+        qp.setBrush(QtGui.QColor(_LEVEL_COLOR[m.force_level]))
+        qp.drawRoundedRect(QtCore.QRectF(bar.left(), bar.bottom() - h, bar.width(), h), 3, 3)
+        for value, color in ((info.force_warning, "#d29922"), (info.force_limit, "#f85149")):
+            y = bar.bottom() - bar.height() * value / full
+            qp.setPen(QtGui.QPen(QtGui.QColor(color), 2))
+            qp.drawLine(QtCore.QPointF(bar.left() - 4, y), QtCore.QPointF(bar.right() + 4, y))
+        self._text(qp, bar.right() + 2, bar.top() - 22, f"{tip.force:.2f} N", _LEVEL_COLOR[m.force_level], 11,
+                   True, QtCore.Qt.AlignRight)
+
+    def _video_health(self, qp, box, m: ConsoleModel) -> None:
+        video = m.video
+        age = video.age_ms()
+        if age is None:
+            self._text(qp, box.center().x() - 80, box.center().y() + 30, "no video", "#8b98a9", 16, True)
+            return
+        self._text(qp, box.right() - 8, box.top() + 6, f"{video.fps():.0f} fps   {age:.0f} ms",
+                   "#f0f4f8", 12, align=QtCore.Qt.AlignRight)
+        if video.stale:
+            banner = QtCore.QRectF(box.left() + 40, box.top() + 40, box.width() - 80, 40)
+            qp.setPen(QtCore.Qt.NoPen)
+            qp.setBrush(QtGui.QColor(182, 35, 36, 220))
+            qp.drawRoundedRect(banner, 8, 8)
+            qp.setPen(QtGui.QColor("#ffffff"))
+            qp.setFont(QtGui.QFont(_FONT, 16, QtGui.QFont.Bold))
+            qp.drawText(banner, QtCore.Qt.AlignCenter, f"VIDEO STALE — newest frame {age:.0f} ms old (> {STALE_MS:.0f})")

@@ -42,6 +42,7 @@ class VideoFeed:
         self.dropped = 0  # replaced before they were decoded
         self.bad = 0  # did not decode as JPEG
         self._arrivals: deque[float] = deque(maxlen=120)
+        self.decode_ms: deque[float] = deque(maxlen=2000)  # per decoded frame, for the benchmark
         self._thread = threading.Thread(target=self._decode_loop, name="video-decode", daemon=True)
         self._thread.start()
 
@@ -65,7 +66,9 @@ class VideoFeed:
                 frame, self._pending = self._pending, None
             if frame is None:
                 continue
+            t0 = time.perf_counter()
             image = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+            self.decode_ms.append((time.perf_counter() - t0) * 1e3)
             if image is None:
                 self.bad += 1
                 continue

@@ -162,6 +162,37 @@ def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
         model.close()
 
 
+def _camera_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
+    """The real window showing the simulator's 30 fps video: capture → painted, decode and paint cost."""
+    from console.config import ConsoleConfig
+    from console.link import ZenohLink
+    from console.model import ConsoleModel
+    from ui.app import build_window, make_app
+    from ui.tour import pump, wait_until
+
+    make_app(headless=True)
+    model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint))
+    model.start()
+    win = build_window(model)
+    win.show()
+    try:
+        if not wait_until(lambda: win.camera_view.painted_seq > 0, 10):
+            raise RuntimeError("no camera frame reached the screen")
+        view, video = win.camera_view, model.video
+        view.latency_ms.clear(), view.paint_ms.clear(), video.decode_ms.clear()
+        received, dropped = video.received, video.dropped
+        pump(int(seconds * 1000))
+
+        def ms(samples) -> dict:
+            return _stats([v / 1e3 for v in samples])
+        return {"camera_to_screen": {**ms(view.latency_ms), "frames_received": video.received - received,
+                                     "dropped_before_decode": video.dropped - dropped, "seconds": seconds},
+                "camera_decode": ms(video.decode_ms), "camera_view_paint": ms(view.paint_ms)}
+    finally:
+        win.close()
+        model.close()
+
+
 _IDLE_CONSOLE = """
 import sys, time, resource
 from PySide6 import QtCore
@@ -233,8 +264,9 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
             peer.close()
         result["console_idle"] = idle_cpu(endpoint, robot_id)
         result.update(_in_subprocess("button_to_wire", endpoint, robot_id, 60))
+        result.update(_in_subprocess("camera_to_screen", endpoint, robot_id, 5.0))
         result["targets"] = {"round_trip_p99_ms": 5.0, "round_trip_over_floor": 25.0, "button_to_wire_ms": 16.0,
-                             "idle_cpu_fraction": 0.15}
+                             "idle_cpu_fraction": 0.15, "camera_to_screen_p99_ms": 100.0}
     finally:
         stop_simulator(sim)
     if mechanics is not None:

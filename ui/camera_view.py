@@ -5,6 +5,8 @@ stale-video warning."""
 from __future__ import annotations
 
 import math
+import time
+from collections import deque
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
@@ -23,6 +25,8 @@ class CameraView(QtWidgets.QWidget):
         self.painted_seq = -1  # the frame number last painted
         self._image: QtGui.QImage | None = None
         self._image_seq = -1
+        self.latency_ms: deque[float] = deque(maxlen=2000)  # capture → painted, per new frame
+        self.paint_ms: deque[float] = deque(maxlen=2000)
 
     def refresh(self) -> None:
         """Called at the window's view rate: repaint for a new frame, or to age the readouts."""
@@ -39,6 +43,7 @@ class CameraView(QtWidgets.QWidget):
         return self._image
 
     def paintEvent(self, _e: QtGui.QPaintEvent) -> None:
+        t0 = time.perf_counter()
         qp = QtGui.QPainter(self)
         qp.setRenderHint(QtGui.QPainter.Antialiasing)
         qp.fillRect(self.rect(), QtGui.QColor("#000000"))
@@ -47,6 +52,8 @@ class CameraView(QtWidgets.QWidget):
         image = self._frame()
         if image is not None:
             qp.drawImage(box, image)
+            if self._image_seq != self.painted_seq:
+                self.latency_ms.append((time.time() - self.model.video.latest.stamp) * 1e3)
             self.painted_seq = self._image_seq
         m = self.model
         self._centre_mark(qp, box)
@@ -57,6 +64,7 @@ class CameraView(QtWidgets.QWidget):
         self._force(qp, QtCore.QRectF(self.width() - 30, box.top() + 20, 14, box.height() - 40), m)
         self._video_health(qp, box, m)
         qp.end()
+        self.paint_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _text(self, qp, x, y, text, color="#f0f4f8", size=13, bold=False, align=QtCore.Qt.AlignLeft) -> None:
         qp.setFont(QtGui.QFont(_FONT, size, QtGui.QFont.Bold if bold else QtGui.QFont.Normal))

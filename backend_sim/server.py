@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import signal
 import sys
 import threading
@@ -261,6 +262,8 @@ def _worker_process(conn, make_handler, cfg) -> None:
     """A model in a process of its own, answering the newest request: a rod solve or a frame holds the
     GIL for milliseconds, which on a thread stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms
     (measured)."""
+    if hasattr(os, "nice"):  # the 1 kHz control loop wins the CPU over the models (POSIX; Windows: normal)
+        os.nice(10)
     handle = make_handler(cfg)
     while True:
         try:

@@ -1,0 +1,384 @@
+"""The bronchoscope in the airway lumen: where the insertion tube goes, which branch it enters, where
+it is stopped, the wall contact on its bending section, and the forceps beyond its tip. Pure numpy
+(Qt-free, no zenoh); the simulator calls `ScopeInLumen.update` at ~50 Hz.
+
+Model and choices:
+- Frame: the airway frame of console.airway (mm; +x patient left, +y anterior, +z caudal). The robot's
+  axial axis enters along the trachea (+z) at the origin: the scope's inserted length is
+  axial − `entry_offset` (default 100 mm of mouth and tube before the top of the trachea).
+- The route is a list of branches from the trachea. The insertion tube follows the lumen: the scope
+  lies along the route's centerline, carrying a twist-free (parallel-transported) frame (e1, e2, t)
+  that is (x, y, z) in the trachea. Above the trachea the route continues straight up.
+- The bending section (the rod's length, 50 mm) has its base at (inserted − length) on the route,
+  clamped along the tangent there. Its shape is the Cosserat rod (backend_sim.rod) as in
+  backend_sim.tip: the drive bends it toward rod +y, and rotation α turns that to (sin α, cos α) in
+  (e1, e2), so rotation 0 bends toward e2, anterior (+y) in the trachea, −90° toward the patient's
+  right. The rod is solved in a straightened lumen ("developed" along the route): a rod point at
+  (x, y, z) lies at route arc (base + z), offset by x e1 + y e2. The lumen's own turns therefore cost
+  no force; the wall acts only against the commanded bend.
+- Wall contact: the clearance at each rod node is the lumen radius at its arc minus the scope's
+  radius. Where the free shape goes further off the axis than that, one point force (inward, at the
+  deepest node, fixed direction) is applied and its magnitude found by a 1-D (Illinois) search with the
+  rod solve inside, until that node sits on the wall within `wall_tol`. Level: "ok" below
+  `force_warning`, "warning", "limit" from `force_limit` (DESIGN.md §3: 0.15 N / 0.2 N).
+- Branches: when the inserted length reaches the end of the route's last branch, the child whose
+  way in best aligns with the section's tip tangent there is entered (the bent tip points to it).
+  Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
+  (mean diameter) than scope_diameter + fit_margin, or an airway with no children, stops the
+  advance at the division: the state says blocked, why, and the largest axial reachable. While
+  stopped, the choice is re-made every update, so steering toward a wider sibling frees the scope.
+- Forceps: forceps travel beyond `channel_length` protrudes from the tip. Its path starts at the tip
+  and continues along the route ahead of it, then, at each division, into the planned path (`plan`,
+  e.g. the nodule's airway) when the route lies on it, else into the child closest to the tip's
+  heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end.
+  `touches_nodule` when its tip is inside the nodule.
+
+Limits: one contact point; the developed lumen ignores the carina ridge and the lumen's curvature
+(a real section is also loaded where the airway turns); gravity on the section is neglected (it
+moves the tip ~0.05 mm with the effective stiffness); the frame jumps at the route's corners, so an
+off-axis point there jumps by offset × the corner's angle.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend_sim.rod import Loads, RodParams, RodState, solve
+from console.airway import Airway
+
+ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
+
+
+def _rz(alpha: float) -> np.ndarray:
+    """Rod frame → section frame (e1, e2, t) for rotation α (rad): +y goes to (sin α, cos α, 0).
+    The same map as backend_sim.tip's rod → robot frame."""
+    c, s = math.cos(alpha), math.sin(alpha)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b (Rodrigues)."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:
+        return np.eye(3)  # the generated trees never turn back by 180°
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+class Track:
+    """A path of branches as one centerline polyline with the lumen radius and a twist-free frame on
+    each segment; arc length 0 at the path's first point, extended straight before it."""
+
+    def __init__(self, airway: Airway, ids: list[int]):
+        self.ids = list(ids)
+        first = airway.branches[ids[0]]
+        a, b, r0, r1, owner = [first.points[0] - ABOVE_TRACHEA_MM * first.direction], [first.points[0]], \
+            [np.inf], [np.inf], [ids[0]]  # the lead-in: no wall outside the patient
+        for bid in ids:
+            br = airway.branches[bid]
+            a += list(br.points[:-1])
+            b += list(br.points[1:])
+            r0 += list(br.radii[:-1])
+            r1 += list(br.radii[1:])
+            owner += [bid] * (len(br.points) - 1)
+        self.a, b = np.array(a), np.array(b)
+        self.seg_len = np.linalg.norm(b - self.a, axis=1)
+        self.tangent = (b - self.a) / self.seg_len[:, None]
+        self.s0 = np.concatenate([[-ABOVE_TRACHEA_MM, 0.0], np.cumsum(self.seg_len[1:-1])])
+        self.r0, self.r1, self.owner = np.array(r0), np.array(r1), np.array(owner)
+        frames = [_turn(np.array([0.0, 0.0, 1.0]), self.tangent[0])]  # columns e1, e2, t
+        for t_prev, t in zip(self.tangent[:-1], self.tangent[1:]):
+            frames.append(_turn(t_prev, t) @ frames[-1])
+        self.frames = np.array(frames)
+        self.length = float(self.s0[-1] + self.seg_len[-1])  # arc at the last branch's end
+        self.last_start = self.length - airway.branches[ids[-1]].length
+
+    def _seg(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
+        return k, s - self.s0[k]
+
+    def point(self, s) -> np.ndarray:
+        k, u = self._seg(np.asarray(s, dtype=float))
+        return self.a[k] + u[..., None] * self.tangent[k]
+
+    def radius(self, s) -> np.ndarray:
+        k, u = self._seg(np.asarray(s, dtype=float))
+        w = np.clip(u / self.seg_len[k], 0.0, 1.0)
+        with np.errstate(invalid="ignore"):  # inf − inf on the lead-in
+            return np.where(np.isinf(self.r0[k]), np.inf, self.r0[k] + w * (self.r1[k] - self.r0[k]))
+
+    def frame(self, s) -> np.ndarray:
+        return self.frames[self._seg(np.asarray(s, dtype=float))[0]]
+
+    def branch(self, s: float) -> int:
+        return int(self.owner[self._seg(np.asarray(s, dtype=float))[0]])
+
+    def to_world(self, s_base: float, local: np.ndarray) -> np.ndarray:
+        """Developed-lumen points (x, y, z) in the frame at s_base → airway frame."""
+        s = s_base + local[:, 2]
+        E = self.frame(s)
+        return self.point(s) + E[:, :, 0] * local[:, :1] + E[:, :, 1] * local[:, 1:2]
+
+
+@dataclass(frozen=True)
+class LumenState:
+    inserted_mm: float  # scope length past the top of the trachea, after any stop
+    blocked: bool
+    reason: str  # why the advance is stopped ("" when not)
+    axial_limit_mm: float  # largest axial reachable on this route (inf when not stopped)
+    route: tuple[str, ...]  # branch names, trachea first
+    branch: str  # the airway the tip is in
+    generation: int
+    tip_position: np.ndarray  # (3,) mm, airway frame
+    tip_direction: np.ndarray  # (3,) unit tangent
+    tip_up: np.ndarray  # (3,) unit: the section's +bend side (rod d2), for the camera's roll
+    section: np.ndarray  # (n, 3) the bending section's centerline, base → tip
+    contact_force: np.ndarray  # (3,) N, the wall's force on the section, airway frame
+    force: float  # N
+    contact_at: float  # mm along the section from its base (−1 without contact)
+    deflection: float  # mm, tip displacement by the contact vs the free shape
+    level: str  # "ok", "warning", "limit"
+    forceps_protrusion_mm: float  # past the tip, along its path (0 inside the channel)
+    forceps_tip: np.ndarray  # (3,) the tip position while inside the channel
+    forceps_path: np.ndarray  # (m, 3) scope tip → forceps tip
+    forceps_branch: str
+    forceps_stopped: str  # why the forceps cannot go further ("" when free)
+    touches_nodule: bool
+    nodule_distance: float  # mm from the forceps tip to the nodule's surface (negative inside)
+    solve_ms: float
+    solves: int  # rod solves this update
+
+
+@dataclass
+class _Section:
+    local: np.ndarray  # (n, 3) developed-lumen frame at the base
+    tip_tangent: np.ndarray  # local
+    tip_up: np.ndarray  # local
+    free_tangent: np.ndarray  # local: where the commanded bend points the tip, walls aside
+    force: np.ndarray  # local, N
+    contact_node: int  # -1 without contact
+    contact_at: float
+    deflection: float
+    solves: int
+
+
+class ScopeInLumen:
+    """The scope driven into an airway tree; see the module docstring for the model."""
+
+    def __init__(self, airway: Airway, rod_params: RodParams, *, scope_diameter: float = 5.2,
+                 forceps_diameter: float = 1.8, channel_length: float = 600.0, entry_offset: float = 100.0,
+                 fit_margin: float = 0.0, force_warning: float = 0.15, force_limit: float = 0.2,
+                 wall_tol: float = 0.02, max_force: float = 2.0, plan: int | str | None = None):
+        self.airway, self.rod = airway, rod_params
+        self.scope_diameter, self.forceps_diameter = scope_diameter, forceps_diameter
+        self.channel_length, self.entry_offset, self.fit_margin = channel_length, entry_offset, fit_margin
+        self.force_warning, self.force_limit, self.wall_tol = force_warning, force_limit, wall_tol
+        self.max_force = max_force  # N, 10x the limit: beyond it the section is left in the wall
+        self.plan = airway.path(0, plan) if plan is not None else None
+        self.track = Track(airway, [0])
+        self._free: dict[float, RodState] = {}
+        self._warm: np.ndarray | None = None
+        self._last_force = 0.0
+        self._cache: tuple | None = None
+
+    @classmethod
+    def from_config(cls, airway: Airway, rod_cfg, **kw) -> "ScopeInLumen":
+        """From backend_sim.config.RodConfig (effective stiffness, force thresholds)."""
+        params = RodParams(length=rod_cfg.length, diameter=rod_cfg.diameter, youngs_modulus=rod_cfg.youngs_modulus,
+                           density=rod_cfg.density, shear_coefficient=rod_cfg.shear_coefficient, steps=rod_cfg.steps)
+        return cls(airway, params, scope_diameter=rod_cfg.diameter, force_warning=rod_cfg.force_warning,
+                   force_limit=rod_cfg.force_limit, **kw)
+
+    # -- the route -----------------------------------------------------------------------------
+
+    def fits(self, branch_id: int) -> bool:
+        return self.airway.branches[branch_id].diameter >= self.scope_diameter + self.fit_margin
+
+    def aim(self, branch: int | str) -> tuple[float, float]:
+        """(rotation_deg, bend_deg) that point the free tip along `branch`'s way in, in the frame at
+        its parent's end; the parent must be the route's last branch."""
+        b = self.airway.branch(branch)
+        if b.parent != self.track.ids[-1]:
+            raise ValueError(f"{b.name} does not start where the route ({self.airway.branches[self.track.ids[-1]].name}) ends")
+        d = self.track.frame(self.track.length - 1e-9).T @ b.direction
+        return math.degrees(math.atan2(d[0], d[1])), math.degrees(math.acos(min(1.0, max(-1.0, d[2]))))
+
+    def _choose(self, tip_direction: np.ndarray) -> int | None:
+        children = self.airway.branches[self.track.ids[-1]].children
+        if not children:
+            return None
+        return max(children, key=lambda c: float(np.dot(self.airway.branches[c].direction, tip_direction)))
+
+    def _set_route(self, ids: list[int]) -> None:
+        if ids != self.track.ids:
+            self.track = Track(self.airway, ids)
+
+    # -- the bending section -------------------------------------------------------------------
+
+    def _free_rod(self, beta: float) -> RodState:
+        if beta not in self._free:
+            if len(self._free) > 64:
+                self._free.clear()
+            self._free[beta] = solve(self.rod, Loads(bend=beta))
+        return self._free[beta]
+
+    def _loaded_rod(self, beta: float, force: np.ndarray, at: float, k: int) -> RodState:
+        """The rod under `force` at arc `at` (node k), warm-started from the last loaded solve when it
+        had the same contact node, else from the free shape, with the force change balanced
+        on that shape (2-3 Newton iterations)."""
+        ref, ref_force = self._free_rod(beta), np.zeros(3)
+        if self._warm is not None and self._warm[0] == k:
+            ref, ref_force = self._warm[1], self._warm[2]
+        change = force - ref_force
+        guess = ref.boundary + np.concatenate([change, np.cross(ref.p[k], change)])
+        st = solve(self.rod, Loads(bend=beta, point_forces=[(at, force)]), guess=guess)
+        self._warm = (k, st, force)
+        return st
+
+    def _section(self, s_base: float, alpha: float, beta: float) -> _Section:
+        Rz = _rz(alpha)
+        free = self._free_rod(beta)
+        local = free.p @ Rz.T
+        free_tangent = Rz @ free.R[-1][:, 2]
+        clearance = np.maximum(self.track.radius(s_base + local[:, 2]) - 0.5 * self.scope_diameter, 0.0)
+        off = np.hypot(local[:, 0], local[:, 1])
+        depth = off - clearance
+        k = int(np.argmax(depth))
+        if depth[k] <= self.wall_tol:
+            self._last_force = 0.0
+            return _Section(local, free_tangent, Rz @ free.R[-1][:, 1], free_tangent, np.zeros(3), -1, -1.0, 0.0, 1)
+        normal_rod = -np.array([free.p[k, 0], free.p[k, 1], 0.0]) / off[k]  # inward, fixed during the search
+        at, wall = float(free.s[k]), float(clearance[k])
+
+        def penetration(f: float) -> tuple[float, RodState]:
+            """How far node k is beyond the wall, along the outward normal (a node pushed past the axis
+            counts as inside) and against the clearance where it was free: monotone in f."""
+            st = self._loaded_rod(beta, f * normal_rod, at, k)
+            return -float(np.dot(st.p[k], normal_rod)) - wall, st
+
+        # Safeguarded secant search on the force magnitude, bracketed by (0, free depth); the first
+        # guess is the last update's force (warm start at 50 Hz) or a straight cantilever's compliance.
+        compliance = at**3 / (3 * self.rod.bending_stiffness[0])
+        lo, hi = 0.0, math.inf  # penetration > 0 at lo, < 0 at hi
+        f_prev, g_prev = 0.0, float(depth[k])
+        f = self._last_force if self._last_force > 0 else g_prev / compliance
+        solves = 1
+        for _ in range(10):
+            g, st = penetration(f)
+            solves += 1
+            if abs(g) <= self.wall_tol:
+                break
+            lo, hi = (f, hi) if g > 0 else (lo, f)
+            slope = (g - g_prev) / (f - f_prev)
+            f_prev, g_prev = f, g
+            f = f - g / slope if slope < 0 else f + g * compliance
+            if not lo < f < hi:
+                f = 0.5 * (lo + hi) if math.isfinite(hi) else 2.0 * lo
+            if f >= self.max_force:  # the wall holds whatever it takes; the rod model stops here
+                f = self.max_force
+                g, st = penetration(f)
+                solves += 1
+                break
+        self._last_force = f
+        return _Section(st.p @ Rz.T, Rz @ st.R[-1][:, 2], Rz @ st.R[-1][:, 1], free_tangent, Rz @ (f * normal_rod),
+                        k, at, float(np.linalg.norm(st.p[-1] - free.p[-1])), solves)
+
+    # -- forceps -------------------------------------------------------------------------------
+
+    def _forceps_ids(self, heading: np.ndarray) -> tuple[list[int], str]:
+        ids = list(self.track.ids)
+        while True:
+            b = self.airway.branches[ids[-1]]
+            if not b.children:
+                return ids, f"{b.name} ends"
+            plan = self.plan
+            on_plan = plan is not None and plan[:len(ids)] == ids and len(plan) > len(ids)
+            nxt = plan[len(ids)] if on_plan else max(
+                b.children, key=lambda c: float(np.dot(self.airway.branches[c].direction, heading)))
+            if self.airway.branches[nxt].diameter < self.forceps_diameter:
+                return ids, (f"{self.airway.branches[nxt].name} ({self.airway.branches[nxt].diameter:.1f} mm) "
+                             f"is narrower than the {self.forceps_diameter:.1f} mm forceps")
+            ids.append(nxt)
+
+    def _forceps(self, protrusion: float, tip: np.ndarray, heading: np.ndarray, s_tip: float):
+        if protrusion <= 0:
+            return tip.copy(), tip[None].copy(), self.airway.branches[self.track.branch(s_tip)].name, ""
+        ids, why = self._forceps_ids(heading)
+        track = self.track if ids == self.track.ids else Track(self.airway, ids)
+        ahead = np.arange(max(s_tip, 0.0) + 1.0, track.length, 1.0)
+        path = np.vstack([tip, track.point(ahead), track.point(track.length)])
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        reach = min(protrusion, float(arc[-1]))
+        cut = int(np.searchsorted(arc, reach))
+        end = np.array([np.interp(reach, arc, path[:, j]) for j in range(3)])
+        path = np.vstack([path[:cut], end])
+        stopped = why if protrusion > arc[-1] + 1e-9 else ""
+        branch = int(self.airway.nearest(end, among=ids).branch)
+        return end, path, self.airway.branches[branch].name, stopped
+
+    # -- the update ----------------------------------------------------------------------------
+
+    def update(self, axial_mm: float, rotation_deg: float, bend_deg: float, forceps_mm: float = 0.0) -> LumenState:
+        t0 = time.perf_counter()
+        alpha, beta = math.radians(rotation_deg), math.radians(bend_deg)
+        L = self.rod.length
+        inserted = float(axial_mm) - self.entry_offset
+        ids = list(self.track.ids)
+        while len(ids) > 1 and inserted < self.track.last_start:  # retracted above the division
+            ids.pop()
+            self._set_route(ids)
+        reason, solves = "", 0
+        while True:
+            reached = min(inserted, self.track.length)
+            key = (round(reached, 6), alpha, beta, tuple(self.track.ids))
+            if self._cache is None or self._cache[0] != key:
+                self._cache = (key, self._section(reached - L, alpha, beta))
+                solves += self._cache[1].solves
+            sec = self._cache[1]
+            if inserted <= self.track.length:
+                break
+            s_tip = reached - L + sec.local[-1, 2]
+            child = self._choose(self.track.frame(s_tip) @ sec.free_tangent)
+            last = self.airway.branches[self.track.ids[-1]]
+            if child is None:
+                reason = f"{last.name} ends: no airway beyond it"
+                break
+            if not self.fits(child):
+                c = self.airway.branches[child]
+                reason = f"{c.name} ({c.diameter:.1f} mm) is narrower than the {self.scope_diameter:.1f} mm scope"
+                break
+            self._set_route(self.track.ids + [child])
+
+        s_base = reached - L
+        section = self.track.to_world(s_base, sec.local)
+        s_tip = s_base + sec.local[-1, 2]
+        E_tip = self.track.frame(s_tip)
+        tip, direction, up = section[-1], E_tip @ sec.tip_tangent, E_tip @ sec.tip_up
+        force_vec = self.track.frame(s_base + sec.local[max(sec.contact_node, 0), 2]) @ sec.force
+        force = float(np.linalg.norm(force_vec))
+        level = "limit" if force >= self.force_limit else "warning" if force >= self.force_warning else "ok"
+
+        protrusion = max(0.0, float(forceps_mm) - self.channel_length)
+        f_tip, f_path, f_branch, f_stopped = self._forceps(protrusion, tip, direction, s_tip)
+        nodule = self.airway.nodule
+        to_nodule = float(np.linalg.norm(f_tip - nodule.center)) - nodule.radius
+        tip_branch = self.airway.branches[self.track.branch(min(s_tip, self.track.length - 1e-9))]
+        return LumenState(
+            inserted_mm=reached, blocked=bool(reason), reason=reason,
+            axial_limit_mm=self.entry_offset + self.track.length if reason else math.inf,
+            route=tuple(self.airway.branches[i].name for i in self.track.ids),
+            branch=tip_branch.name, generation=tip_branch.generation,
+            tip_position=tip, tip_direction=direction / np.linalg.norm(direction), tip_up=up / np.linalg.norm(up),
+            section=section, contact_force=force_vec, force=force, contact_at=sec.contact_at,
+            deflection=sec.deflection, level=level,
+            forceps_protrusion_mm=float(np.linalg.norm(np.diff(f_path, axis=0), axis=1).sum()),
+            forceps_tip=f_tip, forceps_path=f_path, forceps_branch=f_branch, forceps_stopped=f_stopped,
+            touches_nodule=protrusion > 0 and to_nodule <= 0.0, nodule_distance=to_nodule,
+            solve_ms=(time.perf_counter() - t0) * 1e3, solves=solves,
+        )

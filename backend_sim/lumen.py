@@ -19,10 +19,12 @@ Model and choices:
 - Wall contact: the clearance at each rod node is the lumen radius at its arc minus the scope's
   radius. Where the free shape goes further off the axis than that, one point force (inward, at the
   deepest node, fixed direction) is applied and its magnitude found by a 1-D (Illinois) search with the
-  rod solve inside, until that node sits on the wall within `wall_tol`. Level: "ok" below
+  rod solve inside, until that node sits on the wall within `wall_tol` (capped at `max_force`). Level: "ok" below
   `force_warning`, "warning", "limit" from `force_limit` (DESIGN.md §3: 0.15 N / 0.2 N).
 - Branches: when the inserted length reaches the end of the route's last branch, the child whose
-  way in best aligns with the section's tip tangent there is entered (the bent tip points to it).
+  way in best aligns with the commanded (free, wall-less) tip tangent there is entered: where the
+  bent tip points. Not the wall-limited tangent: the developed lumen has no side openings, so near a
+  division it would hold back a turn into a side branch (the RUL leaves the RMB at 94°).
   Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
   (mean diameter) than scope_diameter + fit_margin, or an airway with no children, stops the
   advance at the division: the state says blocked, why, and the largest axial reachable. While
@@ -33,7 +35,8 @@ Model and choices:
   heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end.
   `touches_nodule` when its tip is inside the nodule.
 
-Limits: one contact point; the developed lumen ignores the carina ridge and the lumen's curvature
+Limits: one contact point, so beyond ~90° of bend in a segmental airway the section's middle goes
+through the far wall and from ~130° the force reaches the cap (level "limit" either way); the developed lumen ignores the carina ridge and the lumen's curvature
 (a real section is also loaded where the airway turns); gravity on the section is neglected (it
 moves the tip ~0.05 mm with the effective stiffness); the frame jumps at the route's corners, so an
 off-axis point there jumps by offset × the corner's angle.
@@ -174,12 +177,12 @@ class ScopeInLumen:
     def __init__(self, airway: Airway, rod_params: RodParams, *, scope_diameter: float = 5.2,
                  forceps_diameter: float = 1.8, channel_length: float = 600.0, entry_offset: float = 100.0,
                  fit_margin: float = 0.0, force_warning: float = 0.15, force_limit: float = 0.2,
-                 wall_tol: float = 0.02, max_force: float = 2.0, plan: int | str | None = None):
+                 wall_tol: float = 0.02, max_force: float = 10.0, plan: int | str | None = None):
         self.airway, self.rod = airway, rod_params
         self.scope_diameter, self.forceps_diameter = scope_diameter, forceps_diameter
         self.channel_length, self.entry_offset, self.fit_margin = channel_length, entry_offset, fit_margin
         self.force_warning, self.force_limit, self.wall_tol = force_warning, force_limit, wall_tol
-        self.max_force = max_force  # N, 10x the limit: beyond it the section is left in the wall
+        self.max_force = max_force  # N: a numerical cap, 50x the limit; beyond it the section is left in the wall
         self.plan = airway.path(0, plan) if plan is not None else None
         self.track = Track(airway, [0])
         self._free: dict[float, RodState] = {}

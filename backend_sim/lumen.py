@@ -385,3 +385,41 @@ class ScopeInLumen:
             touches_nodule=protrusion > 0 and to_nodule <= 0.0, nodule_distance=to_nodule,
             solve_ms=(time.perf_counter() - t0) * 1e3, solves=solves,
         )
+
+
+def bench() -> dict:
+    """Update times (ms) at 50 Hz steps: advancing straight down the trachea (no contact) and
+    advancing with a 20° bend held by the RB2 wall on the way to the nodule (contact every update)."""
+    from backend_sim.config import SimConfig
+
+    airway = Airway.load()
+    cfg = SimConfig.load().rod
+
+    def run(scope, axial, rotation, bend):
+        times = [scope.update(a, rotation, b).solve_ms for a, b in np.broadcast(axial, bend)]
+        return {"median": round(float(np.median(times)), 2), "p90": round(float(np.percentile(times, 90)), 2),
+                "max": round(float(np.max(times)), 2), "updates": len(times)}
+
+    straight = ScopeInLumen.from_config(airway, cfg)
+    free = run(straight, np.arange(100.0, 220.0, 0.4), 0.0, 0.0)  # 20 mm/s at 50 Hz
+    scope = ScopeInLumen.from_config(airway, cfg)
+    path = airway.path(0, airway.nodule.branch)
+    rotation = bend = 0.0
+    for a in np.arange(100.0, 400.0, 1.0):  # drive to the stop, aiming at each next branch
+        state = scope.update(a, rotation, bend)
+        if len(scope.track.ids) < len(path):
+            rotation, bend = scope.aim(path[len(scope.track.ids)])
+        if state.blocked:
+            break
+    stop = state.axial_limit_mm
+    scope.update(stop - 20.0, 0.0, 20.0)
+    contact = run(scope, np.arange(stop - 20.0, stop, 0.4), 0.0, 20.0)
+    bending = run(scope, stop - 1.0, 0.0, np.arange(0.0, 20.0, 0.8))  # 40°/s at 50 Hz
+    return {"no_contact_ms": free, "contact_advancing_ms": contact, "contact_bending_ms": bending,
+            "stopped_at": state.reason, "inserted_mm": round(state.inserted_mm, 1)}
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(bench(), indent=2))

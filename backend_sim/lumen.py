@@ -36,8 +36,8 @@ Model and choices:
   `touches_nodule` when its tip is inside the nodule.
 
 Limits: one contact point, so beyond ~90° of bend in a segmental airway the section's middle goes
-through the far wall and from ~130° the force reaches the cap (level "limit" either way); the developed lumen ignores the carina ridge and the lumen's curvature
-(a real section is also loaded where the airway turns); gravity on the section is neglected (it
+through the far wall and from ~130° the force reaches the cap (level "limit" either way); the
+developed lumen ignores the carina ridge and the lumen's curvature (a real section is also loaded where the airway turns); gravity on the section is neglected (it
 moves the tip ~0.05 mm with the effective stiffness); the frame jumps at the route's corners, so an
 off-axis point there jumps by offset × the corner's angle.
 """
@@ -208,7 +208,8 @@ class ScopeInLumen:
         its parent's end; the parent must be the route's last branch."""
         b = self.airway.branch(branch)
         if b.parent != self.track.ids[-1]:
-            raise ValueError(f"{b.name} does not start where the route ({self.airway.branches[self.track.ids[-1]].name}) ends")
+            last = self.airway.branches[self.track.ids[-1]].name
+            raise ValueError(f"{b.name} does not start where the route ({last}) ends")
         d = self.track.frame(self.track.length - 1e-9).T @ b.direction
         return math.degrees(math.atan2(d[0], d[1])), math.degrees(math.acos(min(1.0, max(-1.0, d[2]))))
 

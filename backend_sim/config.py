@@ -55,8 +55,16 @@ class CameraConfig:
     fps: float
     fov_deg: float
     jpeg_quality: int
-    entry_z: float  # mm: airway-frame z of the bending section's base at axial 0 (the scope enters the trachea)
-    channel_length: float  # mm of forceps delivery before the forceps leaves the working channel
+
+
+@dataclass(frozen=True)
+class LumenConfig:
+    """The scope in the airway phantom (backend_sim.lumen); off: the section in free space (rod only)."""
+
+    enabled: bool
+    entry_offset: float  # mm of axial travel before the tip passes the top of the trachea (< 0: starts inside)
+    channel_length: float  # mm of forceps delivery inside the working channel
+    forceps_diameter: float  # mm
 
 
 @dataclass(frozen=True)
@@ -75,6 +83,7 @@ class SimConfig:
     axes: dict[str, AxisConfig]
     rod: RodConfig
     camera: CameraConfig
+    lumen: LumenConfig
 
     @classmethod
     def load(cls, override_file: str | Path | None = None, **overrides) -> "SimConfig":
@@ -103,12 +112,17 @@ class SimConfig:
             raise ConfigError("rod: need 0 < force_warning <= force_limit")
         raw["rod"] = rod
         camera = CameraConfig(**raw["camera"])
-        for key in ("width", "height", "fps", "fov_deg", "channel_length"):
+        for key in ("width", "height", "fps", "fov_deg"):
             if getattr(camera, key) <= 0:
                 raise ConfigError(f"camera.{key} must be > 0")
         if not 1 <= camera.jpeg_quality <= 100:
             raise ConfigError("camera.jpeg_quality must be in 1..100")
         raw["camera"] = camera
+        lumen = LumenConfig(**raw["lumen"])
+        for key in ("channel_length", "forceps_diameter"):
+            if getattr(lumen, key) < 0:
+                raise ConfigError(f"lumen.{key} must be >= 0")
+        raw["lumen"] = lumen
         for key in ("loop_hz", "telemetry_hz", "status_hz", "watchdog_ms", "estop_decel_factor"):
             if raw[key] <= 0:
                 raise ConfigError(f"{key} must be > 0")

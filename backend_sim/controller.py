@@ -70,6 +70,8 @@ class Controller:
         self._streams: dict[tuple[str, type], _StreamTrack] = {}
         self._alive: set[str] = set()
         self.contact_force = 0.0  # N, on the tip, from the rod model (set by the server)
+        self.advance_limit = -1.0  # axial mm the airway lets the scope reach (-1: none), and why
+        self.advance_reason = ""
         self._latency = cfg.command_latency_ms * 1e-3
         self._dt = 1.0 / cfg.loop_hz
 
@@ -89,8 +91,10 @@ class Controller:
             if self.state in ENABLED:
                 self._protective_stop(f"control holder {master} disappeared")
 
-    def set_contact_force(self, force: float) -> None:
+    def set_contact(self, force: float, advance_limit: float = -1.0, reason: str = "") -> None:
+        """From the tip model: the wall's force on the tip, and how far the airway lets the scope go."""
         self.contact_force = force
+        self.advance_limit, self.advance_reason = advance_limit, reason
 
     def reject(self, key: str) -> None:
         self.counters.rejected[key] = self.counters.rejected.get(key, 0) + 1
@@ -220,6 +224,8 @@ class Controller:
         limit = self.cfg.rod.force_limit
         if self.contact_force >= limit:
             return f"contact force {self.contact_force:.2f} N at the {limit} N limit: advance blocked (retract or bend away)"
+        if self.advance_limit >= 0 and self.axes["axial"].cmd_pos >= self.advance_limit:
+            return f"advance blocked: {self.advance_reason or 'the airway stops the scope'}"
         return ""
 
     def _apply(self, now: float, msg, reply: ReplyFn | None) -> None:

@@ -7,6 +7,7 @@ alone touches the controller, publishes telemetry and replies to action queries.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing
 import os
 import signal
@@ -41,7 +42,7 @@ class SimServer:
             watchdog_ms=cfg.watchdog_ms, max_validity_ms=p.MAX_JOG_VALIDITY_MS,
             coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop", "tip", "camera"],
             force_warning=cfg.rod.force_warning, force_limit=cfg.rod.force_limit,
-            channel_length=cfg.camera.channel_length,
+            channel_length=cfg.lumen.channel_length,
         )
         self._info_bytes = p.encode(self.info)
         self._events: deque = deque()  # (kind, arrival, payload...) from zenoh threads
@@ -161,10 +162,12 @@ class SimServer:
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         tip_seq = frame_seq = 0
-        rod = _Worker("rod-model", _rod_handler, self.cfg.rod)
+        rod = _Worker("tip-model", _tip_handler, self.cfg)
         cam_cfg = self.cfg.camera
         camera = _Worker("camera", _camera_handler, cam_cfg)
-        entry = np.array([0.0, 0.0, cam_cfg.entry_z])  # robot frame → airway frame (until the lumen model)
+        # free space: the robot frame on the trachea's axis; the straight tip (robot z = axial + l0) is
+        # axial − entry_offset deep
+        robot_to_airway = np.array([0.0, 0.0, -self.cfg.rod.length - self.cfg.lumen.entry_offset])
         next_rod = next_frame = time.monotonic()
         last_tip = None
         try:
@@ -194,23 +197,20 @@ class SimServer:
                         next_tel = max(next_tel + tel_period, now)
                 if rod.idle and now >= next_rod:
                     axes = c.axes
-                    rod.ask(axes["axial"].measured, axes["rotation"].measured, axes["bend"].measured, *self._contact)
+                    rod.ask(axes["axial"].measured, axes["rotation"].measured, axes["bend"].measured,
+                            axes["forceps"].measured, *self._contact)
                     next_rod = max(next_rod + 1.0 / self.cfg.rod.rate_hz, now)
                 tip = rod.answer()
                 if tip is not None:
                     last_tip = tip
                     tip_seq += 1
-                    c.set_contact_force(tip.force)
-                    tip_pub.put(p.encode(p.TipState(
-                        v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), position=tip.position.tolist(),
-                        direction=tip.direction.tolist(), bend=tip.bend_deg, contact_force=tip.contact_force.tolist(),
-                        force=tip.force, deflection=tip.deflection, solve_ms=tip.solve_ms,
-                        shape=np.round(tip.shape, 4).tolist())))
+                    c.set_contact(tip["force"], tip.get("advance_limit", -1.0), tip.get("reason", ""))
+                    tip_pub.put(p.encode(p.TipState(v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), **tip)))
                 if camera.idle and last_tip is not None and now >= next_frame:
-                    axes = c.axes
-                    protrusion = max(0.0, axes["forceps"].measured - cam_cfg.channel_length)
-                    camera.ask(last_tip.position + entry, last_tip.direction, last_tip.up, protrusion,
-                               axes["jaw"].measured)
+                    at = np.array(last_tip["position"]) + (robot_to_airway if last_tip["frame"] == "robot" else 0.0)
+                    protrusion = last_tip.get("forceps_protrusion", 0.0)
+                    camera.ask(at, np.array(last_tip["direction"]), np.array(last_tip["up"]), protrusion,
+                               c.axes["jaw"].measured)
                     next_frame = max(next_frame + 1.0 / cam_cfg.fps, now)
                 frame = camera.answer()
                 if frame is not None:
@@ -242,8 +242,36 @@ class SimServer:
             log.info("simulated robot %r stopped", self.cfg.robot_id)
 
 
-def _rod_handler(cfg):
-    return TipModel(cfg).sample
+def _tip_handler(cfg: SimConfig):
+    """(axial, rotation, bend, forceps, contact force, contact at) → TipState fields: the scope in the
+    airway phantom, or with the lumen off the section in free space loaded by the sim/contact input."""
+    if not cfg.lumen.enabled:
+        model = TipModel(cfg.rod)
+
+        def free(axial, rotation, bend, forceps, force, at):
+            t = model.sample(axial, rotation, bend, force, at)
+            return dict(position=t.position.tolist(), direction=t.direction.tolist(), up=t.up.tolist(),
+                        bend=t.bend_deg, contact_force=t.contact_force.tolist(), force=t.force,
+                        deflection=t.deflection, solve_ms=t.solve_ms, shape=np.round(t.shape, 4).tolist(),
+                        frame="robot")
+        return free
+
+    from backend_sim.lumen import ScopeInLumen
+    from console.airway import Airway
+
+    lumen = ScopeInLumen.from_config(Airway.load(), cfg.rod, channel_length=cfg.lumen.channel_length,
+                                     entry_offset=cfg.lumen.entry_offset,
+                                     forceps_diameter=cfg.lumen.forceps_diameter)
+
+    def in_airway(axial, rotation, bend, forceps, force, at):
+        st = lumen.update(axial, rotation, bend, forceps)
+        limit = st.axial_limit_mm if st.blocked and math.isfinite(st.axial_limit_mm) else -1.0
+        return dict(position=st.tip_position.tolist(), direction=st.tip_direction.tolist(), up=st.tip_up.tolist(),
+                    bend=bend, contact_force=st.contact_force.tolist(), force=st.force, deflection=st.deflection,
+                    solve_ms=st.solve_ms, shape=np.round(st.section, 4).tolist(), frame="airway", branch=st.branch,
+                    advance_limit=limit, reason=st.reason, forceps_protrusion=st.forceps_protrusion_mm,
+                    forceps_tip=st.forceps_tip.tolist(), touches_nodule=st.touches_nodule)
+    return in_airway
 
 
 def _camera_handler(cfg):

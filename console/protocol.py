@@ -233,7 +233,15 @@ class TipState(msgspec.Struct):
     force: float  # |contact_force|, N
     deflection: float  # tip displacement the contact force causes, mm
     solve_ms: float  # time the model took for this sample
-    shape: list[list[float]] = []  # the section's centerline base → tip, mm, robot frame
+    shape: list[list[float]] = []  # the section's centerline base → tip, mm
+    frame: str = "robot"  # "airway": positions in the phantom's frame; "robot": the robot base frame
+    branch: str = ""  # the airway the tip is in ("" without an airway model)
+    up: list[float] = []  # unit, the bend's side of the tip (the camera's image top)
+    advance_limit: float = -1.0  # axial mm the advance may not pass (-1: none), with `reason`
+    reason: str = ""
+    forceps_protrusion: float = 0.0  # mm beyond the tip
+    forceps_tip: list[float] = []
+    touches_nodule: bool = False
 
 
 class CameraFrame(msgspec.Struct):

@@ -62,6 +62,7 @@ class CameraView(QtWidgets.QWidget):
             self._roll(qp, box, m.axes["rotation"].measured)
             self._forceps(qp, box, m)
         self._force(qp, QtCore.QRectF(self.width() - 30, box.top() + 20, 14, box.height() - 40), m)
+        self._airway(qp, box, m)
         self._video_health(qp, box, m)
         qp.end()
         self.paint_ms.append((time.perf_counter() - t0) * 1e3)
@@ -137,6 +138,16 @@ class CameraView(QtWidgets.QWidget):
             qp.drawLine(QtCore.QPointF(bar.left() - 4, y), QtCore.QPointF(bar.right() + 4, y))
         self._text(qp, bar.right() + 2, bar.top() - 22, f"{tip.force:.2f} N", _LEVEL_COLOR[m.force_level], 11,
                    True, QtCore.Qt.AlignRight)
+
+    def _airway(self, qp, box, m: ConsoleModel) -> None:
+        tip = m.tip
+        if tip is None or not tip.branch:
+            return
+        self._text(qp, box.center().x(), box.top() + 6, tip.branch, "#f0f4f8", 14, True, QtCore.Qt.AlignRight)
+        if tip.reason:
+            self._text(qp, box.left() + 8, box.bottom() - 56, tip.reason, "#d29922", 13, True)
+        if tip.touches_nodule:
+            self._text(qp, box.left() + 8, box.bottom() - 82, "forceps at the nodule", "#3fb950", 14, True)
 
     def _video_health(self, qp, box, m: ConsoleModel) -> None:
         video = m.video

@@ -134,7 +134,8 @@ class TipRow(_Readout):
         level = model.force_level
         self.value.setText(f"{tip.force:.3f}")
         x, y, z = tip.position
-        self.detail.setText(f"deflection {tip.deflection:.2f} mm    tip ({x:.1f}, {y:.1f}, {z:.1f}) mm    "
+        where = f"in {tip.branch}    " if tip.branch else ""
+        self.detail.setText(f"{where}deflection {tip.deflection:.2f} mm    tip ({x:.1f}, {y:.1f}, {z:.1f}) mm    "
                             f"warn {info.force_warning:g} / limit {info.force_limit:g} N")
         self.bar.set_force(tip.force, info.force_warning, info.force_limit, level)
         self.flag.setText({"ok": "", "warning": "WARNING", "limit": "LIMIT"}[level])

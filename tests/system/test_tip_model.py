@@ -12,9 +12,20 @@ from console import commands as c
 from console import kinematics
 from console import protocol as p
 from console.zenoh_config import session_config
-from tests.helpers import RawPeer, ready_model, run_for, wait_for
+from tests.helpers import RawPeer, SimProcess, ready_model, run_for, wait_for
 
 pytestmark = pytest.mark.system
+
+
+@pytest.fixture
+def sim(robot_id, tmp_path):
+    """The simulator with the lumen off: the bending section in free space, loaded by sim/contact."""
+    override = tmp_path / "free.toml"
+    override.write_text("[lumen]\nenabled = false\n")
+    proc = SimProcess(robot_id, config=override)
+    proc.start()
+    yield proc
+    proc.stop()
 
 
 class ContactProbe:

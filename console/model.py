@@ -18,6 +18,7 @@ from console import commands as c
 from console import protocol as p
 from console.config import ConsoleConfig
 from console.events import Signal
+from console.history import JointHistory
 from console.link import Link
 from console.video import VideoFeed
 
@@ -50,6 +51,7 @@ class ConsoleModel:
         self.info: p.RobotInfo | None = None
         self.limits: dict[str, p.AxisInfo] = {}
         self.joints: p.JointState | None = None
+        self.history = JointHistory()  # the last 30 s of joint telemetry, for the plots
         self.axes: dict[str, p.AxisState] = {}
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
@@ -170,6 +172,7 @@ class ConsoleModel:
 
     def _take_joints(self, arrival: float, js: p.JointState) -> None:
         self.joints = js
+        self.history.append(js)
         self.telemetry_count += 1
         self.axes = {a.name: a for a in js.axes}
         self.last_telemetry = arrival

@@ -14,6 +14,7 @@ from console import commands as c
 from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
 from ui.camera_view import CameraView
+from ui.plots_view import PlotsView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
 
 
@@ -164,6 +165,8 @@ class MainWindow(QtWidgets.QMainWindow):
         axes = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
         axes.setWidget(self._build_axes())  # scrolls only on screens smaller than the Surface Pro's
         self.left_views.addWidget(axes)
+        self.plots_view = PlotsView(model)  # redraws itself on its own timer while shown
+        self.left_views.addWidget(self.plots_view)
         left.addWidget(self.left_views, 1)
         left.addWidget(self._build_robot_controls())
         body.addLayout(left, 11)
@@ -220,11 +223,11 @@ class MainWindow(QtWidgets.QMainWindow):
         return strip
 
     def _build_view_switch(self) -> QtWidgets.QHBoxLayout:
-        """Camera or axes in the left pane (the camera by default)."""
+        """Camera, axes or telemetry plots in the left pane (the camera by default)."""
         row = QtWidgets.QHBoxLayout()
         group = QtWidgets.QButtonGroup(self)
         self.view_buttons = {}
-        for i, name in enumerate(("Camera", "Axes")):
+        for i, name in enumerate(("Camera", "Axes", "Plots")):
             b = QtWidgets.QPushButton(name, objectName="preset", checkable=True)
             b.setChecked(i == 0)
             b.setFocusPolicy(QtCore.Qt.NoFocus)

@@ -8,6 +8,8 @@ drag, or a two-finger pinch; all plots share the time axis; Reset zoom returns t
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
@@ -91,7 +93,8 @@ class PlotsView(QtWidgets.QFrame):
         self._arrange()
         self.reset_zoom()
 
-        self._timer = QtCore.QTimer(self, interval=int(1000 / redraw_hz))
+        # rounded up and precise, so the rate never exceeds redraw_hz (a coarse timer may fire 5 % early)
+        self._timer = QtCore.QTimer(self, interval=math.ceil(1000 / redraw_hz), timerType=QtCore.Qt.PreciseTimer)
         self._timer.timeout.connect(self.redraw)
 
     # -- construction ------------------------------------------------------------------------

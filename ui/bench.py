@@ -193,6 +193,41 @@ def _camera_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
         model.close()
 
 
+def _plots_redraw(seconds: float = 30.0, hz: float = 250.0, frames: int = 60) -> dict:
+    """The Plots page with a full history (30 s of 250 Hz × 5 axes, synthetic): ms per frame to set
+    the curves and to paint them, all five axes shown, at the window's left-pane size."""
+    from types import SimpleNamespace
+
+    from console.history import JointHistory
+    from ui.app import make_app
+    from ui.plots_view import PlotsView
+
+    make_app(headless=True)
+    history = JointHistory()
+    n = int(seconds * hz)
+    for k in range(n):
+        t = k / hz
+        axes = [p.AxisState(name=a, commanded=10 * np.sin(t + i), measured=10 * np.sin(t + i - 0.002),
+                            velocity=0.0, at_min=False, at_max=False) for i, a in enumerate(p.AXES)]
+        history.append(p.JointState(v=p.PROTOCOL_VERSION, seq=k, stamp=1e9 + t, axes=axes, echo_master="",
+                                    echo_seq=-1, coil_turns=0.0))
+    view = PlotsView(SimpleNamespace(history=history, limits={}))
+    view.resize(670, 450)  # about the left pane at 1280×800
+    view.show()
+    set_ms, paint_ms = [], []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        view.redraw()
+        t1 = time.perf_counter()
+        view.graphics.grab()  # renders the scene now, as a paint would
+        set_ms.append(t1 - t0)
+        paint_ms.append(time.perf_counter() - t1)
+    view.close()
+    return {"plots_redraw": {"samples_per_curve": n, "curves": 3 * len(p.AXES), "ring_mib": round(history.nbytes / 2**20, 2),
+                             "set_data": _stats(set_ms), "paint": _stats(paint_ms),
+                             "frame_budget_ms_at_30_hz": round(1000 / 30, 1)}}
+
+
 _IDLE_CONSOLE = """
 import sys, time, resource
 from PySide6 import QtCore
@@ -265,6 +300,7 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
         result["console_idle"] = idle_cpu(endpoint, robot_id)
         result.update(_in_subprocess("button_to_wire", endpoint, robot_id, 60))
         result.update(_in_subprocess("camera_to_screen", endpoint, robot_id, 5.0))
+        result.update(_in_subprocess("plots_redraw"))
         result["targets"] = {"round_trip_p99_ms": 5.0, "round_trip_over_floor": 25.0, "button_to_wire_ms": 16.0,
                              "idle_cpu_fraction": 0.15, "camera_to_screen_p99_ms": 100.0}
     finally:

@@ -145,8 +145,9 @@ class PlotsView(QtWidgets.QFrame):
     @staticmethod
     def _curve(plot: pg.PlotItem, kind: str) -> pg.PlotDataItem:
         # commanded is drawn wider, under measured: where they agree it shows as an amber rim
-        width = 5 if kind == "commanded" else 2
-        return plot.plot(pen=pg.mkPen(COLORS[kind], width=width), antialias=False, skipFiniteCheck=True)
+        width = 3 if kind == "commanded" else 1
+        return plot.plot(pen=pg.mkPen(COLORS[kind], width=width), antialias=False, skipFiniteCheck=True,
+                         autoDownsampleFactor=1.0)  # peak mode: ~2 points per pixel column
 
     def _all_plots(self):
         for axis in AXES:

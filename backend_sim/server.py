@@ -279,10 +279,16 @@ def _camera_handler(cfg):
     from console.airway import Airway
 
     camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg)
+    last: dict = {}  # pose → JPEG of the previous frame: a still scope costs no render
 
     def frame(position, direction, up, protrusion_mm, jaw_mm):
         stamp = time.time()  # capture: the render starts from this pose
-        return stamp, encode_jpeg(camera.render(position, direction, up, protrusion_mm, jaw_mm), cfg.jpeg_quality)
+        key = (tuple(np.round(position, 3)), tuple(np.round(direction, 5)), tuple(np.round(up, 5)),
+               round(protrusion_mm, 3), round(jaw_mm, 3))
+        if key not in last:
+            last.clear()
+            last[key] = encode_jpeg(camera.render(position, direction, up, protrusion_mm, jaw_mm), cfg.jpeg_quality)
+        return stamp, last[key]
     return frame
 
 

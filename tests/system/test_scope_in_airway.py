@@ -52,7 +52,8 @@ def test_bend_chooses_the_main_bronchus_and_a_narrow_airway_stops_the_scope(sim)
         for name in ("LMB", "RMB"):
             rotation, _ = lumen.aim(name)
             move(rotation=rotation, bend=12.0, axial=carina - 30.0)
-            peer.wait(lambda: abs(peer.latest_joints().axes[1].measured - rotation) < 0.5, 15, "aimed")
+            peer.wait(lambda: abs(peer.latest_joints().axes[1].measured - rotation) < 0.5, 15,
+                      f"aimed at {rotation:.1f}° (status {peer.latest_status()})")
             move(axial=carina + 15.0)
             wait_for(None, lambda: tips[-1].branch == name, 15, f"tip in {name}")
             assert tips[-1].force < 0.2 and np.all(np.isfinite(tips[-1].position))

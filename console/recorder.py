@@ -1,0 +1,369 @@
+"""Session recording to MCAP, off the GUI thread, never in the way of control.
+
+`Recorder.record()` is called wherever messages pass (link threads, the ticker, the GUI thread):
+it only appends to a queue bounded by bytes and never blocks; when the queue is full the message
+is dropped and counted. One writer thread encodes each message as JSON (its schema: JSON Schema
+generated from the msgspec Struct, the one definition in console/protocol.py), writes MCAP chunks
+of ~128 KiB and flushes at least every 250 ms, so a killed console loses at most the last flush
+interval; `recover()` turns such a file into a valid indexed one. A write error (disk full,
+read-only, no permission) stops the recording with a message for the operator; the robot is
+unaffected.
+
+Channels open in Foxglove: JSON messages with JSON Schema; the camera as `foxglove.CompressedImage`.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO, Callable, Iterator
+
+import msgspec
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from console import protocol as p
+
+log = logging.getLogger(__name__)
+
+CHUNK_SIZE = 128 * 1024  # bytes before a chunk is closed (DESIGN.md §5: 64–256 KiB)
+FLUSH_S = 0.25  # the open chunk is written out at least this often
+QUEUE_BYTES = 16 * 1024 * 1024  # backlog the writer may fall behind by before messages drop (~10 s with camera)
+
+
+class Time(msgspec.Struct):
+    sec: int
+    nsec: int
+
+
+class CompressedImage(msgspec.Struct):
+    """Foxglove's `foxglove.CompressedImage` (bytes travel as base64 in JSON)."""
+
+    timestamp: Time
+    frame_id: str
+    data: bytes
+    format: str
+
+
+class OperatorEvent(msgspec.Struct):
+    """What the operator did or was told: a command (button, key, registration, e-stop), a notice
+    (refusal, error), the link coming and going, recording started."""
+
+    kind: str  # "command", "notice", "link", "recording"
+    name: str  # the command's class, the notice's level, "up"/"down"...
+    args: dict[str, Any] = {}
+    text: str = ""
+
+
+# Every channel of a recording: its topic (the wire key under tbr/<robot_id>, so a topic names the
+# key it came from) and the Struct its messages are. New sensors slot in with one line each.
+CHANNELS: dict[str, type] = {
+    "/cmd/jog": p.Jog,
+    "/cmd/move": p.MoveTo,
+    "/cmd/heartbeat": p.Heartbeat,
+    "/cmd/action": p.Action,
+    "/cmd/action/reply": p.ActionReply,
+    "/state/joints": p.JointState,
+    "/state/status": p.Status,  # controller state, faults, refusals
+    "/state/tip": p.TipState,
+    "/state/camera": CompressedImage,  # from p.CameraFrame
+    "/info": p.RobotInfo,
+    "/console/event": OperatorEvent,
+    # "/sensor/em": p.EmPose,  — the EM tracker's poses, once they are on the wire
+}
+SCHEMA_NAMES = {CompressedImage: "foxglove.CompressedImage", Time: "foxglove.Time"}
+CAMERA_FRAME_ID = "bronchoscope"
+
+
+def topic_of(key: str, robot_id: str) -> str:
+    """The recording topic of a wire key: the key under the robot's prefix."""
+    return key.removeprefix(f"tbr/{robot_id}")
+
+
+def json_schema(kind: type) -> dict:
+    """JSON Schema of a Struct with its references inlined (our messages are not recursive)."""
+    (root,), defs = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
+
+    def inline(node):
+        if isinstance(node, dict):
+            if "$ref" in node:
+                return inline(defs[node["$ref"].rsplit("/", 1)[1]])
+            return {k: inline(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        return node
+
+    schema = inline(root)
+    schema["title"] = SCHEMA_NAMES.get(kind, f"bronchoconsole.{kind.__name__}")
+    return schema
+
+
+def compressed_image(frame: p.CameraFrame) -> CompressedImage:
+    sec = int(frame.stamp)
+    return CompressedImage(Time(sec, min(999_999_999, int((frame.stamp - sec) * 1e9))),
+                           CAMERA_FRAME_ID, frame.jpeg, "jpeg")
+
+
+_WHY = {
+    errno.ENOSPC: "disk full",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EROFS: "read-only disk",
+    errno.EACCES: "no permission to write",
+    errno.EPERM: "no permission to write",
+}
+
+
+def _explain(exc: OSError) -> str:
+    why = _WHY.get(exc.errno) or exc.strerror or str(exc)
+    return f"{why} — recording stopped, robot unaffected"
+
+
+def _open_file(path: Path) -> BinaryIO:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open(path, "xb")  # never overwrite a recording
+
+
+@dataclass
+class _Item:
+    topic: str  # "" for a metadata record
+    log_time: int
+    msg: Any
+    cost: int
+
+
+class Recorder:
+    """One recording: `record()` from any thread, `close()` once. States: "recording", "stopped",
+    "error" (then `message` says why)."""
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None, *,
+                 queue_bytes: int = QUEUE_BYTES, chunk_size: int = CHUNK_SIZE, flush_s: float = FLUSH_S,
+                 opener: Callable[[Path], BinaryIO] = _open_file, clock: Callable[[], int] = time.time_ns):
+        self.path = Path(path)
+        self.state = "recording"
+        self.message = ""
+        self.written = 0  # messages in the file (flushed or about to be)
+        self.dropped = 0  # messages the queue had no room for
+        self.errors = 0  # messages that could not be encoded
+        self.bytes_written = 0  # bytes flushed to the file
+        self.started = time.monotonic()
+        self._stopped_at: float | None = None
+        self._queue_limit = queue_bytes
+        self._chunk_size = chunk_size
+        self._flush_s = flush_s
+        self._opener = opener
+        self._clock = clock
+        self._queue: deque[_Item] = deque()
+        self._queued_bytes = 0
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._closing = False
+        if metadata:
+            self.add_metadata("session", metadata)
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    # -- any thread ------------------------------------------------------------------------------
+    def record(self, topic: str, msg: msgspec.Struct, size: int = 256) -> bool:
+        """Queue one message (`size`: roughly its bytes, to bound the queue). Never blocks."""
+        if topic not in CHANNELS:
+            raise ValueError(f"no recording channel {topic!r}")
+        return self._put(_Item(topic, self._clock(), msg, size))
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> bool:
+        """A metadata record (values that are not text are written as JSON)."""
+        text = {k: v if isinstance(v, str) else json.dumps(v, default=_jsonable) for k, v in data.items()}
+        return self._put(_Item("", self._clock(), (name, text), 256))
+
+    def _put(self, item: _Item) -> bool:
+        with self._lock:
+            if self.state != "recording" or self._closing:
+                return False
+            if self._queued_bytes + item.cost > self._queue_limit:
+                self.dropped += 1
+                return False
+            self._queue.append(item)
+            self._queued_bytes += item.cost
+            self._wake.notify()
+            return True
+
+    @property
+    def elapsed_s(self) -> float:
+        end = self._stopped_at if self._stopped_at is not None else time.monotonic()
+        return end - self.started
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Write what is queued, the index and the summary; then the file is a complete MCAP."""
+        with self._lock:
+            self._closing = True
+            self._wake.notify()
+        self._thread.join(timeout)
+
+    # -- writer thread ----------------------------------------------------------------------------
+    def _run(self) -> None:
+        stream = writer = None
+        channels: dict[str, int] = {}
+        try:
+            stream = self._opener(self.path)
+            writer = Writer(stream, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
+            writer.start(profile="", library=f"bronchoconsole {_version()}")
+            last_flush = time.monotonic()
+            while True:
+                with self._lock:
+                    while not self._queue and not self._closing:
+                        left = self._flush_s - (time.monotonic() - last_flush)
+                        if left <= 0:
+                            break
+                        self._wake.wait(left)
+                    batch = list(self._queue)
+                    self._queue.clear()
+                    self._queued_bytes = 0
+                    closing = self._closing
+                for item in batch:
+                    self._write(writer, channels, item)
+                if closing:
+                    writer.finish()
+                    stream.flush()
+                    break
+                if time.monotonic() - last_flush >= self._flush_s:
+                    writer.flush()  # closes the open chunk: a kill now loses nothing before here
+                    last_flush = time.monotonic()
+                    self.bytes_written = stream.tell()
+            self.bytes_written = stream.tell()
+            self._finish("stopped", "")
+        except OSError as exc:
+            log.error("recording %s: %s", self.path, exc)
+            self._finish("error", _explain(exc))
+        except Exception as exc:  # a bug here must stop the recording, never the console
+            log.exception("recording %s failed", self.path)
+            self._finish("error", f"recording failed ({exc}) — recording stopped, robot unaffected")
+        finally:
+            if stream is not None:
+                try:
+                    stream.close()
+                except OSError:
+                    pass  # the error that brought us here is already reported
+
+    def _write(self, writer: Writer, channels: dict[str, int], item: _Item) -> None:
+        if not item.topic:
+            name, data = item.msg
+            writer.add_metadata(name, data)
+            return
+        msg = compressed_image(item.msg) if isinstance(item.msg, p.CameraFrame) else item.msg
+        try:
+            data = msgspec.json.encode(msg)
+        except (TypeError, ValueError) as exc:
+            self.errors += 1
+            log.warning("not recorded on %s: %s", item.topic, exc)
+            return
+        channel = channels.get(item.topic)
+        if channel is None:
+            schema_doc = json_schema(CHANNELS[item.topic])
+            schema = writer.register_schema(schema_doc["title"], "jsonschema", json.dumps(schema_doc).encode())
+            channel = channels[item.topic] = writer.register_channel(item.topic, "json", schema)
+        writer.add_message(channel, log_time=item.log_time, data=data,
+                           publish_time=_publish_time(msg, item.log_time))
+        self.written += 1
+
+    def _finish(self, state: str, message: str) -> None:
+        with self._lock:
+            self.state, self.message = state, message
+            self._stopped_at = time.monotonic()
+            self._queue.clear()
+            self._queued_bytes = 0
+
+
+def _publish_time(msg: Any, log_time: int) -> int:
+    """The message's own time when it has one (the slave's stamp, the command's send time)."""
+    if isinstance(msg, CompressedImage):
+        return msg.timestamp.sec * 1_000_000_000 + msg.timestamp.nsec
+    stamp = getattr(msg, "stamp", None)
+    if stamp is None and hasattr(msg, "header"):
+        stamp = msg.header.sent
+    return int(stamp * 1e9) if isinstance(stamp, float) else log_time
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, msgspec.Struct):
+        return msgspec.to_builtins(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON")
+
+
+def _version() -> str:
+    from console import __version__
+
+    return __version__
+
+
+# -- reading ---------------------------------------------------------------------------------------
+@dataclass
+class Contents:
+    """What a streaming pass over a recording found. `truncated`: its end was missing or torn."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: list[Metadata] = field(default_factory=list)
+    truncated: bool = False
+    error: str = ""
+
+
+def stream(path: str | Path, contents: Contents | None = None) -> Iterator[Message]:
+    """Every message of a recording in file order, tolerant of a torn end: a file whose writer was
+    killed yields every message up to its last complete chunk. Schemas, channels, metadata and
+    whether the end was torn are filled into `contents`."""
+    contents = contents if contents is not None else Contents()
+    finished = False
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    contents.schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    contents.channels[record.id] = record
+                elif isinstance(record, Metadata):
+                    contents.metadata.append(record)
+                elif isinstance(record, Message):
+                    yield record
+                elif type(record).__name__ == "Footer":
+                    finished = True
+        except Exception as exc:  # a torn record or chunk: whatever the reader makes of it, the end
+            contents.error = f"{type(exc).__name__}: {exc}"
+    contents.truncated = not finished
+
+
+def recover(src: str | Path, dst: str | Path) -> tuple[int, Contents]:
+    """Rewrite a recording, killed or whole, as a complete indexed MCAP; return messages saved."""
+    contents = Contents()
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    count = 0
+    with open(dst, "xb") as out:
+        writer = Writer(out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"bronchoconsole {_version()} recover")
+        written_metadata = 0
+        for msg in stream(src, contents):
+            for m in contents.metadata[written_metadata:]:
+                writer.add_metadata(m.name, m.metadata)
+            written_metadata = len(contents.metadata)
+            if msg.channel_id not in channel_ids:
+                ch = contents.channels[msg.channel_id]
+                if ch.schema_id not in schema_ids:
+                    s = contents.schemas[ch.schema_id]
+                    schema_ids[ch.schema_id] = writer.register_schema(s.name, s.encoding, s.data)
+                channel_ids[msg.channel_id] = writer.register_channel(
+                    ch.topic, ch.message_encoding, schema_ids[ch.schema_id], ch.metadata)
+            writer.add_message(channel_ids[msg.channel_id], log_time=msg.log_time, data=msg.data,
+                               publish_time=msg.publish_time, sequence=msg.sequence)
+            count += 1
+        for m in contents.metadata[written_metadata:]:
+            writer.add_metadata(m.name, m.metadata)
+        writer.finish()
+    return count, contents

@@ -39,4 +39,11 @@ class RequestAction:
     action: ActionName
 
 
-Command = JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction
+@dataclass(frozen=True)
+class SetRecording:
+    """Start (to a new file in the per-user recordings folder) or stop recording the session."""
+
+    enabled: bool
+
+
+Command = JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction | SetRecording

@@ -1,4 +1,4 @@
-"""Logging to stderr and to a per-user log folder."""
+"""Logging to stderr and to a per-user log folder; the per-user folder for recordings."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import logging
 import logging.handlers
 import os
 import sys
+import time
 from pathlib import Path
 
 APP = "BronchoConsole"
@@ -22,6 +23,30 @@ def user_log_dir() -> Path:
         return Path.home() / "Library" / "Logs" / APP
     state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     return Path(state) / APP.lower() / "log"
+
+
+def user_recordings_dir() -> Path:
+    """Per-user recordings folder: BRONCHOCONSOLE_DATA_DIR/recordings, else the platform's usual place."""
+    override = os.environ.get("BRONCHOCONSOLE_DATA_DIR")
+    if override:
+        return Path(override) / "recordings"
+    if sys.platform == "win32":
+        return Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local")) / APP / "Recordings"
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Application Support" / APP / "Recordings"
+    data = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(data) / APP.lower() / "recordings"
+
+
+def new_recording_path(now: float | None = None) -> Path:
+    """<recordings dir>/YYYYMMDD-HHMMSS.mcap (local time), with -2, -3... if that name is taken."""
+    folder = user_recordings_dir()
+    stem = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    path, n = folder / f"{stem}.mcap", 1
+    while path.exists():
+        n += 1
+        path = folder / f"{stem}-{n}.mcap"
+    return path
 
 
 def setup(role: str, level: str = "INFO") -> Path | None:

@@ -3,22 +3,32 @@
 Thread model: link callbacks decode and append to `_inbox`; `poll()` runs on the GUI thread,
 drains it, updates state and emits `changed`. A ticker thread sends heartbeats and refreshes held
 jogs at `heartbeat_hz`, but only while the GUI thread keeps polling: a frozen console goes silent
-and the slave's watchdog stops the robot.
+and the slave's watchdog stops the robot. While a recording runs, every message in and out and every
+operator command is handed to its recorder where it passes (a queue append that never blocks).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
+import platform
 import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass
+from pathlib import Path
 
+import msgspec
+
+import resources
+from console import __version__, logs
 from console import commands as c
 from console import protocol as p
 from console.config import ConsoleConfig
 from console.events import Signal
 from console.link import Link
+from console.recorder import OperatorEvent, Recorder, topic_of
 from console.video import VideoFeed
 
 log = logging.getLogger(__name__)
@@ -63,6 +73,9 @@ class ConsoleModel:
 
         self.changed = Signal()  # emitted by poll() when anything shown may have changed
         self.notice = Signal()  # (text, level) for the operator: refusals, errors
+        self.notice.connect(lambda text, level: self._record_event("notice", level, text=text))
+        self.recorder: Recorder | None = None  # the recording in progress, or the last one
+        self._recorder_state = ""
 
         self._inbox: deque = deque()
         self._lock = threading.Lock()  # _sent and _held are shared with the ticker thread
@@ -80,9 +93,9 @@ class ConsoleModel:
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
         k = self.keys
-        on_joints = self._hand_on("joints", p.JointState, k.joints)
-        on_status = self._hand_on("status", p.Status, k.status)
-        on_tip = self._hand_on("tip", p.TipState, k.tip)
+        on_joints = self._hand_on("joints", p.JointState, k.joints, k.joints)
+        on_status = self._hand_on("status", p.Status, k.status, k.status)
+        on_tip = self._hand_on("tip", p.TipState, k.tip, k.tip)
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
         self.link.subscribe(k.tip, lambda key, payload: on_tip(payload))
         self.link.subscribe(k.camera, lambda key, payload: self._on_camera(payload))
@@ -98,25 +111,36 @@ class ConsoleModel:
             self._ticker.join(timeout=1.0)
         self.link.close()
         self.video.close()
+        self.stop_recording()
 
     # -- link callbacks (link threads): decode, timestamp and hand on -----------------------------
-    def _hand_on(self, tag: str, kind: type, what: str):
-        """A callback (payload, error) that decodes `kind` into the inbox as `tag`, or files why not."""
+    def _hand_on(self, tag: str, kind: type, what: str, key: str = ""):
+        """A callback (payload, error) that decodes `kind` into the inbox as `tag`, or files why not;
+        with `key`, a good message is also recorded on that key's topic."""
+        topic = topic_of(key, self.cfg.robot_id) if key else ""
+
         def callback(payload: bytes | None, error: str = "") -> None:
             if payload is None:
                 self._inbox.append(("error", self._clock(), f"{what}: {error}"))
                 return
             try:
-                self._inbox.append((tag, self._clock(), p.decode(kind, payload)))
+                msg = p.decode(kind, payload)
             except p.ProtocolError as exc:
                 self._inbox.append(("bad", self._clock(), f"{what}: {exc}"))
+                return
+            self._inbox.append((tag, self._clock(), msg))
+            if topic:
+                self._record(topic, msg, len(payload))
         return callback
 
     def _on_camera(self, payload: bytes) -> None:
         try:
-            self.video.offer(p.decode(p.CameraFrame, payload))
+            frame = p.decode(p.CameraFrame, payload)
         except p.ProtocolError as exc:
             self._inbox.append(("bad", self._clock(), f"camera frame: {exc}"))
+            return
+        self.video.offer(frame)
+        self._record("/state/camera", frame, len(payload))
 
     def _on_slave_alive(self, key: str, alive: bool) -> None:
         self._inbox.append(("slave_alive", self._clock(), alive))
@@ -142,13 +166,15 @@ class ConsoleModel:
                 if item:
                     self._asked_control = False
                     self.link.request(self.keys.info, None, self.cfg.request_timeout_s,
-                                      self._hand_on("info", p.RobotInfo, "robot info"))
+                                      self._hand_on("info", p.RobotInfo, "robot info", self.keys.info))
                 else:
                     log.warning("robot %s disappeared", self.cfg.robot_id)
             elif kind == "info":
                 self.info = item
                 self.limits = {a.name: a for a in item.axes}
                 log.info("robot %s: %s", item.robot_id, item.software)
+                if self.recording:
+                    self.recorder.add_metadata("robot", msgspec.to_builtins(item))
             elif kind == "reply":
                 if not item.ok:
                     self.notice.emit(f"{item.action} refused: {item.reason}", "warning")
@@ -160,6 +186,12 @@ class ConsoleModel:
         if self.connected != was_connected:
             dirty = True
             log.info("link to robot %s", "up" if self.connected else "down")
+            self._record_event("link", "up" if self.connected else "down", {"robot_id": self.cfg.robot_id})
+        if self.recorder is not None and self.recorder.state != self._recorder_state:
+            self._recorder_state = self.recorder.state
+            dirty = True
+            if self.recorder.state == "error":
+                self.notice.emit(f"Recording: {self.recorder.message}", "error")
         self._maybe_take_control()
         if self._held and not self.permission("jog"):
             with self._lock:
@@ -264,6 +296,7 @@ class ConsoleModel:
 
     # -- commands from the view ------------------------------------------------------------------
     def submit(self, cmd: c.Command) -> None:
+        self._record_event("command", type(cmd).__name__, dataclasses.asdict(cmd))
         if isinstance(cmd, c.JogPress):
             self._jog_press(cmd.axis, cmd.direction)
         elif isinstance(cmd, c.JogRelease):
@@ -281,6 +314,8 @@ class ConsoleModel:
             self._send_jog()  # held axes take the new speed at once
         elif isinstance(cmd, c.SetStepMode):
             self.step_mode = cmd.enabled
+        elif isinstance(cmd, c.SetRecording):
+            self.start_recording() if cmd.enabled else self.stop_recording()
         elif isinstance(cmd, c.RequestAction):
             if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
                 self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
@@ -337,7 +372,10 @@ class ConsoleModel:
     def _publish(self, key: str, make) -> None:
         """Build a message around a fresh header and publish it, atomically with respect to order."""
         with self._send_lock:
-            self.link.publish(key, p.encode(make()))
+            msg = make()
+            payload = p.encode(msg)
+            self.link.publish(key, payload)
+            self._record(topic_of(key, self.cfg.robot_id), msg, len(payload))
 
     def jog_velocities(self) -> dict[str, float]:
         frac = self.cfg.speed_presets[self.speed_preset]
@@ -360,8 +398,66 @@ class ConsoleModel:
     def _send_action(self, action: p.ActionName) -> None:
         msg = p.Action(v=p.PROTOCOL_VERSION, header=self._header(1000.0), action=action.value)
         log.info("action %s", action.value)
-        self.link.request(self.keys.action, p.encode(msg), self.cfg.request_timeout_s,
-                          self._hand_on("reply", p.ActionReply, action.value))
+        payload = p.encode(msg)
+        self.link.request(self.keys.action, payload, self.cfg.request_timeout_s,
+                          self._hand_on("reply", p.ActionReply, action.value, self.keys.action + "/reply"))
+        self._record(topic_of(self.keys.action, self.cfg.robot_id), msg, len(payload))
+
+    # -- recording -------------------------------------------------------------------------------
+    @property
+    def recording(self) -> bool:
+        return self.recorder is not None and self.recorder.state == "recording"
+
+    def start_recording(self, path: str | Path | None = None) -> Recorder:
+        """Record the session to `path` (default: a new file named by date and time in the per-user
+        recordings folder). A recording already running goes on."""
+        if self.recording:
+            return self.recorder
+        path = Path(path) if path else logs.new_recording_path()
+        self.recorder = Recorder(path, self.session_metadata())
+        self._recorder_state = ""
+        if self.info is not None:
+            self.recorder.add_metadata("robot", msgspec.to_builtins(self.info))
+            self.recorder.record("/info", self.info)
+        log.info("recording to %s", path)
+        self._record_event("recording", "start", {"path": str(path)})
+        return self.recorder
+
+    def stop_recording(self) -> None:
+        rec = self.recorder
+        if rec is not None and rec.state == "recording":
+            self._record_event("recording", "stop")
+            rec.close()
+            log.info("recording %s: %d messages, %d dropped, %d bytes", rec.path, rec.written, rec.dropped,
+                     rec.bytes_written)
+
+    def session_metadata(self) -> dict:
+        """The recording's "session" metadata record: software, where it ran, configuration, phantom."""
+        with open(resources.path("phantom/default.json"), encoding="utf-8") as f:
+            phantom = json.load(f).get("generator", {})
+        return {
+            "software": f"bronchoconsole {__version__}",
+            "protocol_version": str(p.PROTOCOL_VERSION),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "robot_id": self.cfg.robot_id,
+            "master_id": self.master_id,
+            "epoch": str(self.epoch),
+            "endpoint": self.cfg.connect,
+            "host": platform.node(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "config": dataclasses.asdict(self.cfg),
+            "phantom": {"file": "phantom/default.json", **phantom},  # the default phantom both sides load
+            "phantom_seed": str(phantom.get("params", {}).get("seed", "")),
+        }
+
+    def _record(self, topic: str, msg, size: int = 256) -> None:
+        rec = self.recorder
+        if rec is not None:
+            rec.record(topic, msg, size)
+
+    def _record_event(self, kind: str, name: str, args: dict | None = None, text: str = "") -> None:
+        self._record("/console/event", OperatorEvent(kind, name, args or {}, text))
 
     def _tick_loop(self) -> None:
         period = 1.0 / self.cfg.heartbeat_hz

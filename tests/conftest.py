@@ -9,6 +9,7 @@ os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # before any QApplication
 _tmp = tempfile.mkdtemp(prefix="bronchoconsole-tests-")
 os.environ.setdefault("XDG_CACHE_HOME", os.path.join(_tmp, "cache"))
 os.environ.setdefault("BRONCHOCONSOLE_LOG_DIR", os.path.join(_tmp, "logs"))
+os.environ.setdefault("BRONCHOCONSOLE_DATA_DIR", os.path.join(_tmp, "data"))
 
 import itertools  # noqa: E402
 

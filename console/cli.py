@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run offscreen and drive a scripted tour through the widgets by simulated touch")
         sp.add_argument("--out", type=Path, metavar="DIR", help="with --headless: screenshots and report.json here")
         sp.add_argument("--scenario", default="tour", choices=["tour"], help="with --headless: which script")
+        sp.add_argument("--record", nargs="?", const="", metavar="FILE",
+                        help="record the session to MCAP (default: a new file in the per-user recordings folder)")
 
     demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
     gui_options(demo)
@@ -73,6 +75,15 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
     experiment.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the published numbers)")
 
+    recover = sub.add_parser("recover", help="turn a recording whose writer was killed into a valid MCAP file")
+    recover.add_argument("file", type=Path, metavar="FILE")
+    recover.add_argument("-o", "--out", type=Path, metavar="OUT", help="default: FILE-recovered.mcap beside it")
+
+    export = sub.add_parser("export", help="one channel of a recording as CSV (nested fields flattened)")
+    export.add_argument("file", type=Path, metavar="FILE")
+    export.add_argument("--channel", required=True, metavar="NAME", help="e.g. /state/joints")
+    export.add_argument("--csv", type=Path, required=True, metavar="OUT")
+
     bench = sub.add_parser("bench", help="measure latency, jitter and CPU; print JSON")
     bench.add_argument("--samples", type=int, default=2000, help="round trips to time (default 2000)")
     bench.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here")
@@ -88,6 +99,35 @@ def _experiment(args: argparse.Namespace) -> int:
     result = run_study(args.study, quick=args.quick)
     paths = report.write(result, args.out) + export_png(result.figures, args.out)
     print(json.dumps({"study": args.study, **result.numbers, "files": [str(p) for p in paths]}, indent=2))
+    return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from console.recorder import recover
+
+    if not args.file.is_file():
+        print(f"bronchoconsole: no such recording {str(args.file)!r}", file=sys.stderr)
+        return 2
+    out = args.out or args.file.with_name(f"{args.file.stem}-recovered.mcap")
+    try:
+        count, contents = recover(args.file, out)
+    except FileExistsError:
+        print(f"bronchoconsole: {str(out)!r} exists; choose another with -o", file=sys.stderr)
+        return 2
+    how = f"it was cut short ({contents.error or 'no summary'})" if contents.truncated else "it was complete"
+    print(f"{out}: {count} messages saved on {len(contents.channels)} channels; {how}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from console.recorder import export_csv
+
+    try:
+        rows = export_csv(args.file, args.channel, args.csv)
+    except (OSError, ValueError) as exc:
+        print(f"bronchoconsole: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.csv}: {rows} rows from {args.channel}")
     return 0
 
 
@@ -118,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
             return run(args)
         if args.command == "experiment":
             return _experiment(args)
+        if args.command == "recover":
+            return _recover(args)
+        if args.command == "export":
+            return _export(args)
         if args.command == "bench":
             if args.samples < 100:
                 parser.error("--samples must be at least 100")

@@ -335,7 +335,7 @@ def stream(path: str | Path, contents: Contents | None = None) -> Iterator[Messa
                 elif type(record).__name__ == "Footer":
                     finished = True
         except Exception as exc:  # a torn record or chunk: whatever the reader makes of it, the end
-            contents.error = f"{type(exc).__name__}: {exc}"
+            contents.error = f"{type(exc).__name__}: {exc}" if str(exc) else f"torn {type(exc).__name__}"
     contents.truncated = not finished
 
 
@@ -367,3 +367,39 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, Contents]:
             writer.add_metadata(m.name, m.metadata)
         writer.finish()
     return count, contents
+
+
+def _flatten(value: Any, prefix: str, row: dict[str, Any]) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(v, f"{prefix}.{k}" if prefix else str(k), row)
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _flatten(v, f"{prefix}.{i}" if prefix else str(i), row)
+    else:
+        row[prefix] = value
+
+
+def export_csv(src: str | Path, topic: str, dst: str | Path) -> int:
+    """Write one channel as CSV: log time in seconds, then every field flattened ("axes.0.measured");
+    return the rows written. Columns are those of the first message (later new fields are left out)."""
+    import csv
+
+    contents = Contents()
+    rows = 0
+    with open(dst, "w", newline="", encoding="utf-8") as out:
+        table = None
+        for msg in stream(src, contents):
+            if contents.channels[msg.channel_id].topic != topic:
+                continue
+            row: dict[str, Any] = {"log_time_s": msg.log_time / 1e9}
+            _flatten(json.loads(msg.data), "", row)
+            if table is None:
+                table = csv.DictWriter(out, fieldnames=list(row), extrasaction="ignore")
+                table.writeheader()
+            table.writerow(row)
+            rows += 1
+    if rows == 0:
+        topics = sorted({c.topic for c in contents.channels.values()})
+        raise ValueError(f"no messages on {topic!r} in {src} (channels: {', '.join(topics)})")
+    return rows

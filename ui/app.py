@@ -101,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
         model = ConsoleModel(cfg, ZenohLink(cfg.connect))
         app.aboutToQuit.connect(model.close)  # zenoh threads are non-daemon: always close
         model.start()
+        if args.record is not None:
+            model.start_recording(args.record or None)
         window = build_window(model)
         _log_first_paint(app)
         if sys.platform == "win32":

@@ -233,7 +233,15 @@ class MainWindow(QtWidgets.QMainWindow):
             self.view_buttons[name] = b
         group.idClicked.connect(lambda i: self.left_views.setCurrentIndex(i))
         row.addStretch(1)
+        row.addWidget(self._build_record_button())
         return row
+
+    def _build_record_button(self) -> QtWidgets.QPushButton:
+        """Record the session: "● REC 00:12  1.2 MB" while it runs, the dropped count if the disk lags."""
+        self.record_button = QtWidgets.QPushButton("● Record", objectName="record", checkable=True)
+        self.record_button.setFocusPolicy(QtCore.Qt.NoFocus)
+        self.record_button.clicked.connect(lambda on: self.model.submit(c.SetRecording(on)))
+        return self.record_button
 
     def _build_axes(self) -> QtWidgets.QFrame:
         frame, box = _panel("AXES")
@@ -316,6 +324,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._dirty:
             self._dirty = False
             self.refresh()
+        self._show_recording()  # its clock and size move every tick
         if self.left_views.currentWidget() is self.camera_view:
             self.camera_view.refresh()  # every view tick: frames and their age arrive without model changes
 
@@ -363,6 +372,27 @@ class MainWindow(QtWidgets.QMainWindow):
             "Release control" if m.has_control else "Take control")
         self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected)
         self.speed_buttons[m.speed_preset].setChecked(True)
+
+    def _show_recording(self) -> None:
+        rec, b = self.model.recorder, self.record_button
+        level, tip = "", "Record the session to MCAP (opens in Foxglove)"
+        if self.model.recording:
+            minutes, seconds = divmod(int(rec.elapsed_s), 60)
+            text = f"● REC {minutes:02d}:{seconds:02d}  {rec.bytes_written / 1e6:.1f} MB"
+            tip = f"Recording to {rec.path}"
+            if rec.dropped:  # the disk is not keeping up: recording data goes, control does not wait
+                text += f"  {rec.dropped} dropped"
+                level = "warn"
+        elif rec is not None and rec.state == "error":
+            text, level, tip = "● REC FAILED", "danger", f"{rec.message} ({rec.path})"
+        else:
+            text = "● Record"
+        if b.text() != text:
+            b.setText(text)
+        b.setToolTip(tip)
+        if b.isChecked() != self.model.recording:
+            b.setChecked(self.model.recording)
+        _restyle(b, level=level)
 
     def show_notice(self, text: str, level: str) -> None:
         self.notice.setText(text)

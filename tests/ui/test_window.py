@@ -149,3 +149,25 @@ def test_headless_tour_passes(tmp_path):
                  "forceps_withdraw", "jaw_open", "jaw_close", "two_axes", "estop", "reset"):
         assert step in names
     assert all((out / s["screenshot"]).stat().st_size > 10_000 for s in report["steps"])
+
+
+def test_record_button_records_and_stops(window, tmp_path):
+    from console.recorder import Contents, stream
+
+    touch = Touch(window)
+    m = window.model
+    wait(lambda: m.connected, 10000)
+    touch.tap(window.record_button)
+    wait(lambda: m.recording)
+    wait(lambda: m.recorder.bytes_written > 0 and window.record_button.text().startswith("● REC"))
+    assert window.record_button.isChecked()
+    hint = window.minimumSizeHint()
+    assert hint.width() <= 1280 and hint.height() <= 800, hint
+    window.grab().save(str(tmp_path / "recording.png"))
+    touch.tap(window.record_button)
+    wait(lambda: not m.recording and window.record_button.text() == "● Record")
+    assert not window.record_button.isChecked()
+    contents = Contents()
+    events = [msg for msg in stream(m.recorder.path, contents)
+              if contents.channels[msg.channel_id].topic == "/console/event"]
+    assert not contents.truncated and b'"SetRecording"' in events[-2].data

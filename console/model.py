@@ -408,13 +408,13 @@ class ConsoleModel:
     def recording(self) -> bool:
         return self.recorder is not None and self.recorder.state == "recording"
 
-    def start_recording(self, path: str | Path | None = None) -> Recorder:
+    def start_recording(self, path: str | Path | None = None, **options) -> Recorder:
         """Record the session to `path` (default: a new file named by date and time in the per-user
-        recordings folder). A recording already running goes on."""
+        recordings folder); `options` go to the Recorder. A recording already running goes on."""
         if self.recording:
             return self.recorder
         path = Path(path) if path else logs.new_recording_path()
-        self.recorder = Recorder(path, self.session_metadata())
+        self.recorder = Recorder(path, self.session_metadata(), **options)
         self._recorder_state = ""
         if self.info is not None:
             self.recorder.add_metadata("robot", msgspec.to_builtins(self.info))

@@ -215,6 +215,8 @@ class MainWindow(QtWidgets.QMainWindow):
         messages = QtWidgets.QHBoxLayout()
         self.reason = QtWidgets.QLabel("", objectName="reason")
         self.notice = QtWidgets.QLabel("", objectName="notice")
+        for label in (self.reason, self.notice):  # long texts are cut, they never widen the window
+            label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Preferred)
         self.notice.setAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
         for label in (self.reason, self.notice):  # long texts must not widen the window
             label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Preferred)

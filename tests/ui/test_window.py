@@ -59,6 +59,13 @@ def test_window_fits_1280_by_800(window):
     assert hint.width() <= 1280 and hint.height() <= 800, hint
     assert all(b.height() >= 56 for b in window.jog_buttons.values()), "touch targets >= 56 px"
     assert window.estop.isVisible() and window.estop.isEnabled()
+    # the widest state and a long refusal do not widen the window either
+    window.state_badge.setText("PROTECTIVE STOP")
+    window.show_notice("refused: protective stop (no heartbeat from console-with-a-long-name for 101 ms): re-enable",
+                       "warning")
+    window.reason.setText("No heartbeat from console-with-a-long-name for 101 ms " * 3)
+    hint = window.minimumSizeHint()
+    assert hint.width() <= 1280 and hint.height() <= 800, hint
 
 
 def test_touch_hold_jogs_and_release_stops(qtbot, window):

@@ -149,6 +149,18 @@ class SimServer:
             session.declare_queryable(k.info, self._on_info_query),
             session.liveliness().declare_subscriber(k.masters_alive, self._on_master_liveliness, history=True),
         ]
+        # The models start before the robot announces itself: their start-up (imports, phantom, texture)
+        # is a CPU burst that must not overlap an enabled robot's watchdog.
+        rod = _Worker("tip-model", _tip_handler, self.cfg)
+        cam_cfg = self.cfg.camera
+        camera = _Worker("camera", _camera_handler, cam_cfg)
+        try:
+            for worker in (rod, camera):
+                worker.wait_ready(60.0)
+        except RuntimeError:
+            rod.close()
+            camera.close()
+            raise
         token = session.liveliness().declare_token(k.slave_alive)
         log.info("simulated robot %r ready", self.cfg.robot_id)
 
@@ -162,9 +174,6 @@ class SimServer:
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         tip_seq = frame_seq = 0
-        rod = _Worker("tip-model", _tip_handler, self.cfg)
-        cam_cfg = self.cfg.camera
-        camera = _Worker("camera", _camera_handler, cam_cfg)
         # free space: the robot frame on the trachea's axis; the straight tip (robot z = axial + l0) is
         # axial − entry_offset deep
         robot_to_airway = np.array([0.0, 0.0, -self.cfg.rod.length - self.cfg.lumen.entry_offset])
@@ -296,9 +305,8 @@ def _worker_process(conn, make_handler, cfg) -> None:
     """A model in a process of its own, answering the newest request: a rod solve or a frame holds the
     GIL for milliseconds, which on a thread stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms
     (measured)."""
-    if hasattr(os, "nice"):  # the 1 kHz control loop wins the CPU over the models (POSIX; Windows: normal)
-        os.nice(10)
     handle = make_handler(cfg)
+    conn.send("ready")
     while True:
         try:
             request = conn.recv()
@@ -320,8 +328,14 @@ class _Worker:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_worker_process, args=(child, make_handler, cfg), daemon=True, name=name)
         self._proc.start()
+        if hasattr(os, "setpriority"):  # the 1 kHz control loop wins the CPU over the models (POSIX)
+            os.setpriority(os.PRIO_PROCESS, self._proc.pid, 10)
         child.close()
         self.idle = True
+
+    def wait_ready(self, timeout_s: float) -> None:
+        if not self._conn.poll(timeout_s) or self._conn.recv() != "ready":
+            raise RuntimeError(f"{self._proc.name} did not start within {timeout_s} s")
 
     def ask(self, *request) -> None:
         self._conn.send(request)

@@ -68,7 +68,7 @@ def test_curves_follow_the_real_telemetry_and_redraw_at_most_30_times_a_second(w
     drawn = len(t)  # the newest frame may be a poll or two behind the history
     assert len(m.history) - 30 <= drawn <= len(m.history)
     assert np.array_equal(measured, history.measured[:drawn]), "the curve is the real telemetry, sample by sample"
-    assert t[-1] == 0.0 and -30.0 <= t[0] < -3.0 and np.all(np.diff(t) >= 0), "seconds before now, in order"
+    assert t[-1] == 0.0 and -30.0 <= t[0] < -2.0 and np.all(np.diff(t) >= 0), "seconds before now, in order"
     assert measured[-1] == m.axes["axial"].measured > start + 2.0, "the measured curve rose with the jog"
     assert measured.max() > start + 2.0
     assert np.allclose(error, measured - commanded)

@@ -1,6 +1,5 @@
 """The simulator's scope in the airway phantom: the bend picks the bronchus, a narrow airway stops the advance."""
 
-import time
 
 import numpy as np
 import pytest

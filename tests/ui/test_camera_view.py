@@ -2,47 +2,37 @@
 
 import numpy as np
 
-from tests.helpers import make_model
-from ui.app import build_window, make_app
-from ui.tour import Touch, pump, wait_until
+from ui.tour import pump, wait_until
 
 
-def test_camera_frames_are_painted_change_as_the_scope_advances_and_go_stale_when_the_robot_goes(sim, qapp):
-    make_app(headless=True)
-    model = make_model(sim)
-    win = build_window(model)
-    win.resize(1280, 800)
-    win.show()
-    try:
-        view = win.camera_view
-        assert win.left_views.currentWidget() is view, "the camera is the default view"
-        assert wait_until(lambda: view.painted_seq > 10, 10), "frames reach the screen"
-        pump(1200)  # a full second of video for the rate
-        assert 20 <= model.video.fps() <= 35
-        assert model.video.age_ms() < 200 and not model.video.stale
-        first = model.video.latest.image.astype(float)
-        grab = view.grab().toImage()
-        assert grab.width() >= 360
-        # Advancing the scope moves the camera down the trachea
-        from console import commands as c
-        from console.protocol import ActionName
+def test_camera_frames_are_painted_change_as_the_scope_advances_and_go_stale_when_the_robot_goes(window, sim):
+    win, model = window, window.model
+    view = win.camera_view
+    assert win.left_views.currentWidget() is view, "the camera is the default view"
+    assert wait_until(lambda: view.painted_seq > 10, 10), "frames reach the screen"
+    pump(1200)  # a full second of video for the rate
+    assert 20 <= model.video.fps() <= 35
+    assert model.video.age_ms() < 200 and not model.video.stale
+    first = model.video.latest.image.astype(float)
+    grab = view.grab().toImage()
+    assert grab.width() >= 360
+    # Advancing the scope moves the camera down the trachea
+    from console import commands as c
+    from console.protocol import ActionName
 
-        model.submit(c.RequestAction(ActionName.ENABLE))
-        assert wait_until(lambda: model.state == "READY", 5)
-        model.submit(c.RequestAction(ActionName.HOME))
-        assert wait_until(lambda: model.status.homed and model.state == "READY", 10)
-        model.submit(c.JogPress("axial", 1))
-        pump(1500)
-        model.submit(c.JogRelease("axial", 1))
-        assert wait_until(lambda: model.state == "READY", 5)
-        pump(300)
-        moved = model.video.latest.image.astype(float)
-        assert np.abs(moved - first).mean() > 3, "advancing changes the view"
-        sim.kill()
-        assert wait_until(lambda: model.video.stale, 2), "the newest frame ages past 200 ms"
-        seq = view.painted_seq
-        pump(300)
-        assert view.painted_seq == seq, "no new frames once the robot is gone"
-    finally:
-        win.close()
-        model.close()
+    model.submit(c.RequestAction(ActionName.ENABLE))
+    assert wait_until(lambda: model.state == "READY", 5)
+    model.submit(c.RequestAction(ActionName.HOME))
+    assert wait_until(lambda: model.status.homed and model.state == "READY", 10)
+    model.submit(c.JogPress("axial", 1))
+    pump(1500)
+    model.submit(c.JogRelease("axial", 1))
+    assert wait_until(lambda: model.state == "READY", 5)
+    pump(300)
+    moved = model.video.latest.image.astype(float)
+    assert np.abs(moved - first).mean() > 3, "advancing changes the view"
+    sim.kill()
+    assert wait_until(lambda: model.video.stale, 2), "the newest frame ages past 200 ms"
+    seq = view.painted_seq
+    pump(300)
+    assert view.painted_seq == seq, "no new frames once the robot is gone"

@@ -8,23 +8,9 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from console import commands as c
 from console.protocol import ActionName
-from tests.helpers import make_model
-from ui.app import build_window, make_app
 from ui.tour import Touch, pump, wait_until
 
 
-@pytest.fixture
-def window(sim, qapp):
-    make_app(headless=True)
-    model = make_model(sim)
-    win = build_window(model)
-    win.resize(1280, 800)
-    win.show()
-    try:
-        yield win
-    finally:
-        win.close()
-        model.close()
 
 
 def ready(model):

@@ -5,28 +5,13 @@ import os
 import subprocess
 import sys
 
-import pytest
 from PySide6 import QtCore
 from PySide6.QtTest import QTest
 
 from console.protocol import ActionName
-from tests.helpers import make_model
-from ui.app import build_window, make_app
 from ui.tour import Touch, pump, wait_until
 
 
-@pytest.fixture
-def window(sim, qapp):
-    make_app(headless=True)  # the theme
-    model = make_model(sim)
-    win = build_window(model)
-    win.resize(1280, 800)
-    win.show()
-    try:
-        yield win
-    finally:
-        win.close()
-        model.close()
 
 
 def wait(cond, timeout_ms=5000):

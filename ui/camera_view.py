@@ -143,7 +143,7 @@ class CameraView(QtWidgets.QWidget):
         tip = m.tip
         if tip is None or not tip.branch:
             return
-        self._text(qp, box.center().x(), box.top() + 6, tip.branch, "#f0f4f8", 14, True, QtCore.Qt.AlignRight)
+        self._text(qp, box.center().x() - 24, box.top() + 26, tip.branch, "#f0f4f8", 14, True, QtCore.Qt.AlignRight)
         if tip.reason:
             self._text(qp, box.left() + 8, box.bottom() - 56, tip.reason, "#d29922", 13, True)
         if tip.touches_nodule:

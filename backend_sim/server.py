@@ -174,9 +174,6 @@ class SimServer:
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         tip_seq = frame_seq = 0
-        # free space: the robot frame on the trachea's axis; the straight tip (robot z = axial + l0) is
-        # axial − entry_offset deep
-        robot_to_airway = np.array([0.0, 0.0, -self.cfg.rod.length - self.cfg.lumen.entry_offset])
         next_rod = next_frame = time.monotonic()
         last_tip = None
         try:
@@ -209,16 +206,16 @@ class SimServer:
                     rod.ask(axes["axial"].measured, axes["rotation"].measured, axes["bend"].measured,
                             axes["forceps"].measured, *self._contact)
                     next_rod = max(next_rod + 1.0 / self.cfg.rod.rate_hz, now)
-                tip = rod.answer()
-                if tip is not None:
+                answer = rod.answer()
+                if answer is not None:
+                    tip, camera_at = answer
                     last_tip = tip
                     tip_seq += 1
                     c.set_contact(tip["force"], tip.get("advance_limit", -1.0), tip.get("reason", ""))
                     tip_pub.put(p.encode(p.TipState(v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), **tip)))
                 if camera.idle and last_tip is not None and now >= next_frame:
-                    at = np.array(last_tip["position"]) + (robot_to_airway if last_tip["frame"] == "robot" else 0.0)
                     protrusion = last_tip.get("forceps_protrusion", 0.0)
-                    camera.ask(at, np.array(last_tip["direction"]), np.array(last_tip["up"]), protrusion,
+                    camera.ask(camera_at, np.array(last_tip["direction"]), np.array(last_tip["up"]), protrusion,
                                c.axes["jaw"].measured)
                     next_frame = max(next_frame + 1.0 / cam_cfg.fps, now)
                 frame = camera.answer()
@@ -252,17 +249,21 @@ class SimServer:
 
 
 def _tip_handler(cfg: SimConfig):
-    """(axial, rotation, bend, forceps, contact force, contact at) → TipState fields: the scope in the
-    airway phantom, or with the lumen off the section in free space loaded by the sim/contact input."""
+    """(axial, rotation, bend, forceps, contact force, contact at) → (TipState fields, the camera's
+    position in the airway frame): the scope in the airway phantom, or with the lumen off the section in
+    free space loaded by the sim/contact input."""
     if not cfg.lumen.enabled:
         model = TipModel(cfg.rod)
+        # the camera's view: the robot frame on the trachea's axis, the straight tip (robot z = axial + l0)
+        # axial − entry_offset deep
+        robot_to_airway = np.array([0.0, 0.0, -cfg.rod.length - cfg.lumen.entry_offset])
 
         def free(axial, rotation, bend, forceps, force, at):
             t = model.sample(axial, rotation, bend, force, at)
             return dict(position=t.position.tolist(), direction=t.direction.tolist(), up=t.up.tolist(),
                         bend=t.bend_deg, contact_force=t.contact_force.tolist(), force=t.force,
                         deflection=t.deflection, solve_ms=t.solve_ms, shape=np.round(t.shape, 4).tolist(),
-                        frame="robot")
+                        frame="robot"), t.position + robot_to_airway
         return free
 
     from backend_sim.lumen import ScopeInLumen
@@ -279,7 +280,7 @@ def _tip_handler(cfg: SimConfig):
                     bend=bend, contact_force=st.contact_force.tolist(), force=st.force, deflection=st.deflection,
                     solve_ms=st.solve_ms, shape=np.round(st.section, 4).tolist(), frame="airway", branch=st.branch,
                     advance_limit=limit, reason=st.reason, forceps_protrusion=st.forceps_protrusion_mm,
-                    forceps_tip=st.forceps_tip.tolist(), touches_nodule=st.touches_nodule)
+                    forceps_tip=st.forceps_tip.tolist(), touches_nodule=st.touches_nodule), st.tip_position
     return in_airway
 
 

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from console import logs
 from console import protocol as p
 from console.cli import main
-from console.recorder import (CHANNELS, CompressedImage, OperatorEvent, Contents, Recorder, compressed_image,
+from console.recorder import (CHANNELS, CompressedImage, OperatorEvent, Recorder, compressed_image,
                               export_csv, json_schema, stream)
 from tests.recording_helpers import full_disk, slow_disk
 

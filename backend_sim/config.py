@@ -68,6 +68,56 @@ class LumenConfig:
 
 
 @dataclass(frozen=True)
+class EmConfig:
+    """The EM tracker (backend_sim.em_tracker): sensors, rate, noise, the hidden airway → tracker transform."""
+
+    enabled: bool
+    rate_hz: float
+    position_noise_mm: float  # RMS of the 3-D position error
+    orientation_noise_deg: float  # RMS of the orientation error's angle
+    seed: int  # draws the hidden transform (where not given) and the noise
+    rotation_deg: list[float]  # [] (seeded) or [rx, ry, rz]: airway → tracker rotation R = Rz·Ry·Rx
+    translation: list[float]  # [] (seeded) or the airway origin in the tracker frame, mm
+    volume_min: list[float]  # the field generator's measurement volume, a box in the tracker frame, mm
+    volume_max: list[float]
+    reference: bool  # a reference sensor fixed on the patient
+    reference_position: list[float]  # airway frame, mm
+    missing: list[str]  # sensors reported missing (an unplugged coil)
+    truth: bool  # publish sim/em_truth (tests only)
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        return ("tip", "reference") if self.reference else ("tip",)
+
+
+def _em_config(raw: dict) -> EmConfig:
+    em = EmConfig(**raw)
+
+    def vector(key: str, allow_empty: bool = False) -> None:
+        value = getattr(em, key)
+        if allow_empty and value == []:
+            return
+        if len(value) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+            raise ConfigError(f"em.{key} must be 3 numbers{' or []' if allow_empty else ''}, got {value!r}")
+
+    if em.rate_hz <= 0:
+        raise ConfigError("em.rate_hz must be > 0")
+    for key in ("position_noise_mm", "orientation_noise_deg"):
+        if getattr(em, key) < 0:
+            raise ConfigError(f"em.{key} must be >= 0")
+    vector("rotation_deg", allow_empty=True)
+    vector("translation", allow_empty=True)
+    for key in ("volume_min", "volume_max", "reference_position"):
+        vector(key)
+    if not all(lo < hi for lo, hi in zip(em.volume_min, em.volume_max)):
+        raise ConfigError(f"em.volume_min {em.volume_min} must be below em.volume_max {em.volume_max} on every axis")
+    for name in em.missing:
+        if name not in em.sensors:
+            raise ConfigError(f"em.missing: no sensor {name!r} (sensors: {', '.join(em.sensors)})")
+    return em
+
+
+@dataclass(frozen=True)
 class SimConfig:
     robot_id: str
     listen: str
@@ -84,6 +134,7 @@ class SimConfig:
     rod: RodConfig
     camera: CameraConfig
     lumen: LumenConfig
+    em: EmConfig
 
     @classmethod
     def load(cls, override_file: str | Path | None = None, **overrides) -> "SimConfig":
@@ -123,6 +174,7 @@ class SimConfig:
             if getattr(lumen, key) < 0:
                 raise ConfigError(f"lumen.{key} must be >= 0")
         raw["lumen"] = lumen
+        raw["em"] = _em_config(raw["em"])
         for key in ("loop_hz", "telemetry_hz", "status_hz", "watchdog_ms", "estop_decel_factor"):
             if raw[key] <= 0:
                 raise ConfigError(f"{key} must be > 0")

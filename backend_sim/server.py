@@ -21,6 +21,7 @@ import zenoh
 
 from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
+from backend_sim.em_tracker import EmTracker
 from backend_sim.tip import TipModel
 from console import protocol as p
 from console.zenoh_config import session_config
@@ -40,7 +41,8 @@ class SimServer:
             v=p.PROTOCOL_VERSION, robot_id=cfg.robot_id, software=SOFTWARE,
             axes=[self.limits[n] for n in p.AXES], telemetry_hz=cfg.telemetry_hz,
             watchdog_ms=cfg.watchdog_ms, max_validity_ms=p.MAX_JOG_VALIDITY_MS,
-            coil_turns_at_max=cfg.coil_turns_at_max, capabilities=["jog", "move", "home", "estop", "tip", "camera"],
+            coil_turns_at_max=cfg.coil_turns_at_max,
+            capabilities=["jog", "move", "home", "estop", "tip", "camera"] + (["em"] if cfg.em.enabled else []),
             force_warning=cfg.rod.force_warning, force_limit=cfg.rod.force_limit,
             channel_length=cfg.lumen.channel_length,
         )
@@ -140,6 +142,9 @@ class SimServer:
         tip_pub = session.declare_publisher(k.tip, congestion_control=zenoh.CongestionControl.DROP, express=True)
         camera_pub = session.declare_publisher(k.camera, congestion_control=zenoh.CongestionControl.DROP,
                                                express=True)
+        em = EmTracker(self.cfg.em) if self.cfg.em.enabled else None
+        em_pub = session.declare_publisher(k.em, congestion_control=zenoh.CongestionControl.DROP, express=True)
+        truth_pub = session.declare_publisher(k.sim_em_truth) if em is not None and self.cfg.em.truth else None
         declared = [
             session.declare_subscriber(k.sim_contact, self._on_contact),
             session.declare_subscriber(k.jog, self._on_command(p.Jog, k.jog)),
@@ -174,7 +179,7 @@ class SimServer:
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         tip_seq = frame_seq = 0
-        next_rod = next_frame = time.monotonic()
+        next_rod = next_frame = next_em = time.monotonic()
         last_tip = None
         try:
             while not self._stop.is_set():
@@ -213,6 +218,14 @@ class SimServer:
                     tip_seq += 1
                     c.set_contact(tip["force"], tip.get("advance_limit", -1.0), tip.get("reason", ""))
                     tip_pub.put(p.encode(p.TipState(v=p.PROTOCOL_VERSION, seq=tip_seq, stamp=time.time(), **tip)))
+                    if em is not None:
+                        em.set_tip(camera_at, tip["direction"], tip["up"])
+                if em is not None and now >= next_em:
+                    sample, truth = em.sample(time.time())
+                    em_pub.put(p.encode(sample))
+                    if truth_pub is not None and truth is not None:
+                        truth_pub.put(p.encode(truth))
+                    next_em = max(next_em + 1.0 / self.cfg.em.rate_hz, now)
                 if camera.idle and last_tip is not None and now >= next_frame:
                     protrusion = last_tip.get("forceps_protrusion", 0.0)
                     camera.ask(camera_at, np.array(last_tip["direction"]), np.array(last_tip["up"]), protrusion,
@@ -245,6 +258,9 @@ class SimServer:
             status_pub.undeclare()
             tip_pub.undeclare()
             camera_pub.undeclare()
+            em_pub.undeclare()
+            if truth_pub is not None:
+                truth_pub.undeclare()
             log.info("simulated robot %r stopped", self.cfg.robot_id)
 
 

@@ -46,4 +46,23 @@ class SetRecording:
     enabled: bool
 
 
-Command = JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction | SetRecording
+@dataclass(frozen=True)
+class RecordLandmark:
+    """The scope's tip is on this registration landmark (a console.registration.LANDMARKS name): take
+    the EM tip position, averaged over the last half second, and solve once 3 are recorded."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class RefineRegistration:
+    """Fit the EM trail (the last minute of the tip's path) to the airway centerlines."""
+
+
+@dataclass(frozen=True)
+class ResetRegistration:
+    """Forget the registration and its landmarks."""
+
+
+Command = (JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction | SetRecording
+           | RecordLandmark | RefineRegistration | ResetRegistration)

@@ -157,3 +157,44 @@ def to_joint_range(j: Joints, bend_min: float, bend_max: float) -> Joints:
         return Joints(j.L0, math.atan2(math.sin(a), math.cos(a)), -j.beta)
     raise Unreachable(f"bend {math.degrees(j.beta):.2f}° is outside "
                       f"[{math.degrees(bend_min):.0f}°, {math.degrees(bend_max):.0f}°]")
+
+
+# -- rotations as unit quaternions (w, x, y, z), the EM tracker's poses ------------------------
+
+def quaternion_from_matrix(R) -> np.ndarray:
+    """The unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method: the
+    largest of the four squared components is taken first, so it is exact near 180° too)."""
+    R = np.asarray(R, dtype=float)
+    t = np.trace(R)
+    sq = np.array([1.0 + t, 1.0 + 2 * R[0, 0] - t, 1.0 + 2 * R[1, 1] - t, 1.0 + 2 * R[2, 2] - t])
+    k = int(np.argmax(sq))
+    s = 2.0 * math.sqrt(sq[k])  # = 4 × the k-th component
+    if k == 0:
+        q = [s / 4, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif k == 1:
+        q = [(R[2, 1] - R[1, 2]) / s, s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif k == 2:
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s]
+    else:
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4]
+    q = np.array(q)
+    return -q if q[0] < 0 else q
+
+
+def matrix_from_quaternion(q) -> np.ndarray:
+    """The rotation matrix of a quaternion (w, x, y, z); it is normalised first."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def rotation_from_vector(v) -> np.ndarray:
+    """The rotation matrix of a rotation vector (axis × angle in rad; Rodrigues)."""
+    x, y, z = (float(c) for c in v)
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle < 1e-12:
+        return np.eye(3)
+    x, y, z = x / angle, y / angle, z / angle
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)

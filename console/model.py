@@ -20,22 +20,28 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
+import numpy as np
 
 import resources
 from console import __version__, logs
 from console import commands as c
 from console import protocol as p
 from console.config import ConsoleConfig
+from console.airway import Airway
+from console.em import EmTrack
 from console.events import Signal
 from console.history import JointHistory
 from console.link import Link
 from console.recorder import OperatorEvent, Recorder, topic_of
+from console.registration import Registration, RegistrationError
 from console.video import VideoFeed
 
 log = logging.getLogger(__name__)
 
 _MOTION_STATES = (p.State.READY.value, p.State.MOVING.value)
 _LATENCY_WINDOW = 100
+LANDMARK_WINDOW_S = 0.5  # a landmark is the EM tip position averaged over this long
+LANDMARK_MAX_SPREAD_MM = 1.5  # the tip moved more than this (RMS) meanwhile: not held still, refused
 
 
 @dataclass(frozen=True)
@@ -66,6 +72,10 @@ class ConsoleModel:
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
         self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
+        self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
+        self._em_health: tuple = ()
+        self._airway: Airway | None = None
+        self._registration: Registration | None = None
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -98,8 +108,10 @@ class ConsoleModel:
         on_joints = self._hand_on("joints", p.JointState, k.joints, k.joints)
         on_status = self._hand_on("status", p.Status, k.status, k.status)
         on_tip = self._hand_on("tip", p.TipState, k.tip, k.tip)
+        on_em = self._hand_on("em", p.EmSample, k.em, k.em)
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
         self.link.subscribe(k.tip, lambda key, payload: on_tip(payload))
+        self.link.subscribe(k.em, lambda key, payload: on_em(payload))
         self.link.subscribe(k.camera, lambda key, payload: self._on_camera(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
@@ -163,6 +175,8 @@ class ConsoleModel:
                 self._take_status(item)
             elif kind == "tip":
                 self.tip = item
+            elif kind == "em":
+                self.em.take(item, t)
             elif kind == "slave_alive":
                 self.slave_alive = item
                 if item:
@@ -185,6 +199,10 @@ class ConsoleModel:
             elif kind == "bad":
                 self.rejected_incoming += 1
                 log.warning("rejected incoming message %s", item)
+        em_health = (self.em.stale, tuple(self.em.health.items()))
+        if em_health != self._em_health:  # the watchdog fires with no message arriving
+            self._em_health = em_health
+            dirty = True
         if self.connected != was_connected:
             dirty = True
             log.info("link to robot %s", "up" if self.connected else "down")
@@ -319,6 +337,8 @@ class ConsoleModel:
             self.step_mode = cmd.enabled
         elif isinstance(cmd, c.SetRecording):
             self.start_recording() if cmd.enabled else self.stop_recording()
+        elif isinstance(cmd, (c.RecordLandmark, c.RefineRegistration, c.ResetRegistration)):
+            self._register(cmd)
         elif isinstance(cmd, c.RequestAction):
             if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
                 self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
@@ -330,6 +350,55 @@ class ConsoleModel:
         else:
             raise TypeError(f"not a console command: {cmd!r}")
         self.changed.emit()
+
+    # -- registration ----------------------------------------------------------------------------
+    @property
+    def airway(self) -> Airway:
+        """The airway phantom both sides load (resources/phantom/default.json), read on first use."""
+        if self._airway is None:
+            self._airway = Airway.load()
+        return self._airway
+
+    @property
+    def registration(self) -> Registration:
+        """The EM tracker → airway registration (state "none" until the operator makes one)."""
+        if self._registration is None:
+            self._registration = Registration(self.airway)
+        return self._registration
+
+    def _register(self, cmd) -> None:
+        """Landmark, refine or reset; the outcome is an operator event, a failure a notice."""
+        reg = self.registration
+        what = "registration"
+        if isinstance(cmd, c.RecordLandmark):
+            what = reg.landmarks[cmd.name].title if cmd.name in reg.landmarks else cmd.name
+        try:
+            if isinstance(cmd, c.ResetRegistration):
+                reg.reset()
+                detail = {}
+            elif isinstance(cmd, c.RecordLandmark):
+                if cmd.name not in reg.landmarks:
+                    raise RegistrationError(f"no such landmark (landmarks: {', '.join(reg.landmarks)})")
+                try:
+                    point, spread, n = self.em.average(LANDMARK_WINDOW_S)
+                except ValueError as exc:
+                    raise RegistrationError(str(exc)) from None
+                if spread > LANDMARK_MAX_SPREAD_MM:
+                    raise RegistrationError(f"hold the scope still: the tip moved {spread:.1f} mm RMS while recording")
+                reg.record(cmd.name, point)
+                detail = {"landmark": cmd.name, "tracker_point": np.round(point, 3).tolist(),
+                          "spread_mm": round(spread, 3), "samples": n}
+                if len(reg.recorded) >= 3:
+                    reg.solve()
+            else:
+                _, trail = self.em.trail()
+                reg.refine(trail)
+                detail = {"trail_samples": len(trail)}
+        except RegistrationError as exc:
+            self.notice.emit(f"{what}: {exc}", "warning")
+            return
+        log.info("registration %s: %s", reg.state, reg.summary()["fre_mm"])
+        self._record_event("registration", reg.state, {**detail, **reg.summary()})
 
     def _jog_press(self, axis: str, direction: int) -> None:
         if axis not in p.AXES or direction not in (-1, 1):

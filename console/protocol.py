@@ -95,6 +95,14 @@ class Keys:
         return f"{self.prefix}/state/camera"
 
     @property
+    def em(self) -> str:
+        return f"{self.prefix}/state/em"
+
+    @property
+    def sim_em_truth(self) -> str:  # simulator only, for accuracy tests: the EM tracker's hidden truth
+        return f"{self.prefix}/sim/em_truth"
+
+    @property
     def sim_contact(self) -> str:  # simulator only: the contact force to load the rod model with
         return f"{self.prefix}/sim/contact"
 
@@ -255,6 +263,42 @@ class CameraFrame(msgspec.Struct):
     jpeg: bytes
 
 
+EM_STATES: tuple[str, ...] = ("ok", "missing", "out_of_volume")  # per EM sensor, as trackers report it
+
+
+class EmSensor(msgspec.Struct):
+    """One EM sensor's pose in the tracker's frame (the field generator's), as the tracker measured it.
+    Its frame: z along the scope's tip tangent, y toward the bend side (TipState.up)."""
+
+    name: str  # "tip" (the scope's tip), "reference" (fixed on the patient)
+    state: str  # an EM_STATES value; the pose is NaN unless "ok"
+    position: list[float]  # mm, tracker frame
+    orientation: list[float]  # unit quaternion w, x, y, z: sensor frame → tracker frame
+
+
+class EmSample(msgspec.Struct):
+    """One frame of the EM tracker: every sensor's pose at one instant."""
+
+    v: int
+    seq: int  # the tracker's frame number
+    stamp: float  # measurement time, slave clock, UNIX seconds
+    sensors: list[EmSensor]
+
+
+class EmTruth(msgspec.Struct):
+    """Simulator only (key sim/em_truth, with `[em] truth = true`), for accuracy tests: the hidden
+    tracker → airway transform and the noise-free tip pose of EM frame `seq`. The console never reads it."""
+
+    v: int
+    seq: int  # the EmSample frame this is the truth of
+    stamp: float
+    rotation: list[float]  # unit quaternion w, x, y, z: airway = R · tracker + translation
+    translation: list[float]  # mm
+    tip_position: list[float]  # mm, airway frame
+    tip_direction: list[float]  # unit, airway frame
+    tip_up: list[float]  # unit, airway frame
+
+
 class Contact(msgspec.Struct):
     """Simulator input (key sim/contact): a force on the bending section, robot base frame."""
 
@@ -328,6 +372,10 @@ def decode(kind: type, payload: bytes, limits: dict[str, AxisInfo] | None = None
         _check_ranges(msg, limits)
     if isinstance(msg, Contact):
         _check_contact(msg)
+    elif isinstance(msg, EmSample):
+        _check_em(msg)
+    elif isinstance(msg, EmTruth):
+        _check_em_truth(msg)
     return msg
 
 
@@ -375,6 +423,44 @@ def _check_contact(msg: Contact) -> None:
     _finite(msg.at, "contact position")
     if math.sqrt(sum(f * f for f in msg.force)) > MAX_CONTACT_FORCE:
         raise ProtocolError(f"contact force above {MAX_CONTACT_FORCE} N")
+
+
+def _check_quaternion(q: list[float], what: str) -> None:
+    if len(q) != 4:
+        raise ProtocolError(f"{what} needs 4 components w, x, y, z (got {len(q)})")
+    for x in q:
+        _finite(x, what)
+    if abs(math.sqrt(sum(x * x for x in q)) - 1.0) > 1e-3:
+        raise ProtocolError(f"{what} is not a unit quaternion")
+
+
+def _check_em(msg: EmSample) -> None:
+    if msg.seq < 0:
+        raise ProtocolError("EM frame number must be >= 0")
+    _finite(msg.stamp, "EM stamp")
+    names = set()
+    for s in msg.sensors:
+        if not s.name or s.name in names:
+            raise ProtocolError(f"EM sensor name {s.name!r} is empty or repeated")
+        names.add(s.name)
+        if s.state not in EM_STATES:
+            raise ProtocolError(f"EM sensor {s.name}: unknown state {s.state!r}")
+        if len(s.position) != 3 or len(s.orientation) != 4:
+            raise ProtocolError(f"EM sensor {s.name}: position needs 3 and orientation 4 components")
+        if s.state == "ok":  # NaN only where the tracker says the sensor has no pose
+            for x in s.position:
+                _finite(x, f"EM sensor {s.name} position")
+            _check_quaternion(s.orientation, f"EM sensor {s.name} orientation")
+
+
+def _check_em_truth(msg: EmTruth) -> None:
+    _check_quaternion(msg.rotation, "EM truth rotation")
+    for name in ("translation", "tip_position", "tip_direction", "tip_up"):
+        values = getattr(msg, name)
+        if len(values) != 3:
+            raise ProtocolError(f"EM truth {name} needs 3 components")
+        for x in values:
+            _finite(x, f"EM truth {name}")
 
 
 _ACTION_NAMES = frozenset(a.value for a in ActionName)

@@ -74,9 +74,9 @@ CHANNELS: dict[str, type] = {
     "/state/status": p.Status,  # controller state, faults, refusals
     "/state/tip": p.TipState,
     "/state/camera": CompressedImage,  # from p.CameraFrame
+    "/state/em": p.EmSample,  # the EM tracker's poses (tracker frame; NaN, as JSON null, where not "ok")
     "/info": p.RobotInfo,
     "/console/event": OperatorEvent,
-    # "/sensor/em": p.EmPose,  — the EM tracker's poses, once they are on the wire
 }
 SCHEMA_NAMES = {CompressedImage: "foxglove.CompressedImage", Time: "foxglove.Time"}
 CAMERA_FRAME_ID = "bronchoscope"
@@ -88,13 +88,16 @@ def topic_of(key: str, robot_id: str) -> str:
 
 
 def json_schema(kind: type) -> dict:
-    """JSON Schema of a Struct with its references inlined (our messages are not recursive)."""
+    """JSON Schema of a Struct with its references inlined (our messages are not recursive). A number
+    may be null: JSON has no NaN, and msgspec writes a non-finite float (an EM sensor's NaN pose) as null."""
     (root,), defs = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
 
     def inline(node):
         if isinstance(node, dict):
             if "$ref" in node:
                 return inline(defs[node["$ref"].rsplit("/", 1)[1]])
+            if node.get("type") == "number":
+                return {**node, "type": ["number", "null"]}
             return {k: inline(v) for k, v in node.items()}
         if isinstance(node, list):
             return [inline(v) for v in node]

@@ -84,6 +84,33 @@ def ready_model(sim: SimProcess, **overrides) -> ConsoleModel:
     return model
 
 
+# The rotation (deg) that points a bent tip at the main carina into each main bronchus, in the default
+# phantom (backend_sim.lumen.ScopeInLumen.aim; a unit test keeps them in step).
+LANDMARK_AIM = {"RMB": -98.53, "LMB": 101.31}
+
+
+def landmark_procedure(airway, entry_offset: float) -> list[tuple[str, list[dict]]]:
+    """The scripted registration drive in the default phantom, one continuous run: for each landmark
+    in turn, the MoveTo targets in order; the last leaves the straight tip on the division. Into a
+    main bronchus: 30 mm above the carina, turn toward it and bend 10° (the wall force stays below
+    0.12 N), advance 15 mm past the carina, straighten; the insertion tube then follows the lumen."""
+    carina = entry_offset + airway.branch("trachea").length
+
+    def into(side: str) -> list[dict]:
+        return [{"axial": carina - 30.0}, {"rotation": LANDMARK_AIM[side], "bend": 10.0},
+                {"axial": carina + 15.0}, {"bend": 0.0}]
+
+    def end_of(*names: str) -> dict:
+        return {"axial": entry_offset + sum(airway.branch(n).length for n in names)}
+
+    return [
+        ("main_carina", [{"rotation": 0.0, "bend": 0.0}, end_of("trachea")]),
+        ("right_upper_carina", into("RMB") + [end_of("trachea", "RMB")]),
+        ("right_middle_carina", [end_of("trachea", "RMB", "BI")]),
+        ("left_secondary_carina", into("LMB") + [end_of("trachea", "LMB")]),
+    ]
+
+
 class RawPeer:
     """A bare zenoh peer speaking the wire directly: a second master, a fuzzer or an observer."""
 

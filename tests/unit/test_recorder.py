@@ -60,6 +60,8 @@ def sample(topic: str, i: int):
                                          force=0.01, deflection=0.2, solve_ms=4.5, shape=[[0.0, 0.0, 0.0]] * 3),
         "/state/camera": lambda: p.CameraFrame(v=1, seq=i, stamp=1.7e9 + i / 30 + 0.123456789, width=4, height=4,
                                                jpeg=bytes(range(256)) * (i + 1)),
+        "/state/em": lambda: p.EmSample(v=1, seq=i, stamp=1.7e9 + i * 0.025, sensors=[
+            p.EmSensor("tip", "ok", [10.0, -20.0, 300.0 + i], [0.6, 0.0, 0.8, 0.0])]),
         "/info": lambda: p.RobotInfo(v=1, robot_id="r1", software="sim 0.1", axes=info_axes, telemetry_hz=200.0,
                                      watchdog_ms=100.0, max_validity_ms=150.0, coil_turns_at_max=6.5,
                                      capabilities=["jog"]),
@@ -109,6 +111,20 @@ def test_camera_is_a_foxglove_compressed_image(tmp_path):
     assert image.format == "jpeg" and image.data == frame.jpeg
     assert image.timestamp.sec + image.timestamp.nsec * 1e-9 == pytest.approx(frame.stamp, abs=1e-6)
     assert "$ref" not in json.dumps(json_schema(p.Status)), "references are inlined"
+
+
+def test_an_em_sensor_without_pose_records_its_nan_as_schema_valid_null(tmp_path):
+    nan = float("nan")
+    msg = p.EmSample(v=1, seq=3, stamp=1.7e9, sensors=[p.EmSensor("tip", "out_of_volume", [nan] * 3, [nan] * 4)])
+    rec = Recorder(tmp_path / "em.mcap", {"software": "test"})
+    rec.record("/state/em", msg)
+    rec.close()
+    with open(rec.path, "rb") as f:
+        (schema, _, message), = make_reader(f).iter_messages()
+    doc = json.loads(message.data)
+    jsonschema.validate(doc, json.loads(schema.data))
+    assert doc["sensors"][0] == {"name": "tip", "state": "out_of_volume", "position": [None] * 3,
+                                 "orientation": [None] * 4}
 
 
 # A writer that records 2000 messages/s until it is killed; it prints how many it has queued.

@@ -75,6 +75,7 @@ class ConsoleModel:
         self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
         self._em_health: tuple = ()
         self._airway: Airway | None = None
+        self._airway_lock = threading.Lock()
         self._registration: Registration | None = None
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
@@ -118,6 +119,8 @@ class ConsoleModel:
         self.link.declare_token(k.master_alive(self.master_id))
         self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
         self._ticker.start()
+        # The phantom takes ~0.35 s to parse: off the GUI thread, whose stall would stop the heartbeats.
+        threading.Thread(target=lambda: self.airway, name="airway-load", daemon=True).start()
 
     def close(self) -> None:
         self._stop.set()
@@ -354,10 +357,11 @@ class ConsoleModel:
     # -- registration ----------------------------------------------------------------------------
     @property
     def airway(self) -> Airway:
-        """The airway phantom both sides load (resources/phantom/default.json), read on first use."""
-        if self._airway is None:
-            self._airway = Airway.load()
-        return self._airway
+        """The airway phantom both sides load (resources/phantom/default.json); start() reads it on a thread."""
+        with self._airway_lock:
+            if self._airway is None:
+                self._airway = Airway.load()
+            return self._airway
 
     @property
     def registration(self) -> Registration:
@@ -367,38 +371,48 @@ class ConsoleModel:
         return self._registration
 
     def _register(self, cmd) -> None:
-        """Landmark, refine or reset; the outcome is an operator event, a failure a notice."""
+        """Landmark, refine or reset. What was done is an operator event; what could not be, a notice."""
         reg = self.registration
-        what = "registration"
-        if isinstance(cmd, c.RecordLandmark):
-            what = reg.landmarks[cmd.name].title if cmd.name in reg.landmarks else cmd.name
+        detail: dict = {}
         try:
             if isinstance(cmd, c.ResetRegistration):
                 reg.reset()
-                detail = {}
             elif isinstance(cmd, c.RecordLandmark):
-                if cmd.name not in reg.landmarks:
-                    raise RegistrationError(f"no such landmark (landmarks: {', '.join(reg.landmarks)})")
-                try:
-                    point, spread, n = self.em.average(LANDMARK_WINDOW_S)
-                except ValueError as exc:
-                    raise RegistrationError(str(exc)) from None
-                if spread > LANDMARK_MAX_SPREAD_MM:
-                    raise RegistrationError(f"hold the scope still: the tip moved {spread:.1f} mm RMS while recording")
-                reg.record(cmd.name, point)
-                detail = {"landmark": cmd.name, "tracker_point": np.round(point, 3).tolist(),
-                          "spread_mm": round(spread, 3), "samples": n}
+                detail = self._record_landmark(reg, cmd.name)
+                if detail is None:
+                    return
                 if len(reg.recorded) >= 3:
                     reg.solve()
             else:
                 _, trail = self.em.trail()
-                reg.refine(trail)
                 detail = {"trail_samples": len(trail)}
-        except RegistrationError as exc:
-            self.notice.emit(f"{what}: {exc}", "warning")
-            return
-        log.info("registration %s: %s", reg.state, reg.summary()["fre_mm"])
+                reg.refine(trail)
+        except RegistrationError as exc:  # the landmark, if any, is recorded: say why there is no solution
+            self.notice.emit(f"registration: {exc}", "warning")
+            if not detail:
+                return
+        log.info("registration %s (FRE %s mm, residual %s mm)", reg.state, reg.fre_mm, reg.residual_mm)
         self._record_event("registration", reg.state, {**detail, **reg.summary()})
+
+    def _record_landmark(self, reg: Registration, name: str) -> dict | None:
+        """The EM tip position, averaged over LANDMARK_WINDOW_S, recorded as landmark `name`; None
+        (and a notice) when there is none to take or the tip was moving."""
+        if name not in reg.landmarks:
+            self.notice.emit(f"registration: no landmark {name!r} (landmarks: {', '.join(reg.landmarks)})", "warning")
+            return None
+        title = reg.landmarks[name].title
+        try:
+            point, spread, n = self.em.average(LANDMARK_WINDOW_S)
+        except ValueError as exc:
+            self.notice.emit(f"{title} not recorded: {exc}", "warning")
+            return None
+        if spread > LANDMARK_MAX_SPREAD_MM:
+            self.notice.emit(f"{title} not recorded: hold the scope still (the tip moved {spread:.1f} mm RMS)",
+                             "warning")
+            return None
+        reg.record(name, point)
+        return {"landmark": name, "tracker_point": np.round(point, 3).tolist(), "spread_mm": round(spread, 3),
+                "samples": n}
 
     def _jog_press(self, axis: str, direction: int) -> None:
         if axis not in p.AXES or direction not in (-1, 1):

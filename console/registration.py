@@ -130,13 +130,17 @@ class Registration:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the landmarks and the solution."""
         self.recorded: dict[str, np.ndarray] = {}  # landmark name → tracker-frame point
+        self._no_solution()
+
+    def _no_solution(self) -> None:
         self.state = "none"
         self.R, self.t = np.eye(3), np.zeros(3)
         self.fre_mm: float | None = None
         self.errors_mm: dict[str, float] = {}  # per landmark, under the current transform
         self.residual_mm: float | None = None
-        self.refinement: dict = {}  # points, inliers, iterations, start → end change of the last refine
+        self.refinement: dict = {}  # points, inliers, cutoff, iterations, change of the last refine
 
     # -- landmarks ------------------------------------------------------------------------------
     @property
@@ -155,7 +159,10 @@ class Registration:
         self.recorded[name] = point
 
     def solve(self) -> float:
-        """Paired-point registration on the recorded landmarks; returns the FRE (mm RMS)."""
+        """Paired-point registration on the recorded landmarks; returns the FRE (mm RMS). When it
+        cannot be solved (too few, or on a line) the state is "none" again: a solution from other
+        landmarks no longer holds."""
+        self._no_solution()
         if len(self.recorded) < 3:
             missing = [lm.title for n, lm in self.landmarks.items() if n not in self.recorded]
             raise RegistrationError(f"need 3 landmarks, have {len(self.recorded)}: record "
@@ -165,7 +172,6 @@ class Registration:
         dst = np.array([self.landmarks[n].point for n in names])
         self.R, self.t = kabsch(src, dst)
         self.state = "landmark"
-        self.residual_mm, self.refinement = None, {}
         self._landmark_errors()
         return self.fre_mm
 

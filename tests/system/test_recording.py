@@ -42,12 +42,13 @@ def test_a_live_session_is_recorded_on_every_channel(sim, tmp_path):
         schemas = {ch.topic: s.name for s, ch, _ in reader.iter_messages()}
     count = Counter(topic for topic, _, _ in messages)
     span_s = (messages[-1][2] - messages[0][2]) * 1e-9
-    for topic in ("/state/joints", "/state/status", "/state/tip", "/state/camera", "/cmd/jog", "/cmd/heartbeat",
-                  "/cmd/action", "/cmd/action/reply", "/info", "/console/event"):
+    for topic in ("/state/joints", "/state/status", "/state/tip", "/state/camera", "/state/em", "/cmd/jog",
+                  "/cmd/heartbeat", "/cmd/action", "/cmd/action/reply", "/info", "/console/event"):
         assert count[topic] > 0, f"nothing on {topic}: {count}"
     jog_s = 2.0
     assert count["/state/joints"] >= 150 * jog_s, count  # 200 Hz telemetry, plus command echoes
     assert count["/state/camera"] >= 20 * jog_s, count
+    assert count["/state/em"] >= 30 * jog_s, count  # 40 Hz
     assert count["/cmd/heartbeat"] >= 40 * jog_s, count
     actions = [d["action"] for t, d, _ in messages if t == "/cmd/action"]
     assert actions[:3] == ["take_control", "enable", "home"] and actions[-1] == "estop"

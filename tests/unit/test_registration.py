@@ -139,6 +139,13 @@ def test_registration_flow_and_errors(airway):
     assert np.allclose(reg.transform[:3, :3], reg.R) and reg.summary()["state"] == "landmark"
     with pytest.raises(RegistrationError, match="the trail has 1 places"):
         reg.refine(np.zeros((100, 3)))
+    # the carinae of the right side lie within 1 mm of a line in this phantom: no solution from them
+    for name in ("main_carina", "right_upper_carina", "right_middle_carina"):
+        reg.record(name, to_tracker(reg.landmarks[name].point))
+    del reg.recorded["left_secondary_carina"]
+    with pytest.raises(RegistrationError, match="on a line"):
+        reg.solve()
+    assert reg.state == "none" and reg.fre_mm is None  # the previous solution does not hold either
     reg.reset()
     assert reg.state == "none" and reg.recorded == {} and reg.fre_mm is None
 

@@ -79,11 +79,12 @@ def force_map_sweep() -> dict:
 
 
 def mechanics() -> dict:
-    from backend_sim import camera
+    from backend_sim import camera, em_tracker
     from backend_sim.studies import energy, workspace
 
     return {"rod_static_solve": static_solve(), "force_map_sweep": force_map_sweep(),
             "workspace": workspace.benchmark(), "rod_dynamics": energy.benchmark(), "camera": camera.benchmark(),
+            "em_tracker": em_tracker.benchmark(),
             "pyelastica_baseline": pyelastica_equilibrium()}
 
 

@@ -108,3 +108,29 @@ class EmTracker:
         if self.cfg.reference:
             sensors.append(self._measure("reference", *self._reference))
         return p.EmSample(v=p.PROTOCOL_VERSION, seq=self.seq, stamp=stamp, sensors=sensors), truth
+
+
+def benchmark(n: int = 4000) -> dict:
+    """What the EM tracker costs the 1 kHz loop (µs per call): a 40 Hz sample (noise, quaternion,
+    message) and its encoding, a 50 Hz new tip pose; beside them the floor, one numpy normal draw."""
+    import time
+
+    from backend_sim.config import SimConfig
+
+    tracker = EmTracker(SimConfig.load().em)
+    rng = np.random.default_rng(0)
+
+    def us(fn) -> float:
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return round(float(np.median(times)) * 1e6, 2)
+
+    tip = ([1.0, -2.0, 120.0], [0.0, 0.6, 0.8], [0.0, 0.8, -0.6])
+    tracker.set_tip(*tip)
+    msg = tracker.sample(0.0)[0]
+    return {"sample_us": us(lambda: tracker.sample(0.0)), "encode_us": us(lambda: p.encode(msg)),
+            "set_tip_us": us(lambda: tracker.set_tip(*tip)), "floor_numpy_normal_us": us(lambda: rng.normal(0, 1, 6)),
+            "loop_budget_us": 1000.0}

@@ -197,6 +197,7 @@ class Registration:
         fix the transform. Returns the trail's residual (mm RMS, points within the final cutoff)."""
         if self.state == "none":
             raise RegistrationError("register on landmarks first: the refinement starts from that solution")
+        t0 = time.perf_counter()
         pts = decimate(trail_points, spacing_mm)
         if len(pts) < min_points:
             raise RegistrationError(f"the trail has {len(pts)} places {spacing_mm} mm apart, need {min_points}: "
@@ -238,6 +239,7 @@ class Registration:
             "points": int(len(pts)), "inliers": int(inlier.sum()), "cutoff_mm": round(cutoff, 3), "iterations": iteration,
             "moved_mm": round(float(np.linalg.norm((R - start[0]) @ centre + t - start[1])), 3),
             "turned_deg": round(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(R @ start[0].T) - 1) / 2)))), 3),
+            "solve_ms": round((time.perf_counter() - t0) * 1e3, 1),
         }
         self._landmark_errors()
         return self.residual_mm

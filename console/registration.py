@@ -64,7 +64,8 @@ def kabsch(source, target, weights=None) -> tuple[np.ndarray, np.ndarray]:
     RegistrationError for fewer than 3 points or points (nearly) on a line."""
     src, dst = np.asarray(source, dtype=float), np.asarray(target, dtype=float)
     if src.ndim != 2 or src.shape[1] != 3 or src.shape != dst.shape:
-        raise RegistrationError(f"paired points must be two (n, 3) arrays of one shape, got {src.shape} and {dst.shape}")
+        raise RegistrationError(f"paired points must be two (n, 3) arrays of one shape, got {src.shape} and "
+                                f"{dst.shape}")
     w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float)
     used = w > 0
     if used.sum() < 3:
@@ -155,7 +156,8 @@ class Registration:
             raise RegistrationError(f"no landmark {name!r} (landmarks: {', '.join(self.landmarks)})")
         point = np.asarray(tracker_point, dtype=float)
         if point.shape != (3,) or not np.all(np.isfinite(point)):
-            raise RegistrationError(f"landmark {name}: the tracker point must be 3 finite numbers, got {tracker_point!r}")
+            raise RegistrationError(f"landmark {name}: the tracker point must be 3 finite numbers, "
+                                    f"got {tracker_point!r}")
         self.recorded[name] = point
 
     def solve(self) -> float:
@@ -190,9 +192,9 @@ class Registration:
         takes one Gauss-Newton step on the weighted squared distances to the centerline: across the
         centerline only where the foot lies inside a segment (point-to-line, so a straight tube does
         not hold the fit back from sliding along it), in full at a segment's end. The weights are
-        Tukey's biweight with a cutoff that shrinks from `reject_mm` by 0.8 an iteration toward
-        4.685 robust sigmas (1.4826 × the median distance), never below `min_cutoff_mm`: where the
-        tip ran off the axis (bent against the wall) it stops pulling. The recorded landmarks join
+        Tukey's biweight with a cutoff: the smaller of 4.685 robust sigmas (1.4826 × the median
+        distance) and `reject_mm` × 0.8 per iteration, never below `min_cutoff_mm` (where it ends
+        after ~7 iterations): where the tip ran off the axis (bent against the wall) it stops pulling. The recorded landmarks join
         as full point pairs with `landmark_weight` each, a mild prior where the trail alone does not
         fix the transform. Returns the trail's residual (mm RMS, points within the final cutoff)."""
         if self.state == "none":
@@ -236,7 +238,8 @@ class Registration:
         self.residual_mm = float(np.sqrt(np.mean(near.distance[inlier] ** 2)))
         centre = pts.mean(axis=0)
         self.refinement = {
-            "points": int(len(pts)), "inliers": int(inlier.sum()), "cutoff_mm": round(cutoff, 3), "iterations": iteration,
+            "points": int(len(pts)), "inliers": int(inlier.sum()), "cutoff_mm": round(cutoff, 3),
+            "iterations": iteration,
             "moved_mm": round(float(np.linalg.norm((R - start[0]) @ centre + t - start[1])), 3),
             "turned_deg": round(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(R @ start[0].T) - 1) / 2)))), 3),
             "solve_ms": round((time.perf_counter() - t0) * 1e3, 1),

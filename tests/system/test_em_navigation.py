@@ -21,14 +21,6 @@ from tests.helpers import RawPeer, SimProcess, landmark_procedure, make_model, r
 pytestmark = pytest.mark.system
 
 
-def start_sim(robot_id, tmp_path, text):
-    override = tmp_path / "sim.toml"
-    override.write_text(text)
-    proc = SimProcess(robot_id, config=override)
-    proc.start()
-    return proc
-
-
 class Listener:
     """A raw zenoh session collecting EM samples and truth, as a test tool (never the console's path)."""
 
@@ -65,6 +57,38 @@ def driver(sim) -> RawPeer:
     return peer
 
 
+class Rig:
+    """The simulator with an override config, a raw listener, and a console model that observes; with
+    `drive()`, a second master driving the robot."""
+
+    def __init__(self, robot_id, tmp_path, config_text: str):
+        override = tmp_path / "sim.toml"
+        override.write_text(config_text)
+        self.sim = SimProcess(robot_id, config=override)
+        self.sim.start()
+        self.listener = Listener(self.sim)
+        self.model = make_model(self.sim, take_control_on_connect=False)
+        self.peer: RawPeer | None = None
+
+    def drive(self) -> RawPeer:
+        self.peer = driver(self.sim)
+        return self.peer
+
+    def release(self) -> None:
+        if self.peer is not None:
+            self.peer.close()
+            self.peer = None
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+        self.model.close()
+        self.listener.close()
+        self.sim.stop()
+
+
 def move(peer: RawPeer, model, **target) -> None:
     """MoveTo, then wait (polling the console) until the axes are there and at rest."""
     peer.put(peer.keys.move, p.encode(p.MoveTo(v=1, header=peer.header(1000.0), target=target, speed=1.0)))
@@ -78,10 +102,8 @@ def move(peer: RawPeer, model, **target) -> None:
 
 
 def test_tracker_samples_at_40_hz_with_the_configured_noise(robot_id, tmp_path):
-    sim = start_sim(robot_id, tmp_path, "[em]\ntruth = true\n")
-    listener = Listener(sim)
-    model = make_model(sim, take_control_on_connect=False)
-    try:
+    with Rig(robot_id, tmp_path, "[em]\ntruth = true\n") as rig:
+        model, listener = rig.model, rig.listener
         wait_for(model, lambda: model.connected and model.em.tip_ok, 10, "EM tip pose")
         assert "em" in model.info.capabilities
         first = len(listener.samples)
@@ -106,24 +128,17 @@ def test_tracker_samples_at_40_hz_with_the_configured_noise(robot_id, tmp_path):
         # the tangent's error is 2 of the 3 rotation components: √(2/3) × 0.3°
         tangent_rms = float(np.sqrt(np.mean(np.square(ang_err))))
         assert tangent_rms == pytest.approx(0.3 * math.sqrt(2 / 3), rel=0.2), tangent_rms
-    finally:
-        model.close()
-        listener.close()
-        sim.stop()
 
 
 def test_missing_and_out_of_volume_sensors_report_nan_and_the_console_says_so(robot_id, tmp_path):
     # The tracker's frame is the airway's shifted 300 mm, and its volume starts at 350 mm: the tip is
     # outside it above airway z = 50 mm. The reference sensor is unplugged.
-    sim = start_sim(robot_id, tmp_path, "[em]\nrotation_deg = [0.0, 0.0, 0.0]\ntranslation = [0.0, 0.0, 300.0]\n"
-                                        "volume_min = [-250.0, -250.0, 350.0]\nreference = true\n"
-                                        "missing = [\"reference\"]\n")
-    listener = Listener(sim)
-    model = make_model(sim, take_control_on_connect=False)
-    peer = None
-    try:
+    with Rig(robot_id, tmp_path, "[em]\nrotation_deg = [0.0, 0.0, 0.0]\ntranslation = [0.0, 0.0, 300.0]\n"
+                                 "volume_min = [-250.0, -250.0, 350.0]\nreference = true\n"
+                                 "missing = [\"reference\"]\n") as rig:
+        model, listener = rig.model, rig.listener
         wait_for(model, lambda: model.connected and model.em.sample is not None, 10, "EM samples")
-        peer = driver(sim)
+        peer = rig.drive()
         wait_for(model, lambda: model.em.health == {"tip": "out_of_volume", "reference": "missing"}, 5, "states")
         tip, ref = listener.samples[-1].sensors
         assert all(math.isnan(x) for x in tip.position + tip.orientation + ref.position + ref.orientation)
@@ -138,35 +153,25 @@ def test_missing_and_out_of_volume_sensors_report_nan_and_the_console_says_so(ro
         assert model.em.health == {"tip": "ok", "reference": "missing"}
         assert model.em.tip.position[2] == pytest.approx(300.0 + 70.0, abs=3.0)
         assert not listener.truth, "no truth channel unless [em] truth = true"
-        peer.close()
-        peer = None
-        sim.stop()  # the tracker goes silent: the watchdog says so after 0.5 s
+        rig.release()
+        rig.sim.stop()  # the tracker goes silent: the watchdog says so after 0.5 s
         took = wait_for(model, lambda: model.em.stale, 3, "EM stale")
         assert took < 1.0 and model.em.problem.startswith("no EM sample for")
-    finally:
-        if peer is not None:
-            peer.close()
-        model.close()
-        listener.close()
-        sim.stop()
 
 
 def test_registration_in_the_simulator_recovers_the_hidden_transform(robot_id, tmp_path):
     """The acceptance test: drive the real simulator to the four landmarks, record each from the EM
     samples, register, refine on the trail, and compare with the truth: TRE <= 1 mm at the nodule and
     along the route to it, with the default noise."""
-    sim = start_sim(robot_id, tmp_path, "[em]\ntruth = true\n"  # faster drives keep the test short
-                                        "[axes.axial]\nmax_speed = 60.0\nmax_accel = 300.0\n"
-                                        "[axes.rotation]\nmax_speed = 120.0\nmax_accel = 600.0\n")
-    listener = Listener(sim)
-    model = make_model(sim, take_control_on_connect=False)
-    peer = None
-    notices = []
-    model.notice.connect(lambda text, level: notices.append(text))
-    try:
+    with Rig(robot_id, tmp_path, "[em]\ntruth = true\n"  # faster drives keep the test short
+                                 "[axes.axial]\nmax_speed = 60.0\nmax_accel = 300.0\n"
+                                 "[axes.rotation]\nmax_speed = 120.0\nmax_accel = 600.0\n") as rig:
+        model, listener = rig.model, rig.listener
+        notices = []
+        model.notice.connect(lambda text, level: notices.append(text))
         wait_for(model, lambda: model.connected and model.em.sample is not None, 10, "EM samples")
         rec = model.start_recording(tmp_path / "registration.mcap")
-        peer = driver(sim)
+        peer = rig.drive()
         airway, entry = Airway.load(), SimConfig.load().lumen.entry_offset
         for name, targets in landmark_procedure(airway, entry):
             for target in targets:
@@ -196,12 +201,6 @@ def test_registration_in_the_simulator_recovers_the_hidden_transform(robot_id, t
         assert landmark_tre.max() <= 1.0 and refined_tre.max() <= 1.0
         assert reg.residual_mm < 1.0
         model.stop_recording()
-    finally:
-        if peer is not None:
-            peer.close()
-        model.close()
-        listener.close()
-        sim.stop()
     with open(rec.path, "rb") as f:
         messages = [(ch.topic, json.loads(msg.data)) for _, ch, msg in make_reader(f).iter_messages()]
     count = Counter(topic for topic, _ in messages)

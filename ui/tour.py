@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -16,6 +17,7 @@ from typing import Callable
 from PySide6 import QtCore, QtWidgets
 from PySide6.QtTest import QTest
 
+from console.airway import Airway
 from console.model import ConsoleModel
 from console.protocol import ActionName
 
@@ -111,7 +113,8 @@ class Tour:
     def settled(self) -> bool:
         return self.model.state == "READY" and all(abs(a.velocity) < 1e-6 for a in self.model.axes.values())
 
-    def step(self, name: str, action: Callable[[], tuple[bool, str]]) -> bool:
+    def step(self, name: str, action: Callable[[], tuple[bool, str]], camera: bool = False) -> bool:
+        """Run one step; screenshot the window after it (and, with `camera`, the camera view alone)."""
         t0 = time.monotonic()
         try:
             ok, detail = action()
@@ -123,6 +126,8 @@ class Tour:
         # Encoded after the tour: PNG encoding holds the GIL for 100-160 ms here, long enough to
         # starve the heartbeat thread into a protective stop on a busy machine (grab takes ~20 ms).
         self.shots.append((shot, self.window.grab()))
+        if camera:
+            self.shots.append((shot.replace(".png", "_camera.png"), self.window.camera_view.grab()))
         result = StepResult(name, ok, detail, self.positions(), self.model.state, shot, round(time.monotonic() - t0, 3))
         self.results.append(result)
         log.info("tour step %-16s %s  %s", name, "PASS" if ok else "FAIL", detail)
@@ -177,6 +182,69 @@ class Tour:
         return latched and refused and still, (
             f"E-STOP latched while advancing; jog disabled={refused}, no motion after={still}")
 
+    # -- the drive into the airways (operator's eyes: the camera and the tip readout) ----------------
+    def hold_until(self, axis: str, direction: int, done: Callable[[], bool], timeout_s: float) -> bool:
+        """Hold a jog button until `done()` (the operator watching the screen), then let go."""
+        button = self.window.jog_buttons[(axis, direction)]
+        self.touch.press(button)
+        try:
+            return wait_until(done, timeout_s)
+        finally:
+            self.touch.release(button)
+            wait_until(self.settled, 3.0)
+
+    def tip(self):
+        return self.model.tip
+
+    def drive_down_trachea(self, airway: Airway) -> tuple[bool, str]:
+        self.touch.tap(self.window.speed_buttons["fast"])
+        short_of_carina = airway.branch("trachea").length - 25.0  # the carina in full view ahead
+        ok = self.hold_until("axial", 1, lambda: self.tip() is not None and self.tip().position[2] >= short_of_carina,
+                             20.0)
+        t = self.tip()
+        return ok and t.branch == "trachea", f"tip {t.position[2]:.0f} mm down the trachea, carina ahead"
+
+    def aim_at(self, airway: Airway, name: str, bend_deg: float) -> tuple[bool, str]:
+        """Roll the bending plane toward `name` and bend gently (rotation 0 bends toward +y, anterior,
+        +90° toward the patient's left: the airway frame's convention)."""
+        self.touch.tap(self.window.speed_buttons["normal"])  # fine enough to stop on the angle
+        d = airway.branch(name).direction
+        rotation = math.degrees(math.atan2(d[0], d[1]))
+        direction = 1 if rotation > self.pos("rotation") else -1
+        ok = self.hold_until("rotation", direction,
+                             lambda: (self.pos("rotation") - rotation) * direction >= -1.0, 10.0)
+        ok &= self.hold_until("bend", 1, lambda: self.pos("bend") >= bend_deg, 5.0)
+        return ok, f"rotation {self.pos('rotation'):+.0f}° (toward {name} at {rotation:+.0f}°), bend {self.pos('bend'):+.0f}°"
+
+    def enter(self, name: str) -> tuple[bool, str]:
+        self.touch.tap(self.window.speed_buttons["fast"])
+        ok = self.hold_until("axial", 1, lambda: self.tip().branch == name, 15.0)
+        return ok, f"tip in {self.tip().branch}, {self.tip().force:.3f} N on the wall"
+
+    def straighten(self) -> tuple[bool, str]:
+        self.touch.tap(self.window.speed_buttons["normal"])
+        ok = self.hold_until("bend", -1, lambda: self.pos("bend") <= 0.5, 10.0)
+        return ok, f"bend {self.pos('bend'):+.1f}°: the insertion tube follows the lumen"
+
+    def advance_to_stop(self, airway: Airway) -> tuple[bool, str]:
+        """On until an airway narrower than the scope stops it: a segmental bronchus, as in the seed."""
+        self.touch.tap(self.window.speed_buttons["fast"])
+        ok = self.hold_until("axial", 1, lambda: self.tip().advance_limit > 0, 30.0)
+        t = self.tip()
+        b = airway.branch(t.branch)
+        named = b.kind == "segmental" or b.generation >= 3
+        return ok and named, f"stopped in {b.name} (generation {b.generation}, {b.kind}): {t.reason}"
+
+    def airway_drive(self) -> None:
+        airway = Airway.load()
+        self.step("down_trachea", lambda: self.drive_down_trachea(airway), camera=True)
+        self.step("aim_right_main", lambda: self.aim_at(airway, "RMB", 12.0))
+        self.step("enter_right_main", lambda: self.enter("RMB"), camera=True)
+        self.step("straighten", self.straighten)
+        self.step("segmental_bronchus", lambda: self.advance_to_stop(airway), camera=True)
+        self.step("disable", lambda: self.tap_action(ActionName.DISABLE, lambda: self.model.state == "DISABLED",
+                                                     "DISABLED at the end of the drive"))
+
     def run(self) -> bool:
         self.step("connect", lambda: (wait_until(lambda: self.model.has_control, 15.0),
                                       f"connected to {self.model.cfg.connect}, holder {self.model.holder}"))
@@ -196,6 +264,7 @@ class Tour:
                                                    "reset to DISABLED"))
         self.step("re_enable", lambda: self.tap_action(ActionName.ENABLE, lambda: self.model.state == "READY",
                                                        "READY again after reset"))
+        self.airway_drive()
         return all(r.passed for r in self.results)
 
 

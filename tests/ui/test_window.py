@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -135,12 +136,22 @@ def test_headless_tour_passes(tmp_path):
                           "--out", str(out)], env=env, capture_output=True, text=True, timeout=150)
     assert run.returncode == 0, run.stdout + run.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
-    assert report["passed"] and len(report["steps"]) == 17
-    names = [s["name"] for s in report["steps"]]
+    assert report["passed"] and len(report["steps"]) == 23
+    steps = {s["name"]: s for s in report["steps"]}
     for step in ("advance", "retract", "rotate_cw", "rotate_ccw", "bend_up", "bend_down", "forceps_deliver",
-                 "forceps_withdraw", "jaw_open", "jaw_close", "two_axes", "estop", "reset"):
-        assert step in names
+                 "forceps_withdraw", "jaw_open", "jaw_close", "two_axes", "estop", "reset",
+                 "down_trachea", "enter_right_main", "segmental_bronchus"):
+        assert step in steps
     assert all((out / s["screenshot"]).stat().st_size > 10_000 for s in report["steps"])
+    # the drive ends stopped by a too-narrow airway inside a named segmental bronchus of the right lung
+    assert re.search(r"stopped in RB\d+ \(generation 3, segmental\): RB\d+\w+ \([\d.]+ mm\) is narrower",
+                     steps["segmental_bronchus"]["detail"]), steps["segmental_bronchus"]["detail"]
+    # the camera saw different things on the way: the trachea with the carina ahead vs the segmental bronchus
+    import cv2
+    frames = [cv2.imread(str(out / steps[n]["screenshot"].replace(".png", "_camera.png")), cv2.IMREAD_GRAYSCALE)
+              for n in ("down_trachea", "enter_right_main", "segmental_bronchus")]
+    assert all(f is not None and f.std() > 20 for f in frames)
+    assert min(float(abs(a.astype(int) - b.astype(int)).mean()) for a, b in zip(frames, frames[1:])) > 10
 
 
 def test_record_button_records_and_stops(window, tmp_path):

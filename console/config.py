@@ -27,6 +27,7 @@ class ConsoleConfig:
     speed_presets: dict[str, float]
     step: dict[str, float]
     window: dict
+    navigation: dict
 
     @classmethod
     def load(cls, override_file: str | Path | None = None, **overrides) -> "ConsoleConfig":
@@ -51,4 +52,7 @@ class ConsoleConfig:
         for axis in AXES:
             if raw["step"][axis] <= 0:
                 raise ConfigError(f"step.{axis} must be > 0")
+        nav = raw["navigation"]
+        if nav["airway"] and not Path(nav["airway"]).is_file():
+            raise ConfigError(f"navigation.airway: no such file {nav['airway']!r}")
         return cls(**raw)

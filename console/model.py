@@ -25,6 +25,7 @@ import resources
 from console import __version__, logs
 from console import commands as c
 from console import protocol as p
+from console.airway import Airway
 from console.config import ConsoleConfig
 from console.events import Signal
 from console.history import JointHistory
@@ -66,6 +67,7 @@ class ConsoleModel:
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
         self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
+        self.airway = Airway.load(cfg.navigation["airway"] or None)  # the map's tree and the planner's graph
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0

@@ -14,6 +14,7 @@ from console import commands as c
 from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
 from ui.camera_view import CameraView
+from ui.nav_map import NavMap
 from ui.plots_view import PlotsView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
 
@@ -162,7 +163,14 @@ class MainWindow(QtWidgets.QMainWindow):
         left.addLayout(self._build_view_switch())
         self.left_views = QtWidgets.QStackedWidget()
         self.camera_view = CameraView(model)
-        self.left_views.addWidget(self.camera_view)
+        self.nav_map = NavMap(model.airway, vertical=True)
+        self.scope_page = QtWidgets.QWidget()  # the camera and the navigation map side by side: the main view
+        row = QtWidgets.QHBoxLayout(self.scope_page)
+        row.setContentsMargins(0, 0, 0, 0)
+        row.setSpacing(8)
+        row.addWidget(self.camera_view, 5)
+        row.addWidget(self.nav_map, 4)
+        self.left_views.addWidget(self.scope_page)
         axes = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
         axes.setWidget(self._build_axes())  # scrolls only on screens smaller than the Surface Pro's
         self.left_views.addWidget(axes)
@@ -170,8 +178,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.left_views.addWidget(self.plots_view)
         left.addWidget(self.left_views, 1)
         left.addWidget(self._build_robot_controls())
-        body.addLayout(left, 11)
-        body.addWidget(self._build_jog_pad(), 9)
+        body.addLayout(left, 14)
+        body.addWidget(self._build_jog_pad(), 6)
         root.addLayout(body, 1)
 
         self._notice_timer = QtCore.QTimer(self, singleShot=True, interval=5000)
@@ -317,7 +325,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.step_button = QtWidgets.QPushButton("Step mode", objectName="preset", checkable=True)
         self.step_button.setFocusPolicy(QtCore.Qt.NoFocus)
         self.step_button.toggled.connect(lambda on: self.model.submit(c.SetStepMode(on)))
-        speeds.addSpacing(16)
+        speeds.addSpacing(8)
         speeds.addWidget(self.step_button)
         box.addLayout(speeds)
         return frame
@@ -331,7 +339,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self._dirty = False
             self.refresh()
         self._show_recording()  # its clock and size move every tick
-        if self.left_views.currentWidget() is self.camera_view:
+        if self.left_views.currentWidget() is self.scope_page:
             self.camera_view.refresh()  # every view tick: frames and their age arrive without model changes
 
     def refresh(self) -> None:

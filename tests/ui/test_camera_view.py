@@ -8,7 +8,7 @@ from ui.tour import pump, wait_until
 def test_camera_frames_are_painted_change_as_the_scope_advances_and_go_stale_when_the_robot_goes(window, sim):
     win, model = window, window.model
     view = win.camera_view
-    assert win.left_views.currentWidget() is view, "the camera is the default view"
+    assert win.left_views.currentWidget() is win.scope_page and view.isVisible(), "the camera is the default view"
     assert wait_until(lambda: view.painted_seq > 10, 10), "frames reach the screen"
     pump(1200)  # a full second of video for the rate
     assert 20 <= model.video.fps() <= 35

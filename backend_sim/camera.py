@@ -7,11 +7,11 @@ the camera inside that union; the wall it sees is where it leaves the union for 
 interval in one shape ends without another shape's interval covering that point. A ray that leaves
 through an open tube end (the lumen goes on beyond the modelled depth) sees darkness.
 
-Camera frame: x right in the image, y down, z the view direction. The lens is the generalized
-fisheye r ∝ tan(kθ)/k with k = 1 − distortion: distortion 0 is a pinhole, 1 (default) the
-equidistant f-θ lens of wide-angle endoscopes; the field of view spans the inscribed image circle,
-and the corners outside it are black, as on a bronchoscope monitor. Per-pixel ray directions are
-computed once, with the lens folded in, so a frame needs no remap.
+Camera frame and lens: console.lens, the one definition the console's overlays share (x right in
+the image, y down, z the view direction; the generalized fisheye r ∝ tan(kθ)/k, k = 1 − distortion,
+default the equidistant f-θ lens of wide-angle endoscopes). The field of view spans the inscribed
+image circle, and the corners outside it are black, as on a bronchoscope monitor. Per-pixel ray
+directions are computed once, with the lens folded in, so a frame needs no remap.
 
 Light: the scope's own light at the lens, E ∝ albedo · cos(incidence) / depth², tone mapped
 (1 − e^−E, then display gamma) so the near wall is not burnt out and depth still reads.
@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from console.airway import Airway
+from console.lens import Lens, camera_frame, check_position, to_camera
 
 TEXEL_MM = 0.1  # mucosa texture resolution on the wall
 TEXTURE_SIZE = 512  # texels per side; the texture tiles every 51.2 mm
@@ -63,16 +64,11 @@ class Camera:
     def __init__(self, airway: Airway, width: int = 400, height: int = 400, fov_deg: float = 120.0,
                  distortion: float = 1.0, internal: int = 160, depth_mm: float = 70.0,
                  exposure: float = 60.0, seed: int = 7):
-        if not (0.0 < fov_deg < 180.0):
-            raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
-        if not 0.0 <= distortion <= 1.0:
-            raise ValueError(f"distortion must be in [0, 1], got {distortion}")
+        self.lens = Lens(fov_deg, distortion)  # validates both
         if width < 16 or height < 16 or internal < 16:
             raise ValueError("width, height and internal must be at least 16 pixels")
         self.airway = airway
         self.width, self.height = int(width), int(height)
-        self.fov = math.radians(fov_deg)
-        self.k = 1.0 - distortion
         self.internal = int(internal)
         self.depth_mm = float(depth_mm)
         self.exposure = float(exposure)
@@ -82,31 +78,15 @@ class Camera:
         self._texture = _mucosa_texture(seed)
         self._prepare_branches()
 
-    # -- lens ----------------------------------------------------------------------------------
-
-    def _theta_of_rho(self, rho: np.ndarray) -> np.ndarray:
-        """Angle from the view axis at normalized image-circle radius rho (0 centre, 1 rim)."""
-        half = self.fov / 2.0
-        if self.k < 1e-6:
-            return rho * half
-        return np.arctan(rho * math.tan(self.k * half)) / self.k
-
-    def _rho_of_theta(self, theta: np.ndarray) -> np.ndarray:
-        half = self.fov / 2.0
-        if self.k < 1e-6:
-            return theta / half
-        return np.tan(self.k * np.minimum(theta, math.pi / 2 / self.k - 1e-6)) / math.tan(self.k * half)
+    # -- lens (console.lens: the one definition the console's overlays use too) -----------------
 
     def _lens_rays(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Unit ray directions (camera frame) of the n×n internal pixels inside the image circle, and
         those pixels' flat indices."""
         c = (np.arange(n) + 0.5) / n * 2.0 - 1.0
         x, y = np.meshgrid(c, c)
-        rho = np.hypot(x, y)
-        inside = rho <= 1.0
-        theta = self._theta_of_rho(rho[inside])
-        s = np.sin(theta) / np.maximum(rho[inside], 1e-12)
-        rays = np.stack([x[inside] * s, y[inside] * s, np.cos(theta)], axis=1)
+        inside = np.hypot(x, y) <= 1.0
+        rays = self.lens.ray(np.stack([x[inside], y[inside]], axis=-1))
         return np.ascontiguousarray(rays, dtype=np.float32), np.flatnonzero(inside)
 
     def _circle_mask(self, w: int, h: int) -> np.ndarray:
@@ -117,16 +97,8 @@ class Camera:
     def project(self, position, direction, up, points) -> np.ndarray:
         """Output-image pixel coordinates (x, y) of world points (..., 3) seen from a pose; NaN for
         points behind the lens or outside the field of view."""
-        o, R = _pose(position, direction, up)
-        p = (np.asarray(points, dtype=float) - o) @ R
-        theta = np.arctan2(np.hypot(p[..., 0], p[..., 1]), p[..., 2])
-        rho = self._rho_of_theta(theta)
-        phi = np.arctan2(p[..., 1], p[..., 0])
-        xy = np.stack([(1 + rho * np.cos(phi)) * self.width / 2, (1 + rho * np.sin(phi)) * self.height / 2], -1)
-        xy[theta > self.fov / 2] = np.nan
-        return xy
-
-    # -- the tree near the camera --------------------------------------------------------------
+        xy = self.lens.project(to_camera(position, direction, up, points))
+        return self.lens.to_pixels(xy, self.width, self.height)
 
     # -- the tree near the camera --------------------------------------------------------------
 
@@ -415,23 +387,8 @@ class Camera:
 
 def _pose(position, direction, up) -> tuple[np.ndarray, np.ndarray]:
     """Camera origin and the camera→world rotation whose columns are the image's right, down and
-    the view direction."""
-    o = np.asarray(position, dtype=float)
-    d = np.asarray(direction, dtype=float)
-    u = np.asarray(up, dtype=float)
-    for name, v in (("position", o), ("direction", d), ("up", u)):
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-    nd = np.linalg.norm(d)
-    if nd < 1e-9:
-        raise ValueError("direction must not be zero")
-    d = d / nd
-    u_perp = u - (u @ d) * d
-    if np.linalg.norm(u_perp) < 1e-6 * max(np.linalg.norm(u), 1e-300) or np.linalg.norm(u) < 1e-9:
-        raise ValueError("up must be non-zero and not parallel to direction (it sets the roll)")
-    u_perp /= np.linalg.norm(u_perp)
-    right = np.cross(d, u_perp)
-    return o, np.column_stack([right, -u_perp, d])
+    the view direction (console.lens.camera_frame)."""
+    return check_position(position), camera_frame(direction, up)
 
 
 def _times_rays(vectors: np.ndarray, d: np.ndarray) -> np.ndarray:

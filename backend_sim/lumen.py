@@ -32,7 +32,8 @@ Model and choices:
 - Forceps: forceps travel beyond `channel_length` protrudes from the tip. Its path starts at the tip
   and continues along the route ahead of it, then, at each division, into the planned path (`plan`,
   e.g. the nodule's airway) when the route lies on it, else into the child closest to the tip's
-  heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end.
+  heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end
+  (console.planning.forceps_branches: the rule the console's guidance predicts them with).
   `touches_nodule` when its tip is inside the nodule.
 
 Limits: one contact point, so beyond ~90° of bend in a segmental airway the section's middle goes
@@ -52,6 +53,7 @@ import numpy as np
 
 from backend_sim.rod import Loads, RodParams, RodState, solve
 from console.airway import Airway
+from console.planning import forceps_branches
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
 
@@ -296,19 +298,7 @@ class ScopeInLumen:
     # -- forceps -------------------------------------------------------------------------------
 
     def _forceps_ids(self, heading: np.ndarray) -> tuple[list[int], str]:
-        ids = list(self.track.ids)
-        while True:
-            b = self.airway.branches[ids[-1]]
-            if not b.children:
-                return ids, f"{b.name} ends"
-            plan = self.plan
-            on_plan = plan is not None and plan[:len(ids)] == ids and len(plan) > len(ids)
-            nxt = plan[len(ids)] if on_plan else max(
-                b.children, key=lambda c: float(np.dot(self.airway.branches[c].direction, heading)))
-            if self.airway.branches[nxt].diameter < self.forceps_diameter:
-                return ids, (f"{self.airway.branches[nxt].name} ({self.airway.branches[nxt].diameter:.1f} mm) "
-                             f"is narrower than the {self.forceps_diameter:.1f} mm forceps")
-            ids.append(nxt)
+        return forceps_branches(self.airway, self.track.ids, heading, self.forceps_diameter, self.plan)
 
     def _forceps(self, protrusion: float, tip: np.ndarray, heading: np.ndarray, s_tip: float):
         if protrusion <= 0:

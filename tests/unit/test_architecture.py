@@ -33,8 +33,10 @@ def test_console_is_qt_free_and_knows_neither_ui_nor_simulator():
 def test_simulator_uses_only_the_wire_contract_from_the_console():
     # plus the pure math both sides need (kinematics), and console.airway: the phantom's data model,
     # pure numpy, read by the simulator (collisions, camera, EM) and the console (navigation map) alike;
-    # console.lens: the camera's projection, shared by the renderer and the console's overlays.
-    allowed = {"console.protocol", "console.zenoh_config", "console.kinematics", "console.airway", "console.lens"}
+    # console.lens: the camera's projection, shared by the renderer and the console's overlays;
+    # console.planning: where the forceps go from the tip's heading, shared by the lumen model and guidance.
+    allowed = {"console.protocol", "console.zenoh_config", "console.kinematics", "console.airway", "console.lens",
+               "console.planning"}
     for path in (ROOT / "backend_sim").rglob("*.py"):
         mods = imports(path, top_level_only=False)
         bad = {m for m in mods if m.split(".")[0] in ("console", "ui", "PySide6") and m not in allowed}

@@ -34,15 +34,17 @@ def camera_frame(direction, up) -> np.ndarray:
     for name, v in (("direction", d), ("up", u)):
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-    nd = np.linalg.norm(d)
+    nd = math.sqrt(d @ d)
     if nd < 1e-9:
         raise ValueError("direction must not be zero")
     d = d / nd
     u_perp = u - (u @ d) * d
-    if np.linalg.norm(u_perp) < 1e-6 * max(np.linalg.norm(u), 1e-300) or np.linalg.norm(u) < 1e-9:
+    nu, np_ = math.sqrt(u @ u), math.sqrt(u_perp @ u_perp)
+    if np_ < 1e-6 * max(nu, 1e-300) or nu < 1e-9:
         raise ValueError("up must be non-zero and not parallel to direction (it sets the roll)")
-    u_perp /= np.linalg.norm(u_perp)
-    right = np.cross(d, u_perp)
+    u_perp /= np_
+    right = np.array([d[1] * u_perp[2] - d[2] * u_perp[1], d[2] * u_perp[0] - d[0] * u_perp[2],
+                      d[0] * u_perp[1] - d[1] * u_perp[0]])  # d × up, written out (np.cross costs 20 µs)
     return np.column_stack([right, -u_perp, d])
 
 

@@ -52,7 +52,7 @@ class Plan:
     scope_stop_s: float  # where the scope tip stops: that airway's end, or the target if nearer
     scope_stop_point: np.ndarray  # (3,)
     scope_stop_reason: str  # "RB2a (4.4 mm) is narrower than the 5.2 mm scope", or "at the target"
-    forceps_end_s: float  # how far the forceps go: reach_s, or the division before a narrower airway
+    forceps_end_s: float  # how far the forceps can go: the end of the last airway on the path they fit
     forceps_end_point: np.ndarray  # (3,)
     forceps_stop_reason: str  # "" when they reach the target
     forceps_heading: np.ndarray | None  # (3,) unit tip heading at the stop that sends the forceps down the path
@@ -163,19 +163,19 @@ def plan(airway: Airway, target_point=None, scope_diameter: float = 5.2, forceps
     last = stop
     while last + 1 < len(bs) and bs[last + 1].diameter >= forceps_diameter:
         last += 1
-    end_of_last = float(start_s[last] + bs[last].length)
-    if end_of_last < reach_s:
-        forceps_end_s = max(end_of_last, stop_s)
+    # The forceps can go to the end of the last airway on the path they fit (past the target's surface).
+    forceps_end_s = max(float(start_s[last] + bs[last].length), stop_s)
+    if forceps_end_s < reach_s:
         nxt = bs[last + 1]
         forceps_reason = f"{nxt.name} ({nxt.diameter:.1f} mm) is narrower than the {forceps_diameter:.1f} mm forceps"
     else:
-        forceps_end_s, forceps_reason = reach_s, ""
+        forceps_reason = ""
 
     # The divisions the forceps pass between the scope's stop and their end.
-    divisions = [(path[j], path[j + 1]) for j in range(stop, last) if start_s[j + 1] < forceps_end_s]
+    divisions = [(path[j], path[j + 1]) for j in range(stop, last) if start_s[j + 1] < reach_s]
     heading = forceps_heading(airway, divisions, bs[stop].end_direction) if divisions else None
 
-    interp = lambda s: np.array([np.interp(s, route_s, route_points[:, k]) for k in range(3)])
+    interp = lambda s: np.array([np.interp(s, full.s, full.points[:, k]) for k in range(3)])
     return Plan(
         target=target, target_radius=radius, branch=goal, path=path, names=tuple(b.name for b in bs),
         start_s=start_s, entry_point=entry_point, entry_s=entry_s, reach_s=reach_s, gap_mm=gap,

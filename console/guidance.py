@@ -1,0 +1,507 @@
+"""Localisation and guidance: from the registered tip pose, where the scope is in the airway tree
+and what the operator should do next to reach the planned target. Qt-free, numpy only; ~0.2 ms a
+call, meant to run on every EM sample.
+
+    g = Guide(airway)                                    # plans to the nodule (console.planning)
+    r = g.update(position, direction, up, forceps_protrusion_mm=0.0, bend_deg=measured_bend)
+    r.instruction                                        # "Rotate CCW 91°, then bend up to 94° and advance into RUL"
+    r.arrow_deg, r.target_xy                             # for the camera overlay
+    g.retarget(point)                                    # a new target (e.g. snapped from the map)
+
+Inputs are in the airway frame (mm; console.airway): the tip `position`, its view `direction` and
+`up` (the image's top: the bending section's +bend side), as the registered EM sensor gives them.
+`bend_deg` is the bend axis's measured value; without it the bend is estimated from the pose (less
+than the drive's when the section presses on the wall).
+
+The operator's controls and how the advice uses them (console buttons):
+- Advance / Retract: the scope along the airway. The insertion tube follows the lumen by itself; at
+  a division it goes where the bent tip points.
+- Rotate CW / CCW: the rotation axis + / −. The whole scope rolls, and with it the camera: a positive
+  rotation turns the image content clockwise, and turns the bending plane with the scope.
+- Bend up / down: the bend axis + / −, in one plane; "up" bends toward the image's top. So to aim at
+  something on the image's right: rotate CCW 90° (it comes to the top), then bend up.
+The advice gives the rotation in degrees (`rotate_deg`, + = CW) and the bend to set (`bend_to_deg`,
+the bend axis value) so that the tip points into the next airway, choosing bend up or down by the
+shorter move, plus the arrow in the image toward where to go (`arrow_deg`, 0 = up, + clockwise).
+
+The forceps leave the tip along its heading and at every division take the airway most in line with
+it (console.planning.forceps_branches, the simulator's rule too): at the scope's stop the advice aims
+the tip until the forceps' predicted way is the planned one, then says how far to deliver them.
+
+Image coordinates are console.lens's: normalised, x right, y down, (0, 0) the centre, 1 the image
+circle's rim. Distances are in mm to the target's surface (negative inside).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from console.airway import Airway
+from console.lens import Lens, camera_frame, check_position
+from console.planning import Plan, forceps_branches, plan as make_plan
+
+# Actions
+ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT = (
+    "advance", "steer", "retract", "withdraw", "deliver", "at_target", "at_limit")
+
+APPROACH_MM = 10.0  # steer for the next airway from this far before its division ...
+HOLD_MM = 30.0  # ... and keep at it until this much further back (bending pulls the tip back)
+STOP_TOL_MM = 3.0  # this close to the scope's stop, the forceps take over ...
+FORCEPS_HOLD_MM = 25.0  # ... until the tip is this far back from it
+RETRACT_CLEAR_MM = 5.0  # retract this far above the wrong airway's division
+HYSTERESIS_MM = 1.0  # another airway must be this much nearer to take over from the current one
+SETTLE_MM = 8.0  # in the first mm of an airway the bend that took the tip in is kept (not straightened)
+AIM_MM = 10.0  # the next airway's opening is drawn at this depth into it
+CHOICE_MARGIN = 0.05  # cos difference the aimed airway must win by over its siblings
+ROTATE_TOL_DEG = 10.0
+BEND_TOL_DEG = 8.0
+STRAIGHT_TOL_DEG = 15.0  # a bend above this is straightened for advancing and retracting
+FORCEPS_OUT_MM = 0.5  # protrusion above which the forceps count as out of the scope
+AT_TARGET_MM = 1.0  # a point target (radius 0) counts as reached this close
+DELIVER_INTO_MM = 1.0  # deliver this far into a target (at most its radius)
+ROTATE_DEG_S, BEND_DEG_S = 45.0, 40.0  # the axes' full speeds: the cost of the two ways to aim
+
+
+@dataclass(frozen=True, eq=False)
+class Guidance:
+    """One answer; all lengths mm, angles degrees, points in the airway frame."""
+
+    branch: int  # the airway the tip is in
+    branch_name: str
+    s: float  # arc along it
+    on_path: bool
+    back_to: str | None  # off the path: the planned airway to retract into
+    stage: str  # "scope" (driving the scope) or "forceps" (at the scope's stop)
+    action: str  # ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT
+    instruction: str  # one line for the operator
+    next_branch: int | None  # the airway to go into next (scope or forceps), None at the end
+    next_name: str | None
+    division_mm: float  # along the airway from the tip to the next division, or to the scope's stop
+    rotate_deg: float  # rotation to apply, + = CW (0: none needed)
+    bend_to_deg: float | None  # bend axis value to set; None when the advice is only a direction
+    bend_dir: int  # +1 bend up, -1 bend down, 0 hold
+    aim_off_axis_deg: float  # between the view axis and where to go
+    arrow_deg: float | None  # image angle toward where to go: 0 up, + clockwise; None straight ahead
+    aim_xy: tuple[float, float] | None  # normalised image position of where to go, when in view
+    target_xy: tuple[float, float] | None  # normalised image position of the target's centre
+    target_in_view: bool  # within the field of view (it may still be behind the wall)
+    tip_to_target_mm: float  # straight
+    route_to_target_mm: float  # along the airways (back to the path first when off it)
+    forceps_tip: np.ndarray  # (3,) estimated along the forceps' predicted way
+    forceps_to_target_mm: float  # straight
+    deliver_mm: float  # forceps travel still to deliver (0 when none)
+    forceps_on_plan: bool  # the tip's heading sends the forceps down the planned path
+    steering_for: int | None  # hysteresis: the airway being aimed at (internal)
+
+
+def guide(airway: Airway, plan: Plan, position, direction, up, *, forceps_protrusion_mm: float = 0.0,
+          bend_deg: float | None = None, previous: Guidance | None = None, lens: Lens = Lens()) -> Guidance:
+    """What to do from this tip pose (see the module docstring). `previous` is the last answer: the
+    tip's airway and the steering in progress carry over so the answer does not flicker near
+    divisions. Raises ValueError for a non-finite pose."""
+    pos = check_position(position)
+    R = camera_frame(direction, up)
+    d, u = R[:, 2], -R[:, 1]
+    protrusion = float(forceps_protrusion_mm)
+    if not (math.isfinite(protrusion) and protrusion >= 0.0):
+        raise ValueError(f"forceps_protrusion_mm must be a finite number >= 0, got {forceps_protrusion_mm!r}")
+    if bend_deg is not None and not math.isfinite(bend_deg):
+        raise ValueError(f"bend_deg must be finite or None, got {bend_deg!r}")
+
+    bs = airway.branches
+    tb, s = locate(airway, pos, previous.branch if previous else None, plan)
+    here = bs[tb]
+    axis = _tangent(here, s)
+    plane, bend_obs = _bend_plane(axis, d, u)
+    bend_now = float(bend_deg) if bend_deg is not None else bend_obs
+    idx = plan.index(tb)
+    ctx = _Ctx(airway, plan, pos, d, R, axis, plane, bend_now, protrusion, previous, lens)
+
+    if idx < 0:
+        return ctx.off_path(tb, s)
+    tip_s = plan.s_of(tb, s)
+    to_stop = plan.scope_stop_s - tip_s
+    at_stop = idx > plan.stop_index or (idx == plan.stop_index and (
+        to_stop <= STOP_TOL_MM or (previous is not None and previous.stage == "forceps"
+                                   and to_stop <= STOP_TOL_MM + FORCEPS_HOLD_MM)))
+    if at_stop:
+        return ctx.forceps(tb, s, tip_s)
+    return ctx.scope(tb, s, idx, tip_s)
+
+
+class Guide:
+    """Per-frame guidance toward one plan, keeping the previous answer; `retarget` plans anew."""
+
+    def __init__(self, airway: Airway, plan: Plan | None = None, lens: Lens = Lens()):
+        self.airway, self.lens = airway, lens
+        self.plan = plan if plan is not None else make_plan(airway)
+        self.last: Guidance | None = None
+
+    def retarget(self, target_point=None, **plan_kw) -> Plan:
+        """Plan to a new target (None: the nodule) with the same scope and forceps unless given."""
+        plan_kw.setdefault("scope_diameter", self.plan.scope_diameter)
+        plan_kw.setdefault("forceps_diameter", self.plan.forceps_diameter)
+        self.plan = make_plan(self.airway, target_point, **plan_kw)
+        return self.plan
+
+    def update(self, position, direction, up, forceps_protrusion_mm: float = 0.0,
+               bend_deg: float | None = None) -> Guidance:
+        self.last = guide(self.airway, self.plan, position, direction, up, forceps_protrusion_mm=forceps_protrusion_mm,
+                          bend_deg=bend_deg, previous=self.last, lens=self.lens)
+        return self.last
+
+
+# -- localisation ---------------------------------------------------------------------------------
+
+def locate(airway: Airway, position, previous: int | None = None, plan: Plan | None = None) -> tuple[int, float]:
+    """(branch id, arc along it) of the airway a tip at `position` is in. With the previous answer,
+    only it, its parent and its children compete: it keeps the tip unless another is HYSTERESIS_MM
+    nearer, a child takes over only once the tip is past the child's start, and on a tie the planned
+    path wins. Without it, or when the tip is far from all of them, the whole tree is searched."""
+    p = np.asarray(position, dtype=float)
+    if previous is None:
+        n = airway.nearest(p)
+        return int(n.branch), float(n.s)
+    bs = airway.branches
+    prev = bs[previous]
+    cands = [prev.id, *prev.children] + ([prev.parent] if prev.parent is not None else [])
+    dist = _tree(airway).distances(p, cands)  # id -> (distance, s, arc past the start)
+    best = min(dist, key=lambda c: dist[c][0])
+    if dist[best][0] > bs[best].radius_at(dist[best][1]) + 3.0:  # lost track (a jump): search everything
+        n = airway.nearest(p)
+        return int(n.branch), float(n.s)
+    near = [c for c in cands if dist[c][0] <= dist[best][0] + HYSTERESIS_MM
+            and (c not in prev.children or dist[c][2] > 0.0)]
+    if prev.id in near or not near:
+        return prev.id, dist[prev.id][1]
+    on_plan = [c for c in near if plan is not None and plan.index(c) >= 0]
+    pick = min(on_plan or near, key=lambda c: dist[c][0])
+    return pick, dist[pick][1]
+
+
+class _Tree:
+    """The tree's segments and way-in directions as arrays, built once per airway, for per-frame queries."""
+
+    def __init__(self, airway: Airway):
+        bs = airway.branches
+        self.dirs = np.array([b.direction for b in bs])
+        self.a = np.concatenate([b.points[:-1] for b in bs])
+        self.d = np.concatenate([np.diff(b.points, axis=0) for b in bs])
+        self.len2 = np.einsum("ij,ij->i", self.d, self.d)
+        self.seg = np.sqrt(self.len2)
+        self.s0 = np.concatenate([b.arc[:-1] for b in bs])
+        counts = [len(b.points) - 1 for b in bs]
+        self.start = np.concatenate([[0], np.cumsum(counts)])
+
+    def distances(self, p: np.ndarray, ids) -> dict[int, tuple[float, float, float]]:
+        """Per branch id: distance from p to its centerline, the arc of the nearest point, and how far
+        p's projection on the first segment's line lies past the branch's start (negative before)."""
+        idx = np.concatenate([np.arange(self.start[i], self.start[i + 1]) for i in ids])
+        a, d = self.a[idx], self.d[idx]
+        t_raw = ((p - a) * d).sum(axis=1) / self.len2[idx]
+        t = np.clip(t_raw, 0.0, 1.0)
+        off = a + t[:, None] * d - p
+        dd = (off * off).sum(axis=1)
+        out, k0 = {}, 0
+        for i in ids:
+            n = self.start[i + 1] - self.start[i]
+            k = k0 + int(np.argmin(dd[k0:k0 + n]))
+            out[i] = (math.sqrt(dd[k]), float(self.s0[idx[k]] + t[k] * self.seg[idx[k]]), float(t_raw[k0] * self.seg[idx[k0]]))
+            k0 += n
+        return out
+
+
+@lru_cache(maxsize=4)
+def _tree(airway: Airway) -> _Tree:
+    return _Tree(airway)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def _tangent(b, s: float) -> np.ndarray:
+    k = int(np.clip(np.searchsorted(b.arc, s, side="right") - 1, 0, len(b.points) - 2))
+    v = b.points[k + 1] - b.points[k]
+    return v / _norm(v)
+
+
+# -- steering -------------------------------------------------------------------------------------
+
+def _bend_plane(axis: np.ndarray, d: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+    """The +bend direction ⟂ the airway's axis (where "bend up" takes the tip) and the bend the pose
+    shows (degrees). The tip's up is the bent section's +bend side tilted back by the bend, so its
+    part across the axis is the bend direction (reversed if the tip looks backwards)."""
+    across = u - (u @ axis) * axis
+    n = _norm(across)
+    if n < 1e-6:  # up along the axis: the tip looks sideways; its direction gives the plane
+        across = d - (d @ axis) * axis
+        n = _norm(across)
+    plane = across / n * (1.0 if d @ axis >= 0 else -1.0)
+    return plane, math.degrees(math.atan2(float(d @ plane), float(d @ axis)))
+
+
+def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, enough=None) -> tuple[float, float]:
+    """(rotation, bend) that point the tip along `want`: the bend plane turned onto it with bend up,
+    or opposite with bend down, whichever takes less time (a switch of side costs half a second more,
+    and up is preferred on a tie). With `enough(heading) -> bool`, the bend is cut to the least that
+    satisfies it plus 10° (`enough` takes headings (m, 3) and returns m bools): less bend, less pressure on the wall."""
+    across = want - (want @ axis) * axis
+    n = _norm(across)
+    if n < 1e-9:
+        return 0.0, 0.0
+    b = across / n
+    tilt = math.degrees(math.atan2(n, float(want @ axis)))
+    if enough is not None:
+        beta = np.arange(0.0, tilt, 2.0)
+        r = np.radians(beta)
+        ok = np.flatnonzero(enough(np.cos(r)[:, None] * axis + np.sin(r)[:, None] * b))
+        if len(ok):
+            tilt = min(tilt, float(beta[ok[0]]) + 10.0)
+    # + rotation turns the bend plane from e2 toward e1, i.e. negatively about the axis
+    up = -math.degrees(math.atan2(float(_cross(plane, b) @ axis), float(plane @ b)))
+    options = [(up, tilt, 1), (_wrap(up + 180.0), -tilt, -1)]
+
+    def cost(o):
+        switch = 0.5 if prev_sign and o[2] != prev_sign else 0.0
+        return abs(o[0]) / ROTATE_DEG_S + abs(o[1] - bend_now) / BEND_DEG_S + switch + (0.0 if o[2] > 0 else 0.1)
+    rot, bend, _ = min(options, key=cost)
+    return rot, bend
+
+
+def _wrap(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _rotation_words(rot: float) -> str:
+    return f"Rotate {'CW' if rot > 0 else 'CCW'} {abs(rot):.0f}°"
+
+
+def _bend_words(bend_to: float, bend_now: float) -> str:
+    return f"bend {'up' if bend_to > bend_now else 'down'} to {bend_to:.0f}°"
+
+
+class _Ctx:
+    """One call's inputs and the pieces of the answer every branch of the logic shares."""
+
+    def __init__(self, airway, plan, pos, d, R, axis, plane, bend_now, protrusion, previous, lens):
+        self.airway, self.plan, self.pos, self.d, self.R = airway, plan, pos, d, R
+        self.axis, self.plane, self.bend_now, self.protrusion = axis, plane, bend_now, protrusion
+        self.previous, self.lens = previous, lens
+
+    # the three situations
+
+    def off_path(self, tb: int, s: float) -> Guidance:
+        bs, plan = self.airway.branches, self.plan
+        lineage = self.airway.lineage(tb)
+        back = next(i for i in lineage if plan.index(i) >= 0)
+        # back along the tree to the division where the path was left, then on along the path
+        to_junction = s + sum(bs[i].length for i in lineage[1:lineage.index(back)])
+        junction_s = plan.s_of(back, bs[back].length)
+        route = to_junction + max(0.0, plan.reach_s - junction_s) + plan.gap_mm
+        name = bs[back].name
+        if self.protrusion > FORCEPS_OUT_MM:
+            return self._answer(tb, s, False, name, "scope", WITHDRAW, self._withdraw_all(), None, to_junction,
+                                route=route)
+        straighten = abs(self.bend_now) > STRAIGHT_TOL_DEG
+        text = ("Straighten (" + _bend_words(0.0, self.bend_now) + ") and retract" if straighten else "Retract") + f" to {name}"
+        return self._answer(tb, s, False, name, "scope", RETRACT, text, None, to_junction, route=route,
+                            bend_to=0.0 if straighten else None)
+
+    def scope(self, tb: int, s: float, idx: int, tip_s: float) -> Guidance:
+        bs, plan, prev = self.airway.branches, self.plan, self.previous
+        route = max(0.0, plan.reach_s - tip_s) + plan.gap_mm
+        # Straighten to advance, but not just past a division: the scope may not be committed yet
+        straighten = abs(self.bend_now) > STRAIGHT_TOL_DEG and (idx == 0 or s >= SETTLE_MM)
+        if self.protrusion > FORCEPS_OUT_MM:
+            nxt = plan.path[idx + 1] if idx < plan.stop_index else None
+            return self._answer(tb, s, True, None, "scope", WITHDRAW, self._withdraw_all(), nxt,
+                                plan.scope_stop_s - tip_s, route=route)
+        if idx == plan.stop_index:  # on the way to the stop
+            to_stop = plan.scope_stop_s - tip_s
+            nxt = plan.path[idx + 1] if idx + 1 < len(plan.path) else None
+            where = f"the end of {bs[tb].name}" if plan.scope_stop_reason != "at the target" else "the target"
+            text = f"Advance {to_stop:.0f} mm to {where} (the scope stops there)"
+            if straighten:
+                text = "Straighten (" + _bend_words(0.0, self.bend_now) + f") and advance {to_stop:.0f} mm to {where}"
+            return self._answer(tb, s, True, None, "scope", ADVANCE, text, nxt, to_stop, route=route,
+                                bend_to=0.0 if straighten else None)
+
+        child = bs[plan.path[idx + 1]]
+        to_div = plan.start_s[idx + 1] - tip_s
+        bent = abs(self.bend_now) > STRAIGHT_TOL_DEG
+        if prev is not None and prev.action == RETRACT and prev.back_to == bs[tb].name and (
+                to_div < RETRACT_CLEAR_MM or bent):  # back from a wrong airway: clear its division, straight
+            more = max(0.0, RETRACT_CLEAR_MM - to_div)
+            text = (f"Retract {more:.0f} mm more, clear of the division" if more > 0.5 else "Retract") if not bent \
+                else "Straighten (" + _bend_words(0.0, self.bend_now) + ")" + (f" and retract {more:.0f} mm more" if more > 0.5 else "")
+            return self._answer(tb, s, True, bs[tb].name, "scope", RETRACT, text, child.id, to_div, route=route,
+                                bend_to=0.0 if bent else None)
+        steering = to_div <= APPROACH_MM or (prev is not None and prev.steering_for == child.id
+                                             and to_div <= APPROACH_MM + HOLD_MM)
+        if not steering:
+            text = f"Advance toward {child.name} ({to_div:.0f} mm)"
+            if straighten:
+                text = "Straighten (" + _bend_words(0.0, self.bend_now) + f") and advance toward {child.name}"
+            return self._answer(tb, s, True, None, "scope", ADVANCE, text, child.id, to_div, route=route,
+                                bend_to=0.0 if straighten else None)
+
+        # At the division: the scope enters the child most in line with where the bent tip points.
+        free = math.cos(math.radians(self.bend_now)) * self.axis + math.sin(math.radians(self.bend_now)) * self.plane
+        if _wins(self.airway, bs[tb], child.id, free)[0]:
+            return self._answer(tb, s, True, None, "scope", ADVANCE, f"Advance into {child.name}", child.id, to_div,
+                                route=route, steering_for=child.id)
+        prev_sign = prev.bend_dir if prev is not None and prev.steering_for == child.id else 0
+        rot, bend_to = _aim(self.axis, self.plane, self.bend_now, child.direction, prev_sign,
+                            enough=lambda h: _wins(self.airway, bs[tb], child.id, h))
+        parts = []
+        if abs(rot) > ROTATE_TOL_DEG:
+            parts.append(_rotation_words(rot))
+        else:
+            rot = 0.0
+        bend_dir = 0
+        if abs(bend_to - self.bend_now) > BEND_TOL_DEG:
+            parts.append(("then " if parts else "") + _bend_words(bend_to, self.bend_now))
+            bend_dir = 1 if bend_to > self.bend_now else -1
+        text = ", ".join(parts) + f" and advance into {child.name}" if parts else f"Advance into {child.name}"
+        text = text[0].upper() + text[1:]
+        return self._answer(tb, s, True, None, "scope", STEER, text, child.id, to_div, route=route, rotate=rot,
+                            bend_to=bend_to, bend_dir=bend_dir, steering_for=child.id)
+
+    def forceps(self, tb: int, s: float, tip_s: float) -> Guidance:
+        bs, plan = self.airway.branches, self.plan
+        route = max(0.0, plan.reach_s - tip_s) + plan.gap_mm
+        ids = list(reversed(self.airway.lineage(tb)))
+        way, _ = forceps_branches(self.airway, ids, self.d, plan.forceps_diameter)
+        # the first division past the tip where the predicted way leaves the plan
+        wrong = next((j for j in range(len(ids), len(way) + 1) if j < len(plan.path)
+                      and plan.start_s[j] < min(plan.reach_s, plan.forceps_end_s)
+                      and (j >= len(way) or way[j] != plan.path[j])), None)
+        on_plan = wrong is None
+        f_s = tip_s + self.protrusion  # the forceps tip's arc along the way
+        f_tip = _walk(self.airway, way, tb, s, self.protrusion)
+        to_stop = plan.scope_stop_s - tip_s
+        if not on_plan:
+            div_s = plan.start_s[wrong]
+            nxt = plan.path[wrong]
+            if f_s > div_s + FORCEPS_OUT_MM:  # already past it the wrong way
+                back = f_s - div_s + 1.0
+                return self._answer(tb, s, True, None, "forceps", WITHDRAW,
+                                    f"Withdraw the forceps {back:.0f} mm, to before {bs[nxt].name}", nxt, to_stop,
+                                    route=route, f_tip=f_tip, f_on_plan=False)
+            return self._aim_forceps(tb, s, nxt, to_stop, route, f_tip)
+        deliver_to = min(plan.reach_s + min(DELIVER_INTO_MM, plan.target_radius), plan.forceps_end_s)
+        f_dist = _norm(f_tip - plan.target) - plan.target_radius
+        j = next((k for k in range(len(plan.path)) if plan.start_s[k] > f_s), None)
+        nxt = plan.path[j] if j is not None and plan.start_s[j] < min(plan.reach_s, plan.forceps_end_s) else None
+        if f_dist <= max(0.0, AT_TARGET_MM - plan.target_radius):
+            return self._answer(tb, s, True, None, "forceps", AT_TARGET, "At target", None, to_stop, route=route,
+                                f_tip=f_tip, f_on_plan=True)
+        if f_s >= plan.forceps_end_s - FORCEPS_OUT_MM:
+            why = f" ({plan.forceps_stop_reason})" if plan.forceps_stop_reason else ""
+            return self._answer(tb, s, True, None, "forceps", AT_LIMIT,
+                                f"The forceps can go no further: {f_dist:.1f} mm from the target{why}", None, to_stop,
+                                route=route, f_tip=f_tip, f_on_plan=True)
+        more = deliver_to - f_s
+        return self._answer(tb, s, True, None, "forceps", DELIVER, f"Deliver the forceps {more:.0f} mm", nxt, to_stop,
+                            route=route, f_tip=f_tip, f_on_plan=True, deliver=more)
+
+    # pieces
+
+    def _aim_forceps(self, tb, s, nxt, to_stop, route, f_tip) -> Guidance:
+        """Turn the tip's heading toward the plan's forceps heading: rotation, then a bend direction
+        (closed loop on the heading the pose shows; the wall takes part of any bend)."""
+        plan, bs = self.plan, self.airway.branches
+        want = plan.forceps_heading if plan.forceps_heading is not None else bs[nxt].direction
+        prev = self.previous
+        prev_sign = prev.bend_dir if prev is not None and prev.stage == "forceps" else 0
+        # the bend the pose shows is what the forceps follow here: aim with it, not the drive's value
+        _, seen = _bend_plane(self.axis, self.d, -self.R[:, 1])
+        rot, bend_to = _aim(self.axis, self.plane, seen, want, prev_sign)
+        parts = []
+        if abs(rot) > ROTATE_TOL_DEG:
+            parts.append(_rotation_words(rot))
+        else:
+            rot = 0.0
+        bend_dir = 1 if bend_to > seen else -1
+        parts.append(("then " if parts else "") + f"bend {'up' if bend_dir > 0 else 'down'}")
+        text = ", ".join(parts) + f" to aim the forceps into {bs[nxt].name}"
+        text = text[0].upper() + text[1:]
+        return self._answer(tb, s, True, None, "forceps", STEER, text, nxt, to_stop, route=route, rotate=rot,
+                            bend_dir=bend_dir, f_tip=f_tip, f_on_plan=False, aim_dir=want)
+
+    def _withdraw_all(self) -> str:
+        return f"Withdraw the forceps into the scope ({self.protrusion:.0f} mm)"
+
+    def _answer(self, tb, s, on_path, back_to, stage, action, text, nxt, division, *, route, rotate=0.0,
+                bend_to=None, bend_dir=0, steering_for=None, f_tip=None, f_on_plan=None, deliver=0.0,
+                aim_dir=None) -> Guidance:
+        bs, plan, R, lens = self.airway.branches, self.plan, self.R, self.lens
+        if bend_to is not None and bend_dir == 0 and abs(bend_to - self.bend_now) > BEND_TOL_DEG:
+            bend_dir = 1 if bend_to > self.bend_now else -1
+        # where to go, in the image: the next airway's opening, or the heading to aim the forceps along
+        if action not in (ADVANCE, STEER):
+            v = None
+        elif aim_dir is not None:
+            v = aim_dir @ R
+        elif nxt is not None:
+            c = bs[nxt]
+            v = (c.point_at(min(c.length, AIM_MM)) - self.pos) @ R
+        else:
+            v = None
+        arrow, aim_xy, off = None, None, 0.0
+        if v is not None:
+            off = math.degrees(math.atan2(math.hypot(v[0], v[1]), v[2]))
+            if off > 3.0:
+                arrow = math.degrees(math.atan2(v[0], -v[1]))
+            if lens.in_view(v):
+                aim_xy = tuple(float(x) for x in lens.project(v))
+        t = (plan.target - self.pos) @ R
+        in_view = bool(lens.in_view(t))
+        target_xy = tuple(float(x) for x in lens.project(t)) if in_view else None
+        if f_tip is None:
+            f_tip = self.pos.copy() if self.protrusion <= 0 else self.pos + self.protrusion * self.d
+        if f_on_plan is None:
+            f_on_plan = False
+        return Guidance(
+            branch=tb, branch_name=bs[tb].name, s=s, on_path=on_path, back_to=back_to, stage=stage, action=action,
+            instruction=text, next_branch=nxt, next_name=bs[nxt].name if nxt is not None else None,
+            division_mm=float(division), rotate_deg=float(rotate), bend_to_deg=bend_to, bend_dir=int(bend_dir),
+            aim_off_axis_deg=off, arrow_deg=arrow, aim_xy=aim_xy, target_xy=target_xy, target_in_view=in_view,
+            tip_to_target_mm=_norm(plan.target - self.pos) - plan.target_radius,
+            route_to_target_mm=float(route), forceps_tip=f_tip,
+            forceps_to_target_mm=_norm(plan.target - f_tip) - plan.target_radius,
+            deliver_mm=float(max(deliver, 0.0)), forceps_on_plan=bool(f_on_plan), steering_for=steering_for)
+
+
+def _wins(airway: Airway, parent, child: int, heading: np.ndarray) -> np.ndarray:
+    """For each heading (3,) or (m, 3): whether `child` is the parent's child most in line with it, by
+    CHOICE_MARGIN (the scope's rule at a division, backend_sim/lumen.py, with room to spare)."""
+    dots = np.atleast_2d(heading) @ _tree(airway).dirs[list(parent.children)].T
+    i = parent.children.index(child)
+    others = np.delete(dots, i, axis=1)
+    if others.shape[1] == 0:
+        return np.ones(len(dots), bool)
+    return dots[:, i] >= others.max(axis=1) + CHOICE_MARGIN
+
+
+def _walk(airway: Airway, way: list[int], tb: int, s: float, length: float) -> np.ndarray:
+    """The point `length` further along the branches `way` (which contains tb) from arc s in tb,
+    stopping at the way's end."""
+    bs = airway.branches
+    i = way.index(tb)
+    left = length
+    while True:
+        b = bs[way[i]]
+        if s + left <= b.length or i + 1 == len(way):
+            return b.point_at(min(s + left, b.length))
+        left -= b.length - s
+        i, s = i + 1, 0.0

@@ -55,7 +55,7 @@ FORCEPS_HOLD_MM = 25.0  # ... until the tip is this far back from it
 RETRACT_CLEAR_MM = 5.0  # retract this far above the wrong airway's division
 HYSTERESIS_MM = 1.0  # another airway must be this much nearer to take over from the current one
 SETTLE_MM = 8.0  # in the first mm of an airway the bend that took the tip in is kept (not straightened)
-AIM_MM = 10.0  # the next airway's opening is drawn at this depth into it
+AIM_MM = 10.0  # the next airway's opening: the point this deep into it (or its end)
 CHOICE_MARGIN = 0.05  # cos difference the aimed airway must win by over its siblings
 ROTATE_TOL_DEG = 10.0
 BEND_TOL_DEG = 8.0
@@ -454,7 +454,7 @@ class _Ctx:
             v = aim_dir @ R
         elif nxt is not None:
             c = bs[nxt]
-            v = (c.point_at(min(c.length, AIM_MM)) - self.pos) @ R
+            v = (opening(self.airway, nxt) - self.pos) @ R
         else:
             v = None
         arrow, aim_xy, off = None, None, 0.0
@@ -480,6 +480,13 @@ class _Ctx:
             route_to_target_mm=float(route), forceps_tip=f_tip,
             forceps_to_target_mm=_norm(plan.target - f_tip) - plan.target_radius,
             deliver_mm=float(max(deliver, 0.0)), forceps_on_plan=bool(f_on_plan), steering_for=steering_for)
+
+
+def opening(airway: Airway, branch: int) -> np.ndarray:
+    """Where a branch's opening is, seen from its parent: the centerline point AIM_MM past the
+    division (or its end), inside the dark hole the camera shows; the guidance arrow points there."""
+    b = airway.branches[branch]
+    return b.point_at(min(b.length, AIM_MM))
 
 
 def _wins(airway: Airway, parent, child: int, heading: np.ndarray) -> np.ndarray:

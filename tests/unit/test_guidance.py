@@ -1,0 +1,279 @@
+"""Localisation and guidance (console.guidance) on the committed phantom, with real tip poses from the
+simulator's scope in the lumen (backend_sim.lumen) and real frames from its camera (backend_sim.camera)."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from backend_sim.camera import Camera
+from console.airway import Airway, Nodule
+from console.guidance import (ADVANCE, AT_TARGET, DELIVER, RETRACT, STEER, STOP_TOL_MM, WITHDRAW, Guide, guide,
+                              locate, opening)
+from console.lens import Lens, image_angle
+from console.planning import plan
+from tests.unit.test_lumen import ENTRY, scope
+
+CHANNEL = 600.0  # forceps travel inside the scope (the lumen model's default)
+
+
+@pytest.fixture(scope="module")
+def airway():
+    return Airway.load()
+
+
+@pytest.fixture(scope="module")
+def nodule_plan(airway):
+    return plan(airway)
+
+
+@pytest.fixture(scope="module")
+def cam(airway):
+    return Camera(airway)
+
+
+def straight_pose(airway, p, axial, forceps=0.0, rotation_at_end=None):
+    """The simulator's scope driven down the plan to `axial` with a straight tip, bent toward the next
+    airway only in the last 1.5 mm before each division (so it enters it): a real pose, looking ahead.
+    Returns the scope, its state and the rotation (rotation_at_end, if given, rolls it there)."""
+    sc, rotation = scope(airway), 0.0
+    for ax in np.arange(ENTRY, axial, 1.0):
+        bend = 0.0
+        if len(sc.track.ids) < len(p.path) and ax - ENTRY >= sc.track.length - 1.5:
+            rotation, bend = sc.aim(p.path[len(sc.track.ids)])
+        sc.update(ax, rotation, bend)
+    rotation = rotation if rotation_at_end is None else rotation_at_end
+    return sc, sc.update(axial, rotation, 0.0, forceps), rotation
+
+
+def gray(img):
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(float)
+
+
+def window(img, xy, half=5):
+    x, y = (int(round(v)) for v in Lens().to_pixels(np.asarray(xy), img.shape[1], img.shape[0]))
+    return gray(img)[y - half: y + half + 1, x - half: x + half + 1].mean()
+
+
+def circle_median(img):
+    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    return float(np.median(gray(img)[np.hypot(xx - 199.5, yy - 199.5) < 190]))
+
+
+def answer(airway, p, state, bend=0.0, forceps=0.0, previous=None):
+    return guide(airway, p, state.tip_position, state.tip_direction, state.tip_up,
+                 forceps_protrusion_mm=max(0.0, forceps - CHANNEL), bend_deg=bend, previous=previous)
+
+
+# -- at known poses ---------------------------------------------------------------------------------
+
+def test_in_the_trachea_it_says_advance_toward_the_right_main_bronchus(airway, nodule_plan):
+    _, st, _ = straight_pose(airway, nodule_plan, ENTRY + 95.0)
+    r = answer(airway, nodule_plan, st)
+    assert (r.branch_name, r.on_path, r.stage, r.action) == ("trachea", True, "scope", ADVANCE)
+    assert r.next_name == "RMB" and r.instruction == "Advance toward RMB (30 mm)"
+    assert r.division_mm == pytest.approx(30.4, abs=0.1)
+    assert r.route_to_target_mm == pytest.approx(nodule_plan.reach_s - 95.0, abs=0.1)
+    assert r.tip_to_target_mm == pytest.approx(np.linalg.norm(st.tip_position - airway.nodule.center) - 5.0)
+    # anterior up, looking down the trachea: the patient's right (RMB) is on the image's right
+    assert 45.0 < r.arrow_deg < 135.0
+
+
+def test_at_the_upper_lobe_division_following_the_advice_takes_the_scope_into_it(airway, nodule_plan):
+    sc, st, rotation = straight_pose(airway, nodule_plan, ENTRY + 142.0, rotation_at_end=0.0)  # 8 mm before the RUL
+    r = answer(airway, nodule_plan, st)
+    assert r.branch_name == "RMB" and r.action == STEER and r.next_name == "RUL"
+    assert r.instruction.startswith(("Rotate CW", "Rotate CCW")) and r.instruction.endswith("advance into RUL")
+    assert abs(r.rotate_deg) > 45 and r.bend_to_deg is not None and abs(r.bend_to_deg) > 30
+    words = "up" if r.bend_to_deg > 0 else "down"
+    assert f"bend {words} to {r.bend_to_deg:.0f}°" in r.instruction
+    # the operator does it: rotate, bend, advance past the division
+    rotation, bend = rotation + r.rotate_deg, r.bend_to_deg
+    for ax in np.arange(ENTRY + 142.0, ENTRY + 156.0, 0.5):
+        st = sc.update(ax, rotation, bend)
+    assert st.route[-1] == "RUL" and st.branch == "RUL"
+    # the same bend with the rotation the other way goes elsewhere: the sign is right
+    other, _, _ = straight_pose(airway, nodule_plan, ENTRY + 142.0, rotation_at_end=0.0)
+    for ax in np.arange(ENTRY + 142.0, ENTRY + 156.0, 0.5):
+        wrong = other.update(ax, -r.rotate_deg, bend)
+    assert wrong.route[-1] != "RUL"
+
+
+def test_the_rotation_advice_brings_the_opening_to_the_bend_side_of_the_image(airway, nodule_plan):
+    # the tip straight in the RUL: the rotation it advises puts RB2's opening at the image's top (bend up)
+    # or bottom (bend down), where the bend will take the tip; positive rotation turns the image clockwise
+    sc, st, rotation = straight_pose(airway, nodule_plan, ENTRY + 162.0, rotation_at_end=0.0)
+    r = answer(airway, nodule_plan, st)
+    assert r.branch_name == "RUL" and r.next_name == "RB2" and r.action == STEER
+    before = image_angle(np.array(r.aim_xy))
+    turned = sc.update(ENTRY + 162.0, rotation + r.rotate_deg, 0.0)
+    r2 = answer(airway, nodule_plan, turned)
+    after = image_angle(np.array(r2.aim_xy))
+    assert ((after - before - r.rotate_deg + 180) % 360 - 180) == pytest.approx(0.0, abs=3.0)
+    assert (after if r.bend_to_deg > 0 else (after % 360 - 180)) == pytest.approx(0.0, abs=ROT_TOL)
+    assert r2.rotate_deg == 0.0
+
+
+ROT_TOL = 10.0
+
+
+@pytest.mark.parametrize("axial", [ENTRY + 95.0, ENTRY + 115.0, ENTRY + 138.0, ENTRY + 162.0, ENTRY + 166.0])
+def test_the_arrow_points_at_the_next_airways_dark_opening_in_the_rendered_frame(airway, nodule_plan, cam, axial):
+    _, st, _ = straight_pose(airway, nodule_plan, axial)
+    r = answer(airway, nodule_plan, st)
+    assert r.aim_xy is not None and r.stage == "scope"
+    img = cam.render(st.tip_position, st.tip_direction, st.tip_up)
+    assert window(img, r.aim_xy) < 0.75 * circle_median(img), r.next_name
+    assert r.arrow_deg == pytest.approx(float(image_angle(np.array(r.aim_xy))))
+    # and it is where the renderer draws that airway's opening point
+    px = cam.project(st.tip_position, st.tip_direction, st.tip_up, opening(airway, r.next_branch))
+    assert Lens().to_pixels(np.array(r.aim_xy), 400, 400) == pytest.approx(px)
+
+
+def test_the_target_marker_sits_where_the_renderer_draws_the_nodule(airway, nodule_plan, cam):
+    b = airway.branch(airway.nodule.branch)
+    pose = (b.point_at(b.length - 6.0), b.direction, np.array([0.0, 1.0, 0.0]))
+    r = guide(airway, nodule_plan, *pose)
+    assert r.target_in_view and r.target_xy is not None
+    img = cam.render(*pose)
+    elsewhere = Nodule(airway.nodule.center + np.array([0.0, 0.0, 200.0]), airway.nodule.radius, b.id)
+    without = Camera(Airway(airway.branches, elsewhere)).render(*pose)
+    assert window(img, r.target_xy, 4) > window(without, r.target_xy, 4) + 60
+    x, y = (int(round(v)) for v in Lens().to_pixels(np.array(r.target_xy), 400, 400))
+    blue, green, red = img[y, x].astype(int)
+    assert blue > 0.8 * red  # the pale nodule, not the mucosa
+    # looking back up the airway, the target is behind: not in view, no marker
+    back = guide(airway, nodule_plan, pose[0], -pose[1], pose[2])
+    assert not back.target_in_view and back.target_xy is None
+
+
+def test_at_the_scope_stop_the_forceps_take_over(airway, nodule_plan):
+    _, st, _ = straight_pose(airway, nodule_plan, ENTRY + nodule_plan.scope_stop_s + 5.0)
+    assert st.blocked and st.branch == "RB2"
+    r = answer(airway, nodule_plan, st)
+    assert r.stage == "forceps" and r.branch_name == "RB2"
+    # straight out of RB2 the forceps would miss the nodule's airways: aim the tip first
+    assert r.action == STEER and not r.forceps_on_plan and r.rotate_deg != 0.0 and r.bend_dir != 0
+    assert r.instruction.endswith("aim the forceps into RB2a.2")  # RB2a they would enter; RB2a.1 next
+    assert r.arrow_deg is not None and r.aim_xy is not None  # toward the heading that does it
+    # with the forceps out of the channel while on the way, the advice is to withdraw them first
+    _, mid, _ = straight_pose(airway, nodule_plan, ENTRY + 95.0, forceps=CHANNEL + 8.0)
+    w = answer(airway, nodule_plan, mid, forceps=CHANNEL + 8.0)
+    assert w.action == WITHDRAW and w.instruction == "Withdraw the forceps into the scope (8 mm)"
+
+
+# -- closed loop: a new operator doing what the screen says -----------------------------------------
+
+class Operator:
+    """Does what the guidance says, one control at a time, in small steps: the in-process stand-in for
+    the touch scenario (no controller; the lumen model's contact force is recorded, not enforced)."""
+
+    def __init__(self, airway, p, axial=ENTRY, rotation=0.0, bend=0.0, sc=None):
+        self.sc, self.guide = sc or scope(airway), Guide(airway, p)
+        self.axial, self.rotation, self.bend, self.forceps = axial, rotation, bend, 0.0
+        self.log, self.max_force, self.states = [], {}, []
+
+    def step(self):
+        st = self.sc.update(self.axial, self.rotation, self.bend, self.forceps)
+        r = self.guide.update(st.tip_position, st.tip_direction, st.tip_up,
+                              max(0.0, self.forceps - CHANNEL), self.bend)
+        self.states.append(st)
+        self.max_force[st.branch] = max(self.max_force.get(st.branch, 0.0), st.force)
+        if not self.log or self.log[-1][1] != r.instruction:
+            self.log.append((st.branch, r.instruction))
+        if r.action == STEER and r.rotate_deg:
+            self.rotation += float(np.clip(r.rotate_deg, -5, 5))
+        elif r.bend_to_deg is not None and r.bend_dir:
+            self.bend += float(np.clip(r.bend_to_deg - self.bend, -5, 5))
+        elif r.action == STEER and r.bend_dir:
+            self.bend += 2.0 * r.bend_dir
+        elif r.action == ADVANCE:
+            self.axial += 0.5
+        elif r.action == RETRACT:
+            self.axial -= 0.5
+        elif r.action == DELIVER:
+            self.forceps = max(self.forceps, CHANNEL) + min(1.0, r.deliver_mm)
+        elif r.action == WITHDRAW:
+            self.forceps -= 1.0
+        return st, r
+
+    def run(self, steps=1500):
+        for _ in range(steps):
+            st, r = self.step()
+            if r.action == AT_TARGET:
+                return st, r
+        raise AssertionError(f"did not reach the target; last advice: {self.log[-3:]}")
+
+
+def test_following_the_instructions_reaches_the_scope_stop_and_then_the_nodule(airway, nodule_plan):
+    op = Operator(airway, nodule_plan)
+    st, r = op.run()
+    assert st.touches_nodule and st.nodule_distance < 0  # the simulator agrees: the forceps are in it
+    assert r.forceps_to_target_mm <= 0.0 and r.forceps_on_plan
+    assert st.route == nodule_plan.names[:nodule_plan.stop_index + 1] and st.forceps_branch == "RB2a.2.2.1"
+    # the scope got to its stop before the forceps came out
+    first_out = next(s for s in op.states if s.forceps_protrusion_mm > 0)
+    assert nodule_plan.scope_stop_s - first_out.inserted_mm <= STOP_TOL_MM
+    said = [text for _, text in op.log]
+    for phrase in ("Advance toward RMB", "advance into RUL", "advance into RB2", "Deliver the forceps", "At target"):
+        assert any(phrase in t for t in said), phrase
+    # never off the plan on the way
+    assert all(not t.startswith("Retract") for t in said)
+
+
+def test_off_the_path_it_says_where_to_back_out_to_and_recovers(airway, nodule_plan):
+    sc = scope(airway)
+    for ax in np.arange(ENTRY, ENTRY + 170.0, 1.0):  # straight on down the bronchus intermedius
+        st = sc.update(ax, 0.0, 0.0)
+    assert st.branch == "BI"
+    r = answer(airway, nodule_plan, st)
+    assert not r.on_path and r.back_to == "RMB" and r.action == RETRACT and r.instruction == "Retract to RMB"
+    assert r.arrow_deg is None  # nothing to steer for while backing out
+    behind = np.linalg.norm(st.tip_position - airway.branch("RMB").points[-1])
+    assert r.route_to_target_mm == pytest.approx(behind + nodule_plan.reach_s - nodule_plan.start_s[2], abs=1.0)
+    op = Operator(airway, nodule_plan, axial=ENTRY + 169.0, sc=sc)
+    st, r = op.run()
+    assert st.touches_nodule
+    said = [text for _, text in op.log]
+    assert said[0] == "Retract to RMB" and any("advance into RUL" in t for t in said)
+
+
+def test_the_branch_does_not_flicker_with_em_noise_near_divisions(airway, nodule_plan):
+    # straight down trachea → RMB → BI → RLL with 0.5 mm RMS of tracker noise: each division passed once
+    rng = np.random.default_rng(11)
+    sc, prev, seen, raw_changes, raw_last, truth = scope(airway), None, [], 0, None, []
+    for ax in np.arange(ENTRY + 100.0, ENTRY + 175.0, 0.25):
+        st = sc.update(ax, 0.0, 0.0)
+        if not truth or truth[-1] != st.branch:
+            truth.append(st.branch)
+        noisy = st.tip_position + rng.normal(0.0, 0.5 / math.sqrt(3), 3)
+        b, _ = locate(airway, noisy, prev, nodule_plan)
+        if b != prev:
+            seen.append(airway.branches[b].name)
+        prev = b
+        raw = int(airway.nearest(noisy).branch)  # no memory, for comparison
+        raw_changes += raw != raw_last
+        raw_last = raw
+    assert seen == truth == ["trachea", "RMB", "BI", "RLL"]
+    assert raw_changes > len(seen)  # the memoryless nearest branch does flicker there
+
+
+def test_bad_input_is_refused(airway, nodule_plan):
+    with pytest.raises(ValueError, match="position"):
+        guide(airway, nodule_plan, [np.nan, 0, 0], [0, 0, 1], [0, 1, 0])
+    with pytest.raises(ValueError, match="up"):
+        guide(airway, nodule_plan, [0, 0, 10], [0, 0, 1], [0, 0, 1])
+    with pytest.raises(ValueError, match="forceps_protrusion_mm"):
+        guide(airway, nodule_plan, [0, 0, 10], [0, 0, 1], [0, 1, 0], forceps_protrusion_mm=-1)
+    with pytest.raises(ValueError, match="bend_deg"):
+        guide(airway, nodule_plan, [0, 0, 10], [0, 0, 1], [0, 1, 0], bend_deg=math.inf)
+
+
+def test_retargeting_plans_anew_and_guides_there(airway):
+    g = Guide(airway)
+    lb10 = airway.branch("LB10")
+    p = g.retarget(lb10.point_at(5.0))
+    assert g.plan is p and p.names[-1] == "LB10"
+    r = g.update([0.0, 0.0, 60.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0])
+    assert r.next_name == "LMB" and r.instruction == "Advance toward LMB (65 mm)"

@@ -1,10 +1,10 @@
 """Localisation and guidance: from the registered tip pose, where the scope is in the airway tree
-and what the operator should do next to reach the planned target. Qt-free, numpy only; ~0.2 ms a
+and what the operator should do next to reach the planned target. Qt-free, numpy only; ~0.4 ms a
 call, meant to run on every EM sample.
 
     g = Guide(airway)                                    # plans to the nodule (console.planning)
     r = g.update(position, direction, up, forceps_protrusion_mm=0.0, bend_deg=measured_bend)
-    r.instruction                                        # "Rotate CCW 91°, then bend up to 94° and advance into RUL"
+    r.instruction                                        # "Rotate CCW 91°, then bend up to 62° and advance into RUL"
     r.arrow_deg, r.target_xy                             # for the camera overlay
     g.retarget(point)                                    # a new target (e.g. snapped from the map)
 
@@ -21,8 +21,9 @@ The operator's controls and how the advice uses them (console buttons):
 - Bend up / down: the bend axis + / −, in one plane; "up" bends toward the image's top. So to aim at
   something on the image's right: rotate CCW 90° (it comes to the top), then bend up.
 The advice gives the rotation in degrees (`rotate_deg`, + = CW) and the bend to set (`bend_to_deg`,
-the bend axis value) so that the tip points into the next airway, choosing bend up or down by the
-shorter move, plus the arrow in the image toward where to go (`arrow_deg`, 0 = up, + clockwise).
+the bend axis value: the least that makes the scope take the next airway, plus 10°, at most the
+airway's own angle), bend up or down by the shorter move; and the arrow in the image toward where
+to go (`arrow_deg`, 0 = up, + clockwise).
 
 The forceps leave the tip along its heading and at every division take the airway most in line with
 it (console.planning.forceps_branches, the simulator's rule too): at the scope's stop the advice aims
@@ -512,3 +513,67 @@ def _walk(airway: Airway, way: list[int], tb: int, s: float, length: float) -> n
             return b.point_at(min(s + left, b.length))
         left -= b.length - s
         i, s = i + 1, 0.0
+
+
+# -- benchmark ------------------------------------------------------------------------------------
+
+def guidance_bench(samples: int = 2000, seed: int = 5) -> dict:
+    """Milliseconds per call on the default phantom: `plan` to the nodule, `snap` of a map pick, and
+    `Guide.update` per EM sample along the planned route (the pose on the centerline looking along it,
+    with 0.5 mm / 0.3° of tracker-like noise), against the baseline of one `Airway.nearest` per sample.
+    Prints nothing; returns the figures (python -m console.guidance prints them as JSON)."""
+    import time
+
+    from console.planning import snap
+
+    airway = Airway.load()
+    rng = np.random.default_rng(seed)
+
+    def stats(t: list[float]) -> dict:
+        a = np.asarray(t) * 1e3
+        return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 4),
+                "p99_ms": round(float(np.percentile(a, 99)), 4), "max_ms": round(float(a.max()), 4)}
+
+    def timed(fn, n: int) -> list[float]:
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+        return out
+
+    p = make_plan(airway)
+    plan_t = timed(lambda: make_plan(airway), 100)
+    picks = rng.uniform([-60, 0], [60, 240], size=(200, 2))
+    it = iter(picks)
+    snap_t = timed(lambda: snap(airway, "coronal", next(it)), len(picks))
+
+    s = np.linspace(10.0, p.scope_stop_s, samples)
+    pos = p.point_at(s)
+    ahead = p.point_at(s + 2.0) - pos
+    ahead /= np.linalg.norm(ahead, axis=1, keepdims=True)
+    pos = pos + rng.normal(0.0, 0.5 / math.sqrt(3), pos.shape)
+    ahead = ahead + rng.normal(0.0, math.radians(0.3) / math.sqrt(2), ahead.shape)
+    up = np.array([0.0, 1.0, 0.0])
+    g = Guide(airway, p)
+    guide_t, nearest_t = [], []
+    for q, d in zip(pos, ahead):
+        u = up if abs(d[1]) < 0.9 * np.linalg.norm(d) else np.array([0.0, 0.0, -1.0])
+        t0 = time.perf_counter()
+        g.update(q, d, u, 0.0, 0.0)
+        t1 = time.perf_counter()
+        airway.nearest(q)
+        t2 = time.perf_counter()
+        guide_t.append(t1 - t0)
+        nearest_t.append(t2 - t1)
+    per_frame = stats(guide_t)
+    baseline = stats(nearest_t)
+    return {"plan": p.summary(), "plan_ms": stats(plan_t), "snap_ms": stats(snap_t),
+            "guide_update_ms": per_frame, "baseline_airway_nearest_ms": baseline,
+            "guide_over_nearest_p50": round(per_frame["p50_ms"] / baseline["p50_ms"], 2)}
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(guidance_bench(), indent=1))

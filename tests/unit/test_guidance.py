@@ -12,20 +12,10 @@ from console.airway import Airway, Nodule
 from console.guidance import (ADVANCE, AT_TARGET, DELIVER, RETRACT, STEER, STOP_TOL_MM, WITHDRAW, Guide, guide,
                               locate, opening)
 from console.lens import Lens, image_angle
-from console.planning import plan
 from tests.unit.test_lumen import ENTRY, scope
+from tests.unit.test_planning import airway, nodule_plan  # noqa: F401 (fixtures)
 
 CHANNEL = 600.0  # forceps travel inside the scope (the lumen model's default)
-
-
-@pytest.fixture(scope="module")
-def airway():
-    return Airway.load()
-
-
-@pytest.fixture(scope="module")
-def nodule_plan(airway):
-    return plan(airway)
 
 
 @pytest.fixture(scope="module")

@@ -399,21 +399,28 @@ class _Ctx:
                                     f"Withdraw the forceps {back:.0f} mm, to before {bs[nxt].name}", nxt, to_stop,
                                     route=route, f_tip=f_tip, f_on_plan=False)
             return self._aim_forceps(tb, s, nxt, to_stop, route, f_tip)
-        deliver_to = min(plan.reach_s + min(DELIVER_INTO_MM, plan.target_radius), plan.forceps_end_s)
+        # as far as the airways take them toward the target: into it, or to the nearest point of a target off them
+        limit = plan.forceps_end_s if plan.gap_mm <= 0.0 else min(plan.forceps_end_s, plan.reach_s)
+        deliver_to = min(plan.reach_s + min(DELIVER_INTO_MM, plan.target_radius), limit)
         f_dist = _norm(f_tip - plan.target) - plan.target_radius
         j = next((k for k in range(len(plan.path)) if plan.start_s[k] > f_s), None)
         nxt = plan.path[j] if j is not None and plan.start_s[j] < min(plan.reach_s, plan.forceps_end_s) else None
+        done = dict(route=route, f_tip=f_tip, f_on_plan=True)
         if f_dist <= max(0.0, AT_TARGET_MM - plan.target_radius):
-            return self._answer(tb, s, True, None, "forceps", AT_TARGET, "At target", None, to_stop, route=route,
-                                f_tip=f_tip, f_on_plan=True)
-        if f_s >= plan.forceps_end_s - FORCEPS_OUT_MM:
-            why = f" ({plan.forceps_stop_reason})" if plan.forceps_stop_reason else ""
+            return self._answer(tb, s, True, None, "forceps", AT_TARGET, "At target", None, to_stop, **done)
+        if f_s > deliver_to + FORCEPS_OUT_MM:  # through it and out the far side
+            back = f_s - deliver_to
+            return self._answer(tb, s, True, None, "forceps", WITHDRAW, f"Withdraw the forceps {back:.0f} mm",
+                                None, to_stop, **done)
+        if f_s >= limit - FORCEPS_OUT_MM:
+            why = f" ({plan.forceps_stop_reason})" if plan.forceps_stop_reason else \
+                " (it lies outside the airways)" if plan.gap_mm > 0 else ""
             return self._answer(tb, s, True, None, "forceps", AT_LIMIT,
                                 f"The forceps can go no further: {f_dist:.1f} mm from the target{why}", None, to_stop,
-                                route=route, f_tip=f_tip, f_on_plan=True)
-        more = deliver_to - f_s
+                                **done)
+        more = max(deliver_to - f_s, 1.0)
         return self._answer(tb, s, True, None, "forceps", DELIVER, f"Deliver the forceps {more:.0f} mm", nxt, to_stop,
-                            route=route, f_tip=f_tip, f_on_plan=True, deliver=more)
+                            deliver=more, **done)
 
     # pieces
 

@@ -9,9 +9,10 @@ import pytest
 
 from backend_sim.camera import Camera
 from console.airway import Airway, Nodule
-from console.guidance import (ADVANCE, AT_TARGET, DELIVER, RETRACT, STEER, STOP_TOL_MM, WITHDRAW, Guide, guide,
+from console.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, RETRACT, STEER, STOP_TOL_MM, WITHDRAW, Guide, guide,
                               locate, opening)
 from console.lens import Lens, image_angle
+from console.planning import plan
 from tests.unit.test_lumen import ENTRY, scope
 from tests.unit.test_planning import airway, nodule_plan  # noqa: F401 (fixtures)
 
@@ -267,3 +268,38 @@ def test_retargeting_plans_anew_and_guides_there(airway):
     assert g.plan is p and p.names[-1] == "LB10"
     r = g.update([0.0, 0.0, 60.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0])
     assert r.next_name == "LMB" and r.instruction == "Advance toward LMB (65 mm)"
+
+
+def test_forceps_too_wide_for_the_last_airways_end_at_their_limit(airway):
+    p = plan(airway, forceps_diameter=3.0)  # they stop before RB2a.2.2 (2.7 mm)
+    heading = p.forceps_heading  # aimed so that they go down the path as far as they fit
+    up = np.cross(heading, [1.0, 0.0, 0.0])
+    at = p.forceps_end_s - p.scope_stop_s
+    r = guide(airway, p, p.scope_stop_point, heading, up, forceps_protrusion_mm=at - 5.0)
+    assert r.action == DELIVER and r.instruction == "Deliver the forceps 5 mm" and r.forceps_on_plan
+    r = guide(airway, p, p.scope_stop_point, heading, up, forceps_protrusion_mm=at)
+    assert r.action == AT_LIMIT and r.forceps_to_target_mm > 10.0
+    assert r.instruction == (f"The forceps can go no further: {r.forceps_to_target_mm:.1f} mm from the target "
+                             "(RB2a.2.2 (2.7 mm) is narrower than the 3.0 mm forceps)")
+
+
+def test_forceps_are_delivered_into_the_target_and_told_back_when_past_it(airway, nodule_plan):
+    p = nodule_plan
+    up = np.cross(p.forceps_heading, [1.0, 0.0, 0.0])
+    into = p.reach_s + 1.0 - p.scope_stop_s
+
+    def at(q, protrusion):
+        return guide(airway, q, q.scope_stop_point, q.forceps_heading, up, forceps_protrusion_mm=protrusion)
+
+    r = at(p, into - 12.0)
+    assert r.action == DELIVER and r.deliver_mm == pytest.approx(12.0, abs=0.01)
+    assert at(p, into).action == AT_TARGET
+    # the nodule's airway ends inside it: further on, the forceps stop at its end, still in the nodule
+    assert at(p, into + 5.0).action == AT_TARGET
+    # a point target halfway down RB2a.2: past it, come back
+    b = airway.branch("RB2a.2")
+    q = plan(airway, b.point_at(b.length / 2))
+    past = q.reach_s - q.scope_stop_s + 3.0
+    r = at(q, past)
+    assert r.action == WITHDRAW and r.instruction == "Withdraw the forceps 3 mm"
+    assert at(q, past - 3.0).action == AT_TARGET

@@ -26,8 +26,8 @@ import resources
 from console import __version__, logs
 from console import commands as c
 from console import protocol as p
-from console.config import ConsoleConfig
 from console.airway import Airway
+from console.config import ConsoleConfig
 from console.em import EmTrack
 from console.events import Signal
 from console.history import JointHistory
@@ -72,11 +72,10 @@ class ConsoleModel:
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
         self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
+        self.airway = Airway.load(cfg.navigation["airway"] or None)  # the map's tree and the planner's graph
         self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
         self._em_health: tuple = ()
-        self._airway: Airway | None = None
-        self._airway_lock = threading.Lock()
-        self._registration: Registration | None = None
+        self.registration = Registration(self.airway)  # EM tracker → airway, "none" until the operator makes one
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -119,8 +118,6 @@ class ConsoleModel:
         self.link.declare_token(k.master_alive(self.master_id))
         self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
         self._ticker.start()
-        # The phantom takes ~0.35 s to parse: off the GUI thread, whose stall would stop the heartbeats.
-        threading.Thread(target=lambda: self.airway, name="airway-load", daemon=True).start()
 
     def close(self) -> None:
         self._stop.set()
@@ -355,21 +352,6 @@ class ConsoleModel:
         self.changed.emit()
 
     # -- registration ----------------------------------------------------------------------------
-    @property
-    def airway(self) -> Airway:
-        """The airway phantom both sides load (resources/phantom/default.json); start() reads it on a thread."""
-        with self._airway_lock:
-            if self._airway is None:
-                self._airway = Airway.load()
-            return self._airway
-
-    @property
-    def registration(self) -> Registration:
-        """The EM tracker → airway registration (state "none" until the operator makes one)."""
-        if self._registration is None:
-            self._registration = Registration(self.airway)
-        return self._registration
-
     def _register(self, cmd) -> None:
         """Landmark, refine or reset. What was done is an operator event; what could not be, a notice."""
         reg = self.registration

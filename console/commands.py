@@ -64,5 +64,15 @@ class ResetRegistration:
     """Forget the registration and its landmarks."""
 
 
+@dataclass(frozen=True)
+class PickTarget:
+    """A tap on the navigation map: the target becomes the airway point under it (the plan follows).
+    `projection` "coronal" (a, b = airway x, z) or "sagittal" (y, z), mm; "nodule" returns to the nodule."""
+
+    projection: str
+    a: float = 0.0
+    b: float = 0.0
+
+
 Command = (JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction | SetRecording
-           | RecordLandmark | RefineRegistration | ResetRegistration)
+           | RecordLandmark | RefineRegistration | ResetRegistration | PickTarget)

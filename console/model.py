@@ -33,6 +33,7 @@ from console.events import Signal
 from console.history import JointHistory
 from console.link import Link
 from console.recorder import OperatorEvent, Recorder, topic_of
+from console.navigation import Navigation
 from console.registration import Registration, RegistrationError
 from console.video import VideoFeed
 
@@ -76,6 +77,8 @@ class ConsoleModel:
         self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
         self._em_health: tuple = ()
         self.registration = Registration(self.airway)  # EM tracker → airway, "none" until the operator makes one
+        self.navigation = Navigation(self.em, self.registration)  # the registered tip, the plan, the guidance
+        self._navigation_due = False
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -177,6 +180,7 @@ class ConsoleModel:
                 self.tip = item
             elif kind == "em":
                 self.em.take(item, t)
+                self._navigation_due = True
             elif kind == "slave_alive":
                 self.slave_alive = item
                 if item:
@@ -199,6 +203,8 @@ class ConsoleModel:
             elif kind == "bad":
                 self.rejected_incoming += 1
                 log.warning("rejected incoming message %s", item)
+        if self._navigation_due:
+            self._update_navigation()
         em_health = (self.em.stale, tuple(self.em.health.items()))
         if em_health != self._em_health:  # the watchdog fires with no message arriving
             self._em_health = em_health
@@ -339,6 +345,9 @@ class ConsoleModel:
             self.start_recording() if cmd.enabled else self.stop_recording()
         elif isinstance(cmd, (c.RecordLandmark, c.RefineRegistration, c.ResetRegistration)):
             self._register(cmd)
+            self._update_navigation()
+        elif isinstance(cmd, c.PickTarget):
+            self._pick_target(cmd)
         elif isinstance(cmd, c.RequestAction):
             if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
                 self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
@@ -350,6 +359,28 @@ class ConsoleModel:
         else:
             raise TypeError(f"not a console command: {cmd!r}")
         self.changed.emit()
+
+    # -- navigation ------------------------------------------------------------------------------
+    def _update_navigation(self) -> None:
+        """The registered tip and the guidance from the newest EM sample, with the drive's bend and how
+        far the forceps stand out of the working channel (delivered − channel length)."""
+        self._navigation_due = False
+        bend = self.axes["bend"].measured if "bend" in self.axes else None
+        protrusion = 0.0
+        if "forceps" in self.axes and self.info is not None and self.info.channel_length > 0:
+            protrusion = max(0.0, self.axes["forceps"].measured - self.info.channel_length)
+        self.navigation.update(protrusion, bend)
+
+    def _pick_target(self, cmd: c.PickTarget) -> None:
+        try:
+            plan = (self.navigation.retarget() if cmd.projection == "nodule"
+                    else self.navigation.pick(cmd.projection, cmd.a, cmd.b))
+        except ValueError as exc:
+            self.notice.emit(f"target: {exc}", "warning")
+            return
+        self.notice.emit(f"target set beyond {plan.names[-1]}: {plan.summary()['route_mm']} mm along the airways", "info")
+        self._record_event("target", "set", plan.summary())
+        self._update_navigation()
 
     # -- registration ----------------------------------------------------------------------------
     def _register(self, cmd) -> None:

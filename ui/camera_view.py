@@ -63,6 +63,7 @@ class CameraView(QtWidgets.QWidget):
             self._forceps(qp, box, m)
         self._force(qp, QtCore.QRectF(self.width() - 30, box.top() + 20, 14, box.height() - 40), m)
         self._airway(qp, box, m)
+        self._guidance(qp, box, m)
         self._video_health(qp, box, m)
         qp.end()
         self.paint_ms.append((time.perf_counter() - t0) * 1e3)
@@ -148,6 +149,43 @@ class CameraView(QtWidgets.QWidget):
             self._text(qp, box.left() + 8, box.bottom() - 56, tip.reason, "#d29922", 13, True)
         if tip.touches_nodule:
             self._text(qp, box.left() + 8, box.bottom() - 82, "forceps at the nodule", "#3fb950", 14, True)
+
+    def _guidance(self, qp, box, m: ConsoleModel) -> None:
+        """From the registered EM pose (console.guidance): the way to go and the target when in view.
+        Normalised image coordinates: (0, 0) the centre, 1 the image circle's rim, y down."""
+        g = m.navigation.frame.guidance
+        if g is None:
+            return
+        c, r = box.center(), box.width() / 2
+
+        def at(xy) -> QtCore.QPointF:
+            return c + QtCore.QPointF(xy[0] * r, xy[1] * r)
+
+        green = QtGui.QColor("#3fb950")
+        if g.aim_xy is not None:  # the next airway's opening
+            qp.setPen(QtGui.QPen(green, 3))
+            qp.setBrush(QtCore.Qt.NoBrush)
+            qp.drawEllipse(at(g.aim_xy), 16, 16)
+        if g.arrow_deg is not None:
+            a = math.radians(g.arrow_deg)
+            ux, uy = math.sin(a), -math.cos(a)
+            start, end = c + QtCore.QPointF(ux * 40, uy * 40), c + QtCore.QPointF(ux * r * 0.55, uy * r * 0.55)
+            qp.setPen(QtGui.QPen(green, 6, QtCore.Qt.SolidLine, QtCore.Qt.RoundCap))
+            qp.drawLine(start, end)
+            for side in (1, -1):  # the head
+                b = a + side * math.radians(150)
+                qp.drawLine(end, end + QtCore.QPointF(math.sin(b) * 18, -math.cos(b) * 18))
+            if g.next_name:
+                self._text(qp, end.x() + 10, end.y() - 12, g.next_name, "#3fb950", 15, True)
+        if g.target_in_view and g.target_xy is not None:
+            p = at(g.target_xy)
+            qp.setPen(QtGui.QPen(QtGui.QColor("#f85149"), 3))
+            qp.setBrush(QtCore.Qt.NoBrush)
+            qp.drawEllipse(p, 12, 12)
+            qp.drawLine(p + QtCore.QPointF(-18, 0), p + QtCore.QPointF(18, 0))
+            qp.drawLine(p + QtCore.QPointF(0, -18), p + QtCore.QPointF(0, 18))
+        self._text(qp, box.right() - 8, box.bottom() - 56, f"target {g.tip_to_target_mm:.0f} mm", "#f85149", 14,
+                   True, QtCore.Qt.AlignRight)
 
     def _video_health(self, qp, box, m: ConsoleModel) -> None:
         video = m.video

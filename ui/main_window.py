@@ -14,7 +14,7 @@ from console import commands as c
 from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
 from ui.camera_view import CameraView
-from ui.nav_map import NavMap
+from ui.nav_panel import NavigationControls, NavPanel
 from ui.plots_view import PlotsView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
 
@@ -163,13 +163,13 @@ class MainWindow(QtWidgets.QMainWindow):
         left.addLayout(self._build_view_switch())
         self.left_views = QtWidgets.QStackedWidget()
         self.camera_view = CameraView(model)
-        self.nav_map = NavMap(model.airway, vertical=True)
+        self.nav_panel = NavPanel(model)
         self.scope_page = QtWidgets.QWidget()  # the camera and the navigation map side by side: the main view
         row = QtWidgets.QHBoxLayout(self.scope_page)
         row.setContentsMargins(0, 0, 0, 0)
         row.setSpacing(8)
         row.addWidget(self.camera_view, 5)
-        row.addWidget(self.nav_map, 4)
+        row.addWidget(self.nav_panel, 4)
         self.left_views.addWidget(self.scope_page)
         axes = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
         axes.setWidget(self._build_axes())  # scrolls only on screens smaller than the Surface Pro's
@@ -287,15 +287,18 @@ class MainWindow(QtWidgets.QMainWindow):
         return frame
 
     def _build_jog_pad(self) -> QtWidgets.QFrame:
-        frame, box = _panel("JOG — press and hold")
+        frame = QtWidgets.QFrame(objectName="panel")
+        box = QtWidgets.QVBoxLayout(frame)
+        box.setContentsMargins(14, 10, 14, 14)
+        box.setSpacing(8)
         grid = QtWidgets.QGridLayout()
-        grid.setSpacing(10)
+        grid.setSpacing(8)
         self.jog_buttons: dict[tuple[str, int], HoldButton] = {}
         self._jog_keys: dict[int, HoldButton] = {}
         r = 0
         for i, pair in enumerate(JOG_ROWS):
             if i in (0, 3):
-                grid.addWidget(QtWidgets.QLabel("BRONCHOSCOPE" if i == 0 else "BIOPSY FORCEPS",
+                grid.addWidget(QtWidgets.QLabel("BRONCHOSCOPE — press and hold" if i == 0 else "BIOPSY FORCEPS",
                                                 objectName="panelTitle"), r, 0, 1, 2)
                 r += 1
             for col, spec in enumerate(pair):
@@ -310,19 +313,22 @@ class MainWindow(QtWidgets.QMainWindow):
             r += 1
         box.addLayout(grid)
         box.addStretch(1)
+        self.navigation_controls = NavigationControls(self.model)
+        box.addWidget(self.navigation_controls)
+        box.addStretch(1)
 
         box.addWidget(QtWidgets.QLabel("SPEED", objectName="panelTitle"))
         speeds = QtWidgets.QHBoxLayout()
         self.speed_group = QtWidgets.QButtonGroup(frame)
         self.speed_buttons: dict[str, QtWidgets.QPushButton] = {}
         for name in self.model.cfg.speed_presets:
-            b = QtWidgets.QPushButton(name.capitalize(), objectName="preset", checkable=True)
+            b = QtWidgets.QPushButton(name.capitalize(), objectName="speed", checkable=True)
             b.setFocusPolicy(QtCore.Qt.NoFocus)
             b.clicked.connect(lambda _=False, n=name: self.model.submit(c.SetSpeed(n)))
             self.speed_group.addButton(b)
             self.speed_buttons[name] = b
             speeds.addWidget(b)
-        self.step_button = QtWidgets.QPushButton("Step mode", objectName="preset", checkable=True)
+        self.step_button = QtWidgets.QPushButton("Step mode", objectName="speed", checkable=True)
         self.step_button.setFocusPolicy(QtCore.Qt.NoFocus)
         self.step_button.toggled.connect(lambda on: self.model.submit(c.SetStepMode(on)))
         speeds.addSpacing(8)
@@ -339,8 +345,10 @@ class MainWindow(QtWidgets.QMainWindow):
             self._dirty = False
             self.refresh()
         self._show_recording()  # its clock and size move every tick
+        self.navigation_controls.refresh()
         if self.left_views.currentWidget() is self.scope_page:
             self.camera_view.refresh()  # every view tick: frames and their age arrive without model changes
+            self.nav_panel.refresh()
 
     def refresh(self) -> None:
         m = self.model

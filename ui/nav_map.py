@@ -20,7 +20,7 @@ COLORS = {
     "tree": "#5c6b7d", "tree_major": "#8b98a9", "path": "#3fb950", "forceps_path": "#e3b341", "stop": "#e3b341",
     "target": "#f85149", "tip": "#58a6ff", "trail": "#2f81f7", "label": "#c9d4df",
 }
-# (name, index of the screen's horizontal axis in the airway frame, its sign, its title)
+# (name, index of the screen's horizontal axis in the airway frame, its sign, the screen's left and right sides)
 PROJECTIONS = (("coronal", 0, 1.0, ("R", "L")), ("sagittal", 1, -1.0, ("A", "P")))
 HEADING_MM = 15.0  # length of the drawn heading
 TOP_MM = 45.0  # the views start this far down the trachea: its upper part carries no information
@@ -78,16 +78,13 @@ class _Projection:
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         return self.sign * points[:, self.axis], points[:, 2]
 
-    def to_airway_hint(self, x: float) -> tuple[int, float]:
-        """The airway-frame coordinate a screen horizontal position stands for: (axis, value)."""
-        return self.axis, self.sign * x
 
 
 class NavMap(pg.GraphicsLayoutWidget):
-    """Coronal and sagittal views side by side. `picked` carries (axis index, value, z) of a tap on a view:
-    the two coordinates that view shows; the planner snaps it to the nearest airway."""
+    """Coronal and sagittal views, side by side or one above the other. `picked` carries a tap on a view:
+    (projection name, the airway coordinate shown across, z), in mm; console.planning.snap takes it."""
 
-    picked = QtCore.Signal(int, float, float)
+    picked = QtCore.Signal(str, float, float)
 
     def __init__(self, airway: Airway, vertical: bool = False, parent: QtWidgets.QWidget | None = None):
         super().__init__(parent)
@@ -99,8 +96,16 @@ class NavMap(pg.GraphicsLayoutWidget):
                 self.nextRow()
             plot = self.addPlot()
             self.views[name] = _Projection(plot, airway, name, axis, sign, sides)
+        coronal = self.views["coronal"].plot
+        self.message = pg.TextItem("", color=COLORS["target"], anchor=(0.5, 0.5))
+        self.message.setPos(0.0, 90.0)  # over the trachea, above the lungs
+        coronal.addItem(self.message)
         self.repaints = 0
         self.scene().sigMouseClicked.connect(self._on_click)
+
+    def set_message(self, text: str) -> None:
+        if self.message.textItem.toPlainText() != text:
+            self.message.setText(text)
 
     def set_plan(self, scope_route: np.ndarray | None, forceps_route: np.ndarray | None,
                  stop: np.ndarray | None) -> None:
@@ -130,10 +135,9 @@ class NavMap(pg.GraphicsLayoutWidget):
         self.repaints += 1
 
     def _on_click(self, event) -> None:
-        for v in self.views.values():
+        for name, v in self.views.items():
             vb = v.plot.getViewBox()
             if vb.sceneBoundingRect().contains(event.scenePos()):
                 p = vb.mapSceneToView(event.scenePos())
-                axis, value = v.to_airway_hint(p.x())
-                self.picked.emit(axis, value, p.y())
+                self.picked.emit(name, v.sign * p.x(), p.y())
                 return

@@ -1,0 +1,103 @@
+"""Navigation as the console shows it: the registered EM tip in the airway, the plan to the target and
+the guidance toward it. Qt-free; the ConsoleModel updates it on the GUI thread when an EM sample
+arrives (40 Hz), and the map and the camera's guidance overlay draw `frame`.
+
+Nothing is placed in the airway before the registration exists: the map says "not registered" rather
+than draw a tip in a wrong place. The EM sensor's frame (backend_sim/em_tracker.py, docs/navigation.md):
+z along the tip's direction, y toward its up (the +bend side).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from console.em import EmTrack
+from console.guidance import Guidance, Guide
+from console.planning import Plan, snap
+from console.registration import Registration
+
+log = logging.getLogger(__name__)
+
+TRAIL_DRAWN_S = 20.0  # the map draws this much of the recent trail
+
+
+@dataclass(frozen=True, eq=False)
+class NavFrame:
+    """What the views draw now. Positions in the airway frame, mm; None where there is nothing to draw."""
+
+    registered: bool
+    tip: np.ndarray | None  # registered tip position
+    heading: np.ndarray | None  # unit view direction
+    trail: np.ndarray | None  # (n, 3) the recent registered trail
+    guidance: Guidance | None
+    sample_stamp: float  # the EM sample's stamp (slave clock, UNIX s); 0 without one
+    computed_at: float  # UNIX s when this frame was made (EM sample → map latency starts here)
+    problem: str  # why nothing is drawn or what is wrong with the tracker, "" when all is well
+
+
+_EMPTY = NavFrame(False, None, None, None, None, 0.0, 0.0, "no EM samples yet")
+
+
+class Navigation:
+    def __init__(self, em: EmTrack, registration: Registration, scope_diameter: float = 5.2,
+                 forceps_diameter: float = 1.8):
+        self.em, self.registration = em, registration
+        self.airway = registration.airway
+        self.guide = Guide(self.airway)
+        if (scope_diameter, forceps_diameter) != (self.guide.plan.scope_diameter, self.guide.plan.forceps_diameter):
+            self.guide.retarget(None, scope_diameter=scope_diameter, forceps_diameter=forceps_diameter)
+        self.frame: NavFrame = _EMPTY
+        self.plan_version = 0  # bumped when the plan changes: the map redraws the path then
+        self.update_ms: list[float] = []  # per update, for the benchmark (bounded)
+
+    @property
+    def plan(self) -> Plan:
+        return self.guide.plan
+
+    def retarget(self, point=None) -> Plan:
+        """Plan to a new target (None: the nodule)."""
+        plan = self.guide.retarget(point)
+        self.guide.last = None
+        self.plan_version += 1
+        log.info("target %s: path %s", np.round(plan.target, 1).tolist(), " → ".join(plan.names))
+        return plan
+
+    def pick(self, projection: str, a: float, b: float) -> Plan:
+        """A tap on a map projection (its two airway coordinates, mm): the target becomes the airway
+        point under it."""
+        s = snap(self.airway, projection, (a, b))
+        return self.retarget(s.point)
+
+    def update(self, forceps_protrusion_mm: float = 0.0, bend_deg: float | None = None) -> NavFrame:
+        t0 = time.perf_counter()
+        self.frame = self._compute(forceps_protrusion_mm, bend_deg)
+        if len(self.update_ms) < 10_000:
+            self.update_ms.append((time.perf_counter() - t0) * 1e3)
+        return self.frame
+
+    def _compute(self, protrusion: float, bend_deg: float | None) -> NavFrame:
+        em, reg = self.em, self.registration
+        stamp = em.sample.stamp if em.sample is not None else 0.0
+        if not reg.registered:
+            return NavFrame(False, None, None, None, None, stamp, time.time(),
+                            "not registered: record the landmarks (the tip is not drawn until then)")
+        _, trail = em.trail(TRAIL_DRAWN_S)
+        trail = reg.to_airway(trail) if len(trail) else None
+        pose = em.tip_pose()
+        if pose is None:
+            return NavFrame(True, None, None, trail, None, stamp, time.time(), em.problem or "no EM pose")
+        position, rotation = pose
+        tip = reg.to_airway(position)
+        heading, up = reg.direction_to_airway(rotation[:, 2]), reg.direction_to_airway(rotation[:, 1])
+        try:
+            guidance = self.guide.update(tip, heading, up, forceps_protrusion_mm=max(0.0, protrusion),
+                                         bend_deg=bend_deg if bend_deg is None or math.isfinite(bend_deg) else None)
+        except ValueError as exc:  # a degenerate pose: show the tip, give no advice
+            log.warning("no guidance for this pose: %s", exc)
+            guidance = None
+        return NavFrame(True, tip, heading, trail, guidance, stamp, time.time(), em.problem)

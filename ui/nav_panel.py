@@ -1,0 +1,189 @@
+"""The navigation views: the map column (registration and tracker state, the map, where the tip is and
+how far the target) and the NAVIGATION section beside the jog pad (the next landmark to record, the
+registration buttons, the guidance instruction). Thin views over console.navigation.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from console import commands as c
+from console.model import ConsoleModel
+from ui import nav_3d
+from ui.nav_map import NavMap
+
+
+def _restyle(w: QtWidgets.QWidget, **props) -> None:
+    for k, v in props.items():
+        if w.property(k) != v:
+            w.setProperty(k, v)
+            w.style().unpolish(w)
+            w.style().polish(w)
+
+
+def registration_text(model: ConsoleModel) -> tuple[str, str]:
+    """(badge text, level) for the registration state."""
+    reg = model.registration
+    if reg.state == "none":
+        return "NOT REGISTERED", "warn"
+    text = f"LANDMARKS  FRE {reg.fre_mm:.1f} mm"
+    if reg.state == "refined":
+        text = f"REFINED  FRE {reg.fre_mm:.1f} mm  fit {reg.residual_mm:.1f} mm"
+    return text, "ok"
+
+
+def tracker_text(model: ConsoleModel) -> tuple[str, str]:
+    em = model.em
+    if em.sample is None:
+        return "EM: no tracker data", "danger"
+    if em.problem:
+        return f"EM: {em.problem}", "danger"
+    return f"EM {em.rate_hz:.0f} Hz  sensors ok", "ok"
+
+
+class NavPanel(QtWidgets.QFrame):
+    """The map column: badges, the 2-D map (or 3-D when OpenGL renders), the readout line."""
+
+    def __init__(self, model: ConsoleModel, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent, objectName="panel")
+        self.model = model
+        box = QtWidgets.QVBoxLayout(self)
+        box.setContentsMargins(8, 6, 8, 8)
+        box.setSpacing(4)
+        top = QtWidgets.QHBoxLayout()
+        self.registration_badge = QtWidgets.QLabel("", objectName="navBadge")
+        self.tracker_label = QtWidgets.QLabel("", objectName="axisDetail")
+        self.tracker_label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Preferred)
+        top.addWidget(self.registration_badge)
+        top.addWidget(self.tracker_label, 1)
+        self.view_3d_button = QtWidgets.QPushButton("3D", objectName="chip", checkable=True)
+        self.view_3d_button.setFocusPolicy(QtCore.Qt.NoFocus)
+        top.addWidget(self.view_3d_button)
+        box.addLayout(top)
+
+        self.map = NavMap(model.airway, vertical=True)
+        self.map.picked.connect(self._on_pick)
+        self.views = QtWidgets.QStackedWidget()
+        self.views.addWidget(self.map)
+        self.map_3d = None
+        if nav_3d.available():
+            self.map_3d = nav_3d.NavMap3D(model.airway)
+            self.views.addWidget(self.map_3d)
+            self.view_3d_button.toggled.connect(lambda on: self.views.setCurrentIndex(1 if on else 0))
+        else:
+            self.view_3d_button.setEnabled(False)
+            self.view_3d_button.setToolTip("3-D needs OpenGL on a display; offscreen the 2-D views are shown")
+        box.addWidget(self.views, 1)
+        self.where = QtWidgets.QLabel("", objectName="axisDetail", wordWrap=True)
+        self.where.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Fixed)
+        self.where.setFixedHeight(3 * self.where.fontMetrics().lineSpacing() + 4)
+        self.where.setAlignment(QtCore.Qt.AlignLeft | QtCore.Qt.AlignTop)
+        box.addWidget(self.where)
+        self.latency_ms: deque[float] = deque(maxlen=2000)  # EM sample made into a frame → drawn
+        self.paint_ms: deque[float] = deque(maxlen=2000)
+        self._drawn_frame = None
+        self._plan_version = -1
+
+    def _maps(self):
+        return (self.map,) + ((self.map_3d,) if self.map_3d is not None else ())
+
+    def _on_pick(self, projection: str, a: float, b: float) -> None:
+        self.model.submit(c.PickTarget(projection, a, b))
+
+    def refresh(self) -> None:
+        """At the window's view rate: redraw what changed."""
+        m, nav = self.model, self.model.navigation
+        text, level = registration_text(m)
+        self.registration_badge.setText(text)
+        _restyle(self.registration_badge, level=level)
+        text, level = tracker_text(m)
+        self.tracker_label.setText(text)
+        _restyle(self.tracker_label, level=level)
+        if nav.plan_version != self._plan_version:
+            self._plan_version = nav.plan_version
+            plan = nav.plan
+            scope = plan.route_points[plan.route_s <= plan.scope_stop_s]
+            forceps = plan.route_points[(plan.route_s >= plan.scope_stop_s) & (plan.route_s <= plan.reach_s)]
+            for view in self._maps():
+                view.set_plan(scope, forceps if len(forceps) > 1 else None, plan.scope_stop_point)
+                view.set_target(plan.target, max(plan.target_radius, 1.5))
+        frame = nav.frame
+        if frame is self._drawn_frame:
+            return
+        t0 = time.perf_counter()
+        self._drawn_frame = frame
+        for view in self._maps():
+            view.set_tip(frame.tip, frame.heading, frame.trail)
+        self.map.set_message("" if frame.registered else "NOT REGISTERED — the tip is not drawn")
+        self.where.setText(self._where(frame))
+        self.paint_ms.append((time.perf_counter() - t0) * 1e3)
+        if frame.computed_at:
+            self.latency_ms.append((time.time() - frame.sample_stamp) * 1e3)
+
+    def _where(self, frame) -> str:
+        plan = self.model.navigation.plan
+        g = frame.guidance
+        target = f"target beyond {plan.names[-1]}"
+        if g is None:
+            return f"{target}    {frame.problem}" if frame.problem else target
+        where = f"in {g.branch_name}" + ("" if g.on_path else f" (off the path: back to {g.back_to})")
+        return (f"{where}    tip → target {g.tip_to_target_mm:.0f} mm (route {g.route_to_target_mm:.0f})    "
+                f"forceps → target {g.forceps_to_target_mm:.0f} mm")
+
+
+class NavigationControls(QtWidgets.QWidget):
+    """Beside the jog pad: registration step by step, then the guidance instruction."""
+
+    def __init__(self, model: ConsoleModel, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent)
+        self.model = model
+        box = QtWidgets.QVBoxLayout(self)
+        box.setContentsMargins(0, 0, 0, 0)
+        box.setSpacing(6)
+        box.addWidget(QtWidgets.QLabel("NAVIGATION", objectName="panelTitle"))
+        self.instruction = QtWidgets.QLabel("", objectName="guidance", wordWrap=True)
+        # three lines at most, whatever the text: a long instruction must not grow the window
+        self.instruction.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Ignored)
+        self.instruction.setFixedHeight(2 * QtGui.QFontMetrics(QtGui.QFont("DejaVu Sans", 13)).lineSpacing() + 14)
+        self.instruction.setAlignment(QtCore.Qt.AlignLeft | QtCore.Qt.AlignTop)
+        box.addWidget(self.instruction)
+        row = QtWidgets.QHBoxLayout()
+        self.record_button = QtWidgets.QPushButton("Record landmark", objectName="chip")
+        self.refine_button = QtWidgets.QPushButton("Refine", objectName="chip")
+        self.reset_button = QtWidgets.QPushButton("Reset", objectName="chip")
+        for b in (self.record_button, self.refine_button, self.reset_button):
+            b.setFocusPolicy(QtCore.Qt.NoFocus)
+            row.addWidget(b)
+        self.record_button.clicked.connect(self._record)
+        self.refine_button.clicked.connect(lambda: self.model.submit(c.RefineRegistration()))
+        self.reset_button.clicked.connect(lambda: self.model.submit(c.ResetRegistration()))
+        box.addLayout(row)
+
+    def _record(self) -> None:
+        landmark = self.model.registration.next_landmark
+        if landmark is not None:
+            self.model.submit(c.RecordLandmark(landmark.name))
+
+    def refresh(self) -> None:
+        m = self.model
+        reg, frame = m.registration, m.navigation.frame
+        landmark = reg.next_landmark
+        self.record_button.setEnabled(landmark is not None and m.em.tip_ok)
+        self.record_button.setText(f"Record: {landmark.title}" if landmark else "Landmarks done")
+        self.refine_button.setEnabled(reg.registered)
+        self.reset_button.setEnabled(bool(reg.recorded))
+        self.instruction.setToolTip(landmark.instruction if landmark else "")
+        if landmark is not None and (reg.state == "none" or len(reg.recorded) < len(reg.landmarks)):
+            n = len(reg.recorded) + 1
+            text = f"Landmark {n}/{len(reg.landmarks)}: {landmark.title}. Centre the tip on it, hold still, tap Record."
+            level = "step"
+        elif frame.guidance is not None:
+            text, level = f"▶ {frame.guidance.instruction}", "guide"
+        else:
+            text, level = frame.problem or "", "step"
+        if self.instruction.text() != text:
+            self.instruction.setText(text)
+        _restyle(self.instruction, level=level)

@@ -29,9 +29,9 @@ def registration_text(model: ConsoleModel) -> tuple[str, str]:
     reg = model.registration
     if reg.state == "none":
         return "NOT REGISTERED", "warn"
-    text = f"LANDMARKS  FRE {reg.fre_mm:.1f} mm"
+    text = f"LANDMARKS · FRE {reg.fre_mm:.1f} mm"
     if reg.state == "refined":
-        text = f"REFINED  FRE {reg.fre_mm:.1f} mm  fit {reg.residual_mm:.1f} mm"
+        text = f"REFINED · FRE {reg.fre_mm:.1f} · fit {reg.residual_mm:.1f} mm"
     return text, "ok"
 
 
@@ -41,7 +41,7 @@ def tracker_text(model: ConsoleModel) -> tuple[str, str]:
         return "EM: no tracker data", "danger"
     if em.problem:
         return f"EM: {em.problem}", "danger"
-    return f"EM {em.rate_hz:.0f} Hz  sensors ok", "ok"
+    return f"EM {em.rate_hz:.0f} Hz ✓", "ok"
 
 
 class NavPanel(QtWidgets.QFrame):
@@ -54,11 +54,13 @@ class NavPanel(QtWidgets.QFrame):
         box.setContentsMargins(8, 6, 8, 8)
         box.setSpacing(4)
         top = QtWidgets.QHBoxLayout()
-        self.registration_badge = QtWidgets.QLabel("", objectName="navBadge")
+        # Texts change as the state does; the widths must not: a change of the map's size re-renders the tree.
+        self.registration_badge = QtWidgets.QLabel("", objectName="navBadge", alignment=QtCore.Qt.AlignCenter)
         self.tracker_label = QtWidgets.QLabel("", objectName="axisDetail")
-        self.tracker_label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Preferred)
-        top.addWidget(self.registration_badge)
-        top.addWidget(self.tracker_label, 1)
+        for label in (self.registration_badge, self.tracker_label):
+            label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Fixed)
+        top.addWidget(self.registration_badge, 3)
+        top.addWidget(self.tracker_label, 2)
         self.view_3d_button = QtWidgets.QPushButton("3D", objectName="chip", checkable=True)
         self.view_3d_button.setFocusPolicy(QtCore.Qt.NoFocus)
         top.addWidget(self.view_3d_button)
@@ -156,7 +158,9 @@ class NavigationControls(QtWidgets.QWidget):
         self.reset_button = QtWidgets.QPushButton("Reset", objectName="chip")
         for b in (self.record_button, self.refine_button, self.reset_button):
             b.setFocusPolicy(QtCore.Qt.NoFocus)
+            b.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Fixed)  # texts change, widths do not
             row.addWidget(b)
+        row.setStretch(0, 2)
         self.record_button.clicked.connect(self._record)
         self.refine_button.clicked.connect(lambda: self.model.submit(c.RefineRegistration()))
         self.reset_button.clicked.connect(lambda: self.model.submit(c.ResetRegistration()))

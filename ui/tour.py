@@ -236,7 +236,7 @@ class Tour:
         return ok and named, f"stopped in {b.name} (generation {b.generation}, {b.kind}): {t.reason}"
 
     def airway_drive(self) -> None:
-        airway = Airway.load()
+        airway = self.model.airway
         self.step("down_trachea", lambda: self.drive_down_trachea(airway), camera=True)
         self.step("aim_right_main", lambda: self.aim_at(airway, "RMB", 12.0))
         self.step("enter_right_main", lambda: self.enter("RMB"), camera=True)
@@ -244,6 +244,10 @@ class Tour:
         self.step("segmental_bronchus", lambda: self.advance_to_stop(airway), camera=True)
         self.step("disable", lambda: self.tap_action(ActionName.DISABLE, lambda: self.model.state == "DISABLED",
                                                      "DISABLED at the end of the drive"))
+
+    def report(self) -> dict:
+        """What the scenario adds to report.json beside its steps."""
+        return {}
 
     def run(self) -> bool:
         self.step("connect", lambda: (wait_until(lambda: self.model.has_control, 15.0),
@@ -272,7 +276,12 @@ def run_scenario(name: str, window, model: ConsoleModel, out: Path | None) -> in
     out = Path(out or "tour-out")
     out.mkdir(parents=True, exist_ok=True)
     pump(200)
-    tour = Tour(window, model, out)
+    if name == "navigate":
+        from ui.navigate import Navigate
+
+        tour = Navigate(window, model, out)
+    else:
+        tour = Tour(window, model, out)
     passed = tour.run()
     for shot, pixmap in tour.shots:
         pixmap.save(str(out / shot))
@@ -280,6 +289,7 @@ def run_scenario(name: str, window, model: ConsoleModel, out: Path | None) -> in
         "scenario": name, "passed": passed, "robot": model.cfg.robot_id, "endpoint": model.cfg.connect,
         "round_trip_ms_median": model.round_trip_ms,
         "steps": [asdict(r) for r in tour.results],
+        **tour.report(),
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     failed = [r.name for r in tour.results if not r.passed]

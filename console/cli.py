@@ -33,6 +33,18 @@ def _existing_file(text: str) -> Path:
     return path
 
 
+def _speed(text: str) -> float:
+    from console.replay import MAX_SPEED, MIN_SPEED
+
+    try:
+        speed = float(text)
+    except ValueError:
+        speed = float("nan")
+    if not MIN_SPEED <= speed <= MAX_SPEED:
+        raise argparse.ArgumentTypeError(f"speed {text!r} must be a number from {MIN_SPEED:g} to {MAX_SPEED:g}")
+    return speed
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bronchoconsole",
@@ -84,6 +96,17 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--channel", required=True, metavar="NAME", help="e.g. /state/joints")
     export.add_argument("--csv", type=Path, required=True, metavar="OUT")
 
+    replay = sub.add_parser("replay", help="the console on a recording, with no robot: play, pause, seek, speed")
+    replay.add_argument("file", type=Path, metavar="FILE")
+    replay.add_argument("--config", type=_existing_file, metavar="FILE", help="console config overrides (TOML)")
+    replay.add_argument("--fullscreen", action="store_true", help="full screen (tablet mode)")
+    replay.add_argument("--speed", type=_speed, default=1.0, help="0.25 to 4 (default 1)")
+    replay.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="start this far in")
+    replay.add_argument("--paused", action="store_true", help="open paused at --start")
+    replay.add_argument("--headless", action="store_true",
+                        help="offscreen: play to the end, then write a screenshot and replay.json to --out")
+    replay.add_argument("--out", type=Path, metavar="DIR", help="with --headless: where (default replay-out)")
+
     bench = sub.add_parser("bench", help="measure latency, jitter and CPU; print JSON")
     bench.add_argument("--samples", type=int, default=2000, help="round trips to time (default 2000)")
     bench.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here")
@@ -131,6 +154,26 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay(args: argparse.Namespace) -> int:
+    from console.replay import RecordingError, open_replay
+
+    if not args.file.is_file():
+        print(f"bronchoconsole: no such recording {str(args.file)!r}", file=sys.stderr)
+        return 2
+    try:
+        link, settings = open_replay(args.file)
+    except RecordingError as exc:
+        print(f"bronchoconsole: cannot replay: {exc}", file=sys.stderr)
+        return 2
+    rec = link.recording
+    if rec.truncated:
+        print(f"bronchoconsole: {args.file} was cut short ({rec.error or 'no summary'}): replaying its "
+              f"{len(rec)} messages; `bronchoconsole recover` makes it whole", file=sys.stderr)
+    from ui.app import run_replay
+
+    return run_replay(args, link, settings)
+
+
 def main(argv: list[str] | None = None) -> int:
     multiprocessing.freeze_support()  # a frozen build starts the simulator's rod process through here
     parser = build_parser()
@@ -141,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         return selftest.run(logs.setup("selftest", args.log_level))
     if args.command is None:
         parser.error("the following arguments are required: COMMAND")
-    if getattr(args, "out", None) is not None and args.command in ("demo", "connect") and not args.headless:
+    if getattr(args, "out", None) is not None and args.command in ("demo", "connect", "replay") and not args.headless:
         parser.error("--out needs --headless")
     role = "sim" if args.command == "sim" else "console"
     logs.setup(role, args.log_level)
@@ -162,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
             return _recover(args)
         if args.command == "export":
             return _export(args)
+        if args.command == "replay":
+            return _replay(args)
         if args.command == "bench":
             if args.samples < 100:
                 parser.error("--samples must be at least 100")

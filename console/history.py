@@ -15,6 +15,9 @@ import numpy as np
 from console import protocol as p
 
 
+WINDOW_S = 30.0  # what the plots show
+
+
 class Window(NamedTuple):
     stamp: np.ndarray  # slave time, UNIX seconds, ascending
     commanded: np.ndarray
@@ -22,7 +25,7 @@ class Window(NamedTuple):
 
 
 class JointHistory:
-    def __init__(self, axes: tuple[str, ...] = p.AXES, seconds: float = 30.0, max_rate_hz: float = 1000.0):
+    def __init__(self, axes: tuple[str, ...] = p.AXES, seconds: float = WINDOW_S, max_rate_hz: float = 1000.0):
         self.axes = axes
         self.capacity = int(seconds * max_rate_hz)
         self._column = {name: i for i, name in enumerate(axes)}
@@ -36,6 +39,8 @@ class JointHistory:
         return self._data.nbytes
 
     def append(self, js: p.JointState) -> None:
+        if self.count and js.stamp < self._data[0, (self.count - 1) % self.capacity]:
+            self.count = 0  # time went back (a replay seeked, the slave's clock was set back): start over
         row = self._sample
         row.fill(np.nan)  # an axis missing from the message reads as a gap
         row[0] = js.stamp

@@ -25,6 +25,8 @@ ReplyCallback = Callable[[bytes | None, str], None]  # (payload or None, error t
 
 
 class Link(abc.ABC):
+    read_only: str = ""  # why nothing can be sent over this link (a replay), "" for a live one
+
     @abc.abstractmethod
     def publish(self, key: str, payload: bytes) -> None: ...
 

@@ -48,7 +48,7 @@ class Permission:
 
 
 class ConsoleModel:
-    def __init__(self, cfg: ConsoleConfig, link: Link, clock=time.monotonic):
+    def __init__(self, cfg: ConsoleConfig, link: Link, clock=time.monotonic, wall_clock=time.time):
         self.cfg = cfg
         self.link = link
         self.keys = p.Keys(cfg.robot_id)
@@ -65,7 +65,7 @@ class ConsoleModel:
         self.axes: dict[str, p.AxisState] = {}
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
-        self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
+        self.video = VideoFeed(wall_clock)  # the bronchoscope camera, decoded off the GUI thread
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -103,6 +103,8 @@ class ConsoleModel:
         self.link.subscribe(k.camera, lambda key, payload: self._on_camera(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
+        if self.link.read_only:  # a replay: no robot to announce ourselves to, no heartbeats
+            return
         self.link.declare_token(k.master_alive(self.master_id))
         self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
         self._ticker.start()
@@ -223,7 +225,7 @@ class ConsoleModel:
 
     def _maybe_take_control(self) -> None:
         """Once per connection: ask for control if nobody holds it (config take_control_on_connect)."""
-        if self._asked_control or not self.connected or self.status is None:
+        if self._asked_control or not self.connected or self.status is None or self.link.read_only:
             return
         self._asked_control = True
         if self.cfg.take_control_on_connect and self.status.holder == "":
@@ -264,7 +266,11 @@ class ConsoleModel:
         return ordered[len(ordered) // 2]
 
     def permission(self, what: str) -> Permission:
-        """May the operator do `what` now? `what` is "jog", "move" or an ActionName value."""
+        """May the operator do `what` now? `what` is "jog", "move", "record" or an ActionName value."""
+        if self.link.read_only:
+            return Permission(False, self.link.read_only)
+        if what == "record":
+            return Permission(True)
         if what == p.ActionName.ESTOP.value:
             return Permission(True)  # always offered; delivery is reported if the link is down
         if not self.connected:
@@ -318,6 +324,10 @@ class ConsoleModel:
         elif isinstance(cmd, c.SetStepMode):
             self.step_mode = cmd.enabled
         elif isinstance(cmd, c.SetRecording):
+            perm = self.permission("record")
+            if cmd.enabled and not perm:
+                self.notice.emit(f"record: {perm.reason}", "warning")
+                return
             self.start_recording() if cmd.enabled else self.stop_recording()
         elif isinstance(cmd, c.RequestAction):
             if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
@@ -374,6 +384,8 @@ class ConsoleModel:
 
     def _publish(self, key: str, make) -> None:
         """Build a message around a fresh header and publish it, atomically with respect to order."""
+        if self.link.read_only:
+            return
         with self._send_lock:
             msg = make()
             payload = p.encode(msg)

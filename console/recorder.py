@@ -111,6 +111,32 @@ def compressed_image(frame: p.CameraFrame) -> CompressedImage:
                            CAMERA_FRAME_ID, frame.jpeg, "jpeg")
 
 
+def camera_frame(image: CompressedImage, seq: int) -> p.CameraFrame:
+    """The wire's CameraFrame back from a recorded image (replay). The recording keeps no frame number:
+    `seq` is the frame's place in the recording; the size is read from the JPEG itself."""
+    width, height = jpeg_size(image.data)
+    return p.CameraFrame(v=p.PROTOCOL_VERSION, seq=seq, stamp=image.timestamp.sec + image.timestamp.nsec * 1e-9,
+                         width=width, height=height, jpeg=image.data)
+
+
+def to_wire(msg: Any, seq: int) -> msgspec.Struct:
+    """A recorded message as it travelled on the wire: the camera's image is the one channel whose
+    recorded form differs (`seq`: the message's place in its channel)."""
+    return camera_frame(msg, seq) if isinstance(msg, CompressedImage) else msg
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's start-of-frame marker; (0, 0) if there is none."""
+    i = 2
+    while i + 9 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOFn: precision, height, width
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        i += 2 + length
+    return 0, 0
+
+
 _WHY = {
     errno.ENOSPC: "disk full",
     errno.EDQUOT: "disk quota exceeded",
@@ -287,6 +313,13 @@ def _publish_time(msg: Any, log_time: int) -> int:
     if stamp is None and hasattr(msg, "header"):
         stamp = msg.header.sent
     return int(stamp * 1e9) if isinstance(stamp, float) else log_time
+
+
+def from_metadata(kind: type, record: dict[str, str]) -> Any:
+    """A Struct back from a metadata record written by `add_metadata` (text stays text, the rest is JSON)."""
+    fields = {f.encode_name: f.type for f in msgspec.structs.fields(kind)}
+    values = {k: v if fields.get(k) is str else json.loads(v) for k, v in record.items()}
+    return msgspec.convert(values, kind)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -73,19 +73,77 @@ def _windows_touch_setup(window) -> None:
         user32.SetWindowFeedbackSetting(hwnd, feedback, 0, ctypes.sizeof(off), ctypes.byref(off))
 
 
-def build_window(model: ConsoleModel):
-    """The main window wired to `model`, with the poll timer that drives it."""
+def build_window(model: ConsoleModel, replay=None):
+    """The main window wired to `model`, with the poll timer that drives it (`replay`: the
+    ReplayLink of a replayed recording)."""
     from PySide6 import QtCore
 
     from ui.main_window import MainWindow
 
-    window = MainWindow(model, view_hz=VIEW_HZ)
+    window = MainWindow(model, view_hz=VIEW_HZ, replay=replay)
     timer = QtCore.QTimer(window)
     timer.setTimerType(QtCore.Qt.PreciseTimer)
     timer.timeout.connect(model.poll)
     timer.start(int(1000 / POLL_HZ))
     window.poll_timer = timer
     return window
+
+
+def _show(window, cfg: ConsoleConfig, fullscreen: bool) -> None:
+    w = cfg.window
+    window.resize(w["width"], w["height"])
+    if fullscreen or w["fullscreen"]:
+        window.showFullScreen()
+    else:
+        window.show()
+
+
+def run_replay(args: argparse.Namespace, link, settings: dict) -> int:
+    """`replay FILE`: the console on a recording (`link`: its ReplayLink), no robot. Headless, it plays
+    to the end and writes a screenshot and a summary to --out."""
+    cfg = ConsoleConfig.load(args.config, **settings)
+    model = None
+    try:
+        app = make_app(args.headless)
+        model = ConsoleModel(cfg, link, clock=link.clock.now, wall_clock=link.clock.now)
+        app.aboutToQuit.connect(model.close)
+        model.start()
+        link.set_speed(args.speed)
+        link.seek(args.start)
+        window = build_window(model, replay=link)
+        _show(window, cfg, args.fullscreen)
+        if not args.paused or args.headless:
+            link.play()
+        if args.headless:
+            return _replay_headless(window, model, link, args.out)
+        return app.exec()
+    finally:
+        if model is not None:
+            model.close()
+        else:
+            link.close()
+
+
+def _replay_headless(window, model: ConsoleModel, link, out) -> int:
+    import json
+    from pathlib import Path
+
+    from ui.tour import wait_until
+
+    out = Path(out or "replay-out")
+    out.mkdir(parents=True, exist_ok=True)
+    ended = wait_until(lambda: link.clock.at_end, link.clock.duration_s / link.clock.speed + 30)
+    wait_until(lambda: not model._inbox, 2.0)
+    window.grab().save(str(out / "replay-end.png"))
+    rec = link.recording
+    report = {"file": str(rec.path), "duration_s": round(rec.duration_s, 3), "messages": len(rec),
+              "cut_short": rec.truncated, "delivered": link.delivered, "reached_end": ended,
+              "positions": {n: round(a.measured, 4) for n, a in model.axes.items()},
+              "state": model.state, "refused_sends": link.refused}
+    (out / "replay.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report))
+    window.close()
+    return 0 if ended else 1
 
 
 def run(args: argparse.Namespace) -> int:
@@ -110,12 +168,7 @@ def run(args: argparse.Namespace) -> int:
                 _windows_touch_setup(window)
             except (OSError, AttributeError) as exc:  # a nicety: never a reason not to start
                 log.warning("Windows touch settings not applied: %s", exc)
-        w = cfg.window
-        window.resize(w["width"], w["height"])
-        if args.fullscreen or w["fullscreen"]:
-            window.showFullScreen()
-        else:
-            window.show()
+        _show(window, cfg, args.fullscreen)
         if args.headless:
             from ui.tour import run_scenario
 

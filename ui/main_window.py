@@ -144,10 +144,14 @@ class TipRow(_Readout):
 
 
 class MainWindow(QtWidgets.QMainWindow):
-    def __init__(self, model: ConsoleModel, view_hz: float = 30.0):
+    def __init__(self, model: ConsoleModel, view_hz: float = 30.0, replay=None):
+        """`replay`: the ReplayLink when the console replays a recording (a transport bar takes the
+        ROBOT panel's place)."""
         super().__init__()
         self.model = model
-        self.setWindowTitle(f"BronchoConsole — robot {model.cfg.robot_id}")
+        self.replay = replay
+        self.setWindowTitle(f"BronchoConsole — robot {model.cfg.robot_id}" if replay is None else
+                            f"BronchoConsole — REPLAY {replay.recording.path.name} (robot {model.cfg.robot_id})")
         central = QtWidgets.QWidget(objectName="central")
         self.setCentralWidget(central)
         root = QtWidgets.QVBoxLayout(central)
@@ -169,7 +173,14 @@ class MainWindow(QtWidgets.QMainWindow):
         self.plots_view = PlotsView(model)  # redraws itself on its own timer while shown
         self.left_views.addWidget(self.plots_view)
         left.addWidget(self.left_views, 1)
-        left.addWidget(self._build_robot_controls())
+        self.robot_panel = self._build_robot_controls()
+        left.addWidget(self.robot_panel)
+        if replay is not None:
+            from ui.replay_bar import TransportBar
+
+            self.robot_panel.hide()
+            self.transport = TransportBar(replay, view_hz)
+            left.addWidget(self.transport)
         body.addLayout(left, 11)
         body.addWidget(self._build_jog_pad(), 9)
         root.addLayout(body, 1)
@@ -337,7 +348,11 @@ class MainWindow(QtWidgets.QMainWindow):
     def refresh(self) -> None:
         m = self.model
         state = m.state
-        if m.connected:
+        if self.replay is not None:
+            self.link_label.setText(f"▶ REPLAY {m.cfg.robot_id}" if m.connected else
+                                    f"▶ REPLAY {m.cfg.robot_id} (no telemetry here)")
+            _restyle(self.link_label, level="warn")
+        elif m.connected:
             self.link_label.setText(f"● {m.cfg.robot_id} connected")
             _restyle(self.link_label, level="ok")
         else:
@@ -347,6 +362,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.state_badge.setText(state.replace("_", " "))
         _restyle(self.state_badge, level=_STATE_LEVEL.get(state, "off"))
         self.reason.setText(m.status.reason.capitalize() if (m.status and m.connected)
+                            else "No telemetry at this moment of the recording" if self.replay is not None
                             else f"Connecting to {m.cfg.connect}…")
         if m.has_control:
             self.control_label.setText("Control: you")
@@ -360,6 +376,9 @@ class MainWindow(QtWidgets.QMainWindow):
         rtt = m.round_trip_ms
         self.latency_label.setText("Round trip —" if rtt is None or not m.connected else f"Round trip {rtt:.1f} ms")
         _restyle(self.estop, latched=(state == "ESTOP"))
+        if m.link.read_only:  # a replay: there is no robot to stop
+            self.estop.setEnabled(False)
+            self.estop.setToolTip(m.link.read_only)
 
         for row in self.axis_rows.values():
             row.show(m)
@@ -374,9 +393,10 @@ class MainWindow(QtWidgets.QMainWindow):
         for action, b in self.action_buttons.items():
             perm = m.permission(action.value)
             b.setEnabled(bool(perm))
+            b.setToolTip("" if perm else perm.reason)
         self.action_buttons[ActionName.TAKE_CONTROL].setText(
             "Release control" if m.has_control else "Take control")
-        self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected)
+        self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected and not m.link.read_only)
         self.speed_buttons[m.speed_preset].setChecked(True)
 
     def _show_recording(self) -> None:
@@ -395,7 +415,9 @@ class MainWindow(QtWidgets.QMainWindow):
             text = "● Record"
         if b.text() != text:
             b.setText(text)
-        b.setToolTip(tip)
+        record = self.model.permission("record")
+        b.setEnabled(bool(record))
+        b.setToolTip(tip if record else f"record: {record.reason}")
         if b.isChecked() != self.model.recording:
             b.setChecked(self.model.recording)
         _restyle(b, level=level)

@@ -136,8 +136,7 @@ class Recording:
         except Exception as exc:  # a torn or garbled end: what came before it plays
             error = f"{type(exc).__name__}: {exc}" if str(exc) else f"torn {type(exc).__name__}"
         if not rows:
-            why = f" (cut short before its first complete chunk: {error})" if error else ""
-            raise RecordingError(f"{path.name} holds no messages{why}")
+            raise RecordingError(f"{path.name} holds no complete message" + (f" ({error})" if error else ""))
         table = np.array(rows, dtype=np.int64)
         order = np.argsort(table[:, 0], kind="stable")  # writer order is log order up to thread races
         table = table[order]
@@ -227,6 +226,12 @@ class Recording:
         if len(self._cache) > _CHUNK_CACHE:
             self._cache.popitem(last=False)
         return data
+
+    def __enter__(self) -> "Recording":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def close(self) -> None:
         with self._lock:
@@ -447,6 +452,7 @@ class ReplayLink(Link):
         times = self.recording.times
         cursor = 0  # the next message to deliver
         timeout: float | None = None
+        was_playing = False
         while True:
             with self._cond:
                 if not (self._closed or self._calls or self._seek_to is not None):
@@ -460,13 +466,15 @@ class ReplayLink(Link):
             if seek is not None:
                 self._deliver_context(seek)
                 cursor = int(np.searchsorted(times, seek, side="right"))
-            # Everything up to the clock (paused, it stands still: nothing new).
-            upto = max(cursor, int(np.searchsorted(times, self.clock.position_ns(), side="right")))
-            for i in range(cursor, upto):
-                self._deliver(i)
-            cursor = upto
+            playing = self.clock.playing
+            if playing or was_playing:  # everything up to the clock (and up to where it paused or ended)
+                upto = max(cursor, int(np.searchsorted(times, self.clock.position_ns(), side="right")))
+                for i in range(cursor, upto):
+                    self._deliver(i)
+                cursor = upto
+            was_playing = playing
             timeout = None
-            if self.clock.playing and cursor < len(times):
+            if playing and cursor < len(times):
                 wait_ns = (int(times[cursor]) - self.clock.position_ns()) / self.clock.speed
                 timeout = min(0.05, max(0.001, wait_ns / 1e9))
 

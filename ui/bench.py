@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import json
+import math
 import os
 import socket
 import subprocess
@@ -226,6 +227,68 @@ def _plots_redraw(seconds: float = 30.0, hz: float = 250.0, frames: int = 60) ->
     return {"plots_redraw": {"samples_per_curve": n, "curves": 3 * len(p.AXES), "ring_mib": round(history.nbytes / 2**20, 2),
                              "set_data": _stats(set_ms), "paint": _stats(paint_ms),
                              "frame_budget_ms_at_30_hz": round(1000 / 30, 1)}}
+
+
+def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: int = 400) -> int:
+    """A recording of a full-rate session that never ran, written as fast as the disk takes it:
+    200 Hz joints (axial 300 ± 200 mm over a 20 s period, the other axes in step), 50 Hz heartbeats,
+    jogs and tip, 30 fps camera (a pool of noisy JPEGs), 10 Hz status. The recorder's clock is the
+    session's, so log times are `start` + t. Returns the messages written."""
+    import cv2
+
+    from console.recorder import OperatorEvent, Recorder
+
+    rng = np.random.default_rng(1)
+    y, x = np.mgrid[0:image_side, 0:image_side] * (400 / image_side)
+    smooth = np.stack([x * 0.3 + 50, y * 0.3 + 40, (x + y) * 0.15 + 60], -1)
+
+    def jpeg(k: int) -> bytes:  # about the simulator's frames: ~7 kB at 400 × 400
+        image = cv2.GaussianBlur((smooth + 10 * k + rng.normal(0, 5, smooth.shape)).clip(0, 255).astype(np.uint8),
+                                 (5, 5), 0)
+        return cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+    frames = [jpeg(k) for k in range(8)]
+    t_ns = [int(start * 1e9)]
+    rec = Recorder(path, {"software": "synthetic", "robot_id": "synthetic", "master_id": "synthetic-console"},
+                   queue_bytes=1 << 40, clock=lambda: t_ns[0])
+    axes_info = [p.AxisInfo(a, "mm", -1000.0, 1000.0, 100.0, 400.0, 0.001, 0.0) for a in p.AXES]
+    rec.record("/info", p.RobotInfo(v=1, robot_id="synthetic", software="synthetic", axes=axes_info,
+                                    telemetry_hz=200.0, watchdog_ms=100.0, max_validity_ms=150.0,
+                                    coil_turns_at_max=6.5, capabilities=[]))
+    rec.record("/console/event", OperatorEvent("command", "JogPress", {"axis": "axial", "direction": 1}))
+    queued, seq = 2, 0
+    for k in range(int(seconds * 200)):  # one 5 ms slot: joints, and every so often the rest
+        t = k / 200
+        t_ns[0] = int((start + t) * 1e9)
+        x = 300 + 200 * math.sin(2 * math.pi * t / 20)
+        axes = [p.AxisState(a, x + i + 0.01, x + i, 1.0, False, False) for i, a in enumerate(p.AXES)]
+        msgs = [("/state/joints", p.JointState(v=1, seq=k, stamp=start + t, axes=axes, echo_master="",
+                                               echo_seq=-1, coil_turns=0.0))]
+        if k % 4 == 0:
+            seq += 1
+            header = p.Header("synthetic-console", 1, seq, start + t, 150.0)
+            msgs += [("/cmd/heartbeat", p.Heartbeat(v=1, header=header)),
+                     ("/cmd/jog", p.Jog(v=1, header=header, velocity={"axial": 10.0})),
+                     ("/state/tip", p.TipState(v=1, seq=k, stamp=start + t, position=[0.0, 0.0, x],
+                                               direction=[0.0, 0.0, 1.0], bend=0.0, contact_force=[0.0] * 3,
+                                               force=0.0, deflection=0.0, solve_ms=1.0))]
+        if k % 20 == 0:
+            msgs.append(("/state/status", p.Status(v=1, seq=k, stamp=start + t, state="MOVING", homed=True,
+                                                   holder="synthetic-console", reason="jogging", faults=[],
+                                                   last_refusal=None, rejected={}, loop_period_p99_us=1000.0)))
+        if k % 20 in (0, 7, 13):  # 30 fps
+            jpeg = frames[(k // 7) % len(frames)]
+            msgs.append(("/state/camera", p.CameraFrame(v=1, seq=k, stamp=start + t, width=image_side,
+                                                        height=image_side, jpeg=jpeg)))
+        for topic, msg in msgs:
+            rec.record(topic, msg, 200)
+        queued += len(msgs)
+        if k % 200 == 0:
+            while rec.written + rec.errors < queued - 5000 and rec.state == "recording":  # bound what waits in memory
+                time.sleep(0.005)
+    rec.close(timeout=60)
+    if rec.state != "stopped":
+        raise RuntimeError(f"synthetic recording failed: {rec.message}")
+    return rec.written
 
 
 _IDLE_CONSOLE = """

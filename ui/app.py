@@ -128,12 +128,13 @@ def _replay_headless(window, model: ConsoleModel, link, out) -> int:
     import json
     from pathlib import Path
 
-    from ui.tour import wait_until
+    from ui.tour import pump, wait_until
 
     out = Path(out or "replay-out")
     out.mkdir(parents=True, exist_ok=True)
     ended = wait_until(lambda: link.clock.at_end, link.clock.duration_s / link.clock.speed + 30)
     wait_until(lambda: not model._inbox, 2.0)
+    pump(100)  # the views' timers show the end
     window.grab().save(str(out / "replay-end.png"))
     rec = link.recording
     report = {"file": str(rec.path), "duration_s": round(rec.duration_s, 3), "messages": len(rec),

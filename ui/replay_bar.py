@@ -44,8 +44,10 @@ class TransportBar(QtWidgets.QFrame):
         box = QtWidgets.QVBoxLayout(self)
         box.setContentsMargins(14, 10, 14, 14)
         box.setSpacing(8)
-        title = QtWidgets.QLabel(f"REPLAY — {replay.recording.path.name}", objectName="panelTitle")
+        title = QtWidgets.QLabel(f"REPLAY — {replay.recording.path.name} — no robot: jogging and robot actions are off",
+                                 objectName="panelTitle")
         title.setToolTip(str(replay.recording.path))
+        title.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Preferred)  # a long name is cut
         box.addWidget(title)
 
         row = QtWidgets.QHBoxLayout()
@@ -69,15 +71,12 @@ class TransportBar(QtWidgets.QFrame):
         self.speed_buttons: dict[float, QtWidgets.QPushButton] = {}
         for speed in SPEEDS:
             b = QtWidgets.QPushButton(f"{speed:g}×", objectName="preset", checkable=True)
-            b.setMinimumWidth(64)
             b.setFocusPolicy(QtCore.Qt.NoFocus)
             b.clicked.connect(lambda _=False, s=speed: self.replay.set_speed(s))
             self.speed_group.addButton(b)
             self.speed_buttons[speed] = b
             speeds.addWidget(b)
         speeds.addStretch(1)
-        self.no_robot = QtWidgets.QLabel("no robot: jogging and robot actions are off", objectName="reason")
-        speeds.addWidget(self.no_robot)
         box.addLayout(speeds)
 
         self._timer = QtCore.QTimer(self, interval=int(1000 / view_hz))

@@ -1,0 +1,120 @@
+"""The window replaying a recording (offscreen), its transport bar driven by simulated touch."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+from PySide6 import QtCore
+from PySide6.QtTest import QTest
+
+from console.protocol import ActionName
+from console.replay import NO_ROBOT
+from tests.unit.test_replay import START, replay_model
+from ui.app import build_window, make_app
+from ui.bench import synthetic_recording
+from ui.replay_bar import clock_text
+from ui.tour import Touch, pump, wait_until
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay-ui") / "twenty.mcap"
+    synthetic_recording(path, 20.0, start=START)
+    return path
+
+
+@pytest.fixture
+def replay_window(recording, qapp):
+    make_app(headless=True)
+    link, model = replay_model(recording)
+    win = build_window(model, replay=link)
+    win.resize(1280, 800)
+    win.show()
+    link.seek(0.0)
+    try:
+        yield win
+    finally:
+        win.close()
+        model.close()
+
+
+def wait(cond, timeout_s=5.0):
+    assert wait_until(cond, timeout_s), "timed out"
+
+
+def touch_at(win, widget, fraction: float) -> None:
+    """One finger down and up on `widget` at `fraction` of its width."""
+    device = QTest.createTouchDevice()
+    point = widget.mapTo(win, QtCore.QPoint(int(widget.width() * fraction), widget.height() // 2))
+    QTest.touchEvent(win, device).press(0, point, win).commit()
+    pump(40)
+    QTest.touchEvent(win, device).release(0, point, win).commit()
+
+
+def test_replay_window_says_replay_and_refuses_the_robot(replay_window):
+    win, m = replay_window, replay_window.model
+    assert "REPLAY twenty.mcap" in win.windowTitle()
+    wait(lambda: m.connected and win.link_label.text().startswith("▶ REPLAY"))
+    pump(100)
+    assert win.transport.isVisible() and not win.robot_panel.isVisible(), "the transport bar in the ROBOT panel's place"
+    for b in win.jog_buttons.values():
+        assert not b.isEnabled() and b.toolTip().endswith(f"— {NO_ROBOT}")
+    for action, b in win.action_buttons.items():
+        assert not b.isEnabled() and (action is ActionName.TAKE_CONTROL or b.toolTip() == NO_ROBOT)
+    assert not win.estop.isEnabled() and win.estop.toolTip() == NO_ROBOT
+    assert not win.record_button.isEnabled() and win.record_button.toolTip() == f"record: {NO_ROBOT}"
+    hint = win.minimumSizeHint()
+    assert hint.width() <= 1280 and hint.height() <= 800, hint
+
+
+def test_transport_bar_by_touch(replay_window):
+    win, m, bar = replay_window, replay_window.model, replay_window.transport
+    link = bar.replay
+    touch = Touch(win)
+    assert bar.play_button.text() == "▶ Play" and bar.speed_buttons[1.0].isChecked()
+    touch.tap(bar.speed_buttons[4.0])
+    assert link.clock.speed == 4.0
+    touch.tap(bar.play_button)
+    wait(lambda: link.clock.elapsed_s > 2.0)
+    assert bar.play_button.text() == "❚❚ Pause"
+    touch.tap(bar.play_button)
+    assert not link.clock.playing
+    paused_at = link.clock.elapsed_s
+    pump(300)
+    assert link.clock.elapsed_s == paused_at
+    wait(lambda: m.joints is not None and m.joints.stamp >= START + paused_at - 0.01)
+    pump(100)
+    assert bar.time_label.text() == f"{clock_text(paused_at)} / 00:20.0"
+
+    touch_at(win, bar.slider, 0.75)  # jumps there, as a finger expects
+    assert link.clock.elapsed_s == pytest.approx(15.0, abs=0.8)
+    target = link.clock.elapsed_s
+    wait(lambda: m.joints.stamp >= START + target - 0.01)
+    assert m.joints.stamp <= START + target + 1e-6 and not link.clock.playing
+    assert bar.slider.value() == round(target * 10)
+
+    touch.tap(bar.speed_buttons[0.25])
+    touch.tap(bar.play_button)
+    pump(400)
+    assert link.clock.playing and link.clock.speed == 0.25
+    assert target < link.clock.elapsed_s < target + 0.4, "a quarter of real time"
+    link.set_speed(4.0)
+    wait(lambda: link.clock.at_end, 10)
+    pump(100)
+    assert bar.play_button.text() == "↺ Again" and bar.time_label.text() == "00:20.0 / 00:20.0"
+    touch.tap(bar.play_button)
+    assert link.clock.playing and link.clock.elapsed_s < 1.0, "again from the start"
+
+
+def test_replay_command_headless_plays_to_the_end(recording, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "console.cli", "replay", str(recording), "--headless", "--speed", "4",
+                          "--start", "12", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, QT_QPA_PLATFORM="offscreen"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads((tmp_path / "replay.json").read_text())
+    assert report["reached_end"] and report["refused_sends"] == 0 and (tmp_path / "replay-end.png").stat().st_size
+    # the synthetic session's last sample: axial 300 + 200 sin(2π · 19.995 / 20)
+    assert report["positions"]["axial"] == pytest.approx(300 + 200 * math.sin(2 * math.pi * 19.995 / 20), abs=1e-6)

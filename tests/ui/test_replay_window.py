@@ -117,4 +117,4 @@ def test_replay_command_headless_plays_to_the_end(recording, tmp_path):
     report = json.loads((tmp_path / "replay.json").read_text())
     assert report["reached_end"] and report["refused_sends"] == 0 and (tmp_path / "replay-end.png").stat().st_size
     # the synthetic session's last sample: axial 300 + 200 sin(2π · 19.995 / 20)
-    assert report["positions"]["axial"] == pytest.approx(300 + 200 * math.sin(2 * math.pi * 19.995 / 20), abs=1e-6)
+    assert report["positions"]["axial"] == pytest.approx(300 + 200 * math.sin(2 * math.pi * 19.995 / 20), abs=1e-4)  # rounded in the report

@@ -207,8 +207,7 @@ class Recording:
 
     def data(self, i: int) -> bytes:
         """The recorded bytes (JSON) of message i."""
-        off, n = int(self.offset[i]), int(self.length[i])
-        k = int(self.chunk[i])
+        off, n, k = self.offset.item(i), self.length.item(i), self.chunk.item(i)
         with self._lock:
             if k < 0:
                 self._file.seek(off)
@@ -372,8 +371,7 @@ class ReplayLink(Link):
         self.delivered = 0  # messages handed to subscribers
         self.undecodable = 0  # recorded messages that did not decode as their channel's Struct
         self._subs: list[tuple[zenoh.KeyExpr, DataCallback]] = []
-        self._routes: dict[int, list[DataCallback]] | None = None  # channel id -> callbacks
-        self._decoders: dict[type, msgspec.json.Decoder] = {}
+        self._routes: dict | None = None  # see _routes_now
         self._calls: deque[Callable[[], None]] = deque()
         self._seek_to: int | None = None
         self._cond = threading.Condition()
@@ -429,7 +427,7 @@ class ReplayLink(Link):
     def seek(self, seconds: float) -> None:
         """Go to `seconds` from the recording's start: the state there (and the plots' 30 s before it)
         is delivered at once; playing goes on from there if it was playing."""
-        t = self.clock.seek(self.recording.start_ns + int(seconds * 1e9))
+        t = self.clock.seek(self.recording.start_ns + round(seconds * 1e9))
         with self._cond:
             self._seek_to = t
             self._cond.notify()
@@ -469,8 +467,7 @@ class ReplayLink(Link):
             playing = self.clock.playing
             if playing or was_playing:  # everything up to the clock (and up to where it paused or ended)
                 upto = max(cursor, int(np.searchsorted(times, self.clock.position_ns(), side="right")))
-                for i in range(cursor, upto):
-                    self._deliver(i)
+                self._deliver(np.arange(cursor, upto))
                 cursor = upto
             was_playing = playing
             timeout = None
@@ -478,21 +475,23 @@ class ReplayLink(Link):
                 wait_ns = (int(times[cursor]) - self.clock.position_ns()) / self.clock.speed
                 timeout = min(0.05, max(0.001, wait_ns / 1e9))
 
-    def _routes_now(self) -> dict[int, list[DataCallback]]:
+    def _routes_now(self) -> dict[int, tuple[str, msgspec.json.Decoder, list[DataCallback]]]:
+        """Channel id -> (wire key, its Struct's decoder, the callbacks subscribed to that key)."""
         with self._cond:
             if self._routes is None:
-                routes: dict[int, list[DataCallback]] = {}
+                routes = {}
                 for cid, topic in self.recording.topics.items():
-                    key = zenoh.KeyExpr(self.keys.prefix + topic)
-                    found = [cb for sub, cb in self._subs if sub.intersects(key)]
+                    key = self.keys.prefix + topic
+                    found = [cb for sub, cb in self._subs if sub.intersects(zenoh.KeyExpr(key))]
                     if found and topic in CHANNELS:
-                        routes[cid] = found
+                        routes[cid] = (key, msgspec.json.Decoder(CHANNELS[topic]), found)
                 self._routes = routes
             return self._routes
 
     def _deliver_context(self, t: int) -> None:
         """What a console that had been running would hold at `t`: each subscribed channel's newest
-        message at or before it (the last 30 s of joint telemetry), in log order."""
+        message at or before it (the last 30 s of joint telemetry), in log order. A newer seek cuts
+        it short (a finger dragging the slider)."""
         rec = self.recording
         picked: list[np.ndarray] = []
         for cid in self._routes_now():
@@ -505,30 +504,28 @@ class ReplayLink(Link):
             j = int(np.searchsorted(stamps, t - int(back * 1e9), side="left")) if back else k - 1
             picked.append(where[j:k])
         if picked:
-            for i in np.sort(np.concatenate(picked)):
-                self._deliver(int(i))
+            self._deliver(np.sort(np.concatenate(picked)), lambda: self._seek_to is not None)
 
-    def _deliver(self, i: int) -> None:
-        rec = self.recording
-        cid = int(rec.channel[i])
-        callbacks = self._routes_now().get(cid)
-        if not callbacks:
-            return
-        topic = rec.topics[cid]
-        kind = CHANNELS[topic]
-        decoder = self._decoders.get(kind)
-        if decoder is None:
-            decoder = self._decoders[kind] = msgspec.json.Decoder(kind)
-        try:
-            msg = to_wire(decoder.decode(rec.data(i)), int(rec.ordinal[i]))
-        except (msgspec.MsgspecError, ValueError) as exc:
-            self.undecodable += 1
-            log.warning("recorded %s message %d not replayed: %s", topic, i, exc)
-            return
-        key, payload = self.keys.prefix + topic, p.encode(msg)
-        for cb in callbacks:
-            cb(key, payload)
-        self.delivered += 1
+    def _deliver(self, indices: np.ndarray, abort: Callable[[], bool] | None = None) -> None:
+        """Messages `indices` (log order) to their subscribers: recorded JSON → Struct → wire bytes."""
+        rec, routes = self.recording, self._routes_now()
+        channels, ordinals = rec.channel[indices].tolist(), rec.ordinal[indices].tolist()
+        for n, (i, cid, ordinal) in enumerate(zip(indices.tolist(), channels, ordinals)):
+            if abort is not None and n % 256 == 255 and abort():
+                return
+            route = routes.get(cid)
+            if route is None:
+                continue
+            key, decoder, callbacks = route
+            try:
+                payload = p.encode(to_wire(decoder.decode(rec.data(i)), ordinal))
+            except (msgspec.MsgspecError, ValueError) as exc:
+                self.undecodable += 1
+                log.warning("recorded %s message %d not replayed: %s", rec.topics[cid], i, exc)
+                continue
+            for cb in callbacks:
+                cb(key, payload)
+            self.delivered += 1
 
 
 def open_replay(path: str | Path, monotonic: Callable[[], float] = time.monotonic) -> tuple[ReplayLink, dict]:

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -291,6 +292,174 @@ def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: 
     return rec.written
 
 
+def _thread_cpu_s(native_id: int) -> float | None:
+    """CPU seconds one thread of this process has used (Linux /proc); None where that is not there."""
+    try:
+        fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: int = 3) -> dict:
+    """A console model (no window) on the simulator's full-rate streams, holding a rotation jog:
+    phases of `seconds` alternately not recording and recording. Per condition: the console's CPU,
+    what was written, and every command → echo round trip (jog refreshes and heartbeats, 100/s)."""
+    import tempfile
+    from collections import deque
+
+    from console import commands as c
+    from console.config import ConsoleConfig
+    from console.link import ZenohLink
+    from console.model import ConsoleModel
+
+    model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint))
+    model.start()
+
+    def poll_until(cond, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            model.poll()  # as the GUI's 60 Hz timer does
+            if cond():
+                return True
+            time.sleep(1 / 60)
+        return cond()
+
+    phases: dict[str, dict] = {name: {"wall_s": 0.0, "cpu_s": 0.0, "latency_s": [], "writer_cpu_s": 0.0,
+                                      "messages": 0, "bytes": 0, "dropped": 0} for name in ("off", "on")}
+    try:
+        if not poll_until(lambda: model.has_control, 10):
+            raise RuntimeError("bench console got no control of the simulator")
+        for action, ok in ((p.ActionName.ENABLE, lambda: model.state == "READY"),
+                           (p.ActionName.HOME, lambda: model.status.homed and model.state == "READY")):
+            model.submit(c.RequestAction(action))
+            poll_until(ok, 10)
+        model.submit(c.SetSpeed("fine"))
+        model.latency_ms = deque(maxlen=1_000_000)  # every sample, not the status strip's last 100
+        model.submit(c.JogPress("rotation", 1))
+        poll_until(lambda: False, 2.0)  # warm-up, not counted
+        model.submit(c.JogRelease("rotation", 1))
+        with tempfile.TemporaryDirectory() as folder:
+            for k in range(2 * cycles):
+                name, direction = ("on", 1) if k % 2 else ("off", -1)  # back and forth: stays in its stroke
+                rec = model.start_recording(Path(folder) / f"bench-{k}.mcap") if name == "on" else None
+                model.submit(c.JogPress("rotation", direction))
+                poll_until(lambda: False, 0.3)  # settle into the phase
+                model.latency_ms.clear()
+                writer = rec._thread.native_id if rec else None  # the recorder's writer thread
+                w0, c0, t0 = time.perf_counter(), time.process_time(), _thread_cpu_s(writer) if writer else 0.0
+                written0 = rec.written if rec else 0
+                poll_until(lambda: False, seconds)
+                wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+                ph = phases[name]
+                ph["latency_s"] += [ms / 1e3 for ms in model.latency_ms]
+                ph["wall_s"] += wall
+                ph["cpu_s"] += cpu
+                if rec:
+                    t1 = _thread_cpu_s(writer)
+                    ph["writer_cpu_s"] += (t1 - t0) if (t0 is not None and t1 is not None) else float("nan")
+                    ph["messages"] += rec.written - written0
+                model.submit(c.JogRelease("rotation", direction))
+                if rec:
+                    model.stop_recording()
+                    ph["bytes"] += rec.path.stat().st_size
+                    ph["dropped"] += rec.dropped
+    finally:
+        model.close()
+
+    def figures(name: str) -> dict:
+        ph = phases[name]
+        out = {"seconds": round(ph["wall_s"], 1), "console_cpu_fraction_of_one_core": round(ph["cpu_s"] / ph["wall_s"], 4),
+               "command_to_echo": _stats(ph["latency_s"])}
+        if name == "on":
+            out.update({"messages_per_s": round(ph["messages"] / ph["wall_s"], 1),
+                        "kB_per_s_on_disk": round(ph["bytes"] / ph["wall_s"] / 1e3, 1),
+                        "writer_thread_cpu_fraction": round(ph["writer_cpu_s"] / ph["wall_s"], 4),
+                        "dropped": ph["dropped"]})
+        return out
+    off, on = figures("off"), figures("on")
+    return {"recording_cost": {
+        "not_recording": off, "recording": on,
+        "cpu_added_fraction_of_one_core": round(on["console_cpu_fraction_of_one_core"]
+                                                - off["console_cpu_fraction_of_one_core"], 4),
+        "p99_ratio_recording_over_not": round(on["command_to_echo"]["p99_ms"] / off["command_to_echo"]["p99_ms"], 2),
+        "phases": f"{2 * cycles} × {seconds:g} s alternating, rotation jog held at Fine"}}
+
+
+def _recorder_capacity(seconds: float = 60.0) -> dict:
+    """The recorder flat out: a synthetic full-rate session of `seconds` written as fast as it goes
+    (producer and writer thread in this process, sharing the GIL as in the console)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "capacity.mcap"
+        w0, c0 = time.perf_counter(), time.process_time()
+        n = synthetic_recording(path, seconds)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        size = path.stat().st_size
+    return {"recorder_capacity": {"session_seconds": seconds, "messages": n, "wall_s": round(wall, 2),
+                                  "messages_per_s": round(n / wall), "MB_per_s": round(size / wall / 1e6, 2),
+                                  "times_real_time": round(seconds / wall, 1), "cpu_s": round(cpu, 2)}}
+
+
+def _replay_figures(minutes: float = 10.0, seeks: int = 20) -> dict:
+    """A synthetic full-rate recording of `minutes`: opening (the index), seeking to random places
+    (until the console model shows the joint state there), and playing at 1× and 4× (CPU)."""
+    import tempfile
+
+    from console.config import ConsoleConfig
+    from console.model import ConsoleModel
+    from console.replay import open_replay
+
+    start = 1.7e9
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "ten-minutes.mcap"
+        synthetic_recording(path, minutes * 60, start=start)
+        size = path.stat().st_size
+        t0 = time.perf_counter()
+        link, settings = open_replay(path)
+        open_s = time.perf_counter() - t0
+        rec = link.recording
+        index_mb = sum(a.nbytes for a in (rec.times, rec.channel, rec.chunk, rec.offset, rec.length, rec.ordinal)) / 1e6
+        model = ConsoleModel(ConsoleConfig.load(**settings), link, clock=link.clock.now, wall_clock=link.clock.now)
+        model.start()
+        try:
+            rng = np.random.default_rng(7)
+            seek_s = []
+            for at in rng.uniform(0, minutes * 60 - 1, seeks):
+                want = int(at * 200)  # the synthetic session's joint sample at or before `at`
+                t0 = time.perf_counter()
+                link.seek(float(at))
+                while model.joints is None or model.joints.seq != want:
+                    model.poll()
+                    time.sleep(0.001)
+                    if time.perf_counter() - t0 > 10:
+                        raise RuntimeError(f"seek to {at:.1f} s not shown within 10 s")
+                seek_s.append(time.perf_counter() - t0)
+            playing = {}
+            link.seek(60.0)
+            while model.joints.seq != 60 * 200:  # the seek's own delivery is not counted as playing
+                model.poll()
+                time.sleep(0.001)
+            for speed in (1.0, 4.0):
+                link.set_speed(speed)
+                link.play()
+                delivered, w0, c0 = link.delivered, time.perf_counter(), time.process_time()
+                end = w0 + 3.0
+                while time.perf_counter() < end:
+                    model.poll()
+                    time.sleep(1 / 60)
+                wall = time.perf_counter() - w0
+                playing[f"{speed:g}x"] = {"cpu_fraction_of_one_core": round((time.process_time() - c0) / wall, 4),
+                                          "messages_delivered_per_s": round((link.delivered - delivered) / wall)}
+                link.pause()
+        finally:
+            model.close()
+    return {"replay": {"recording_minutes": minutes, "messages": len(rec), "file_MB": round(size / 1e6, 1),
+                       "open_and_index_s": round(open_s, 2), "index_MB": round(index_mb, 1),
+                       "seek_to_shown": _stats(seek_s), "playing": playing}}
+
+
 _IDLE_CONSOLE = """
 import sys, time, resource
 from PySide6 import QtCore
@@ -364,6 +533,9 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
         result.update(_in_subprocess("button_to_wire", endpoint, robot_id, 60))
         result.update(_in_subprocess("camera_to_screen", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("plots_redraw"))
+        result.update(_in_subprocess("recording_cost", endpoint, robot_id, 5.0))
+        result.update(_in_subprocess("recorder_capacity"))
+        result.update(_in_subprocess("replay_figures"))
         result["targets"] = {"round_trip_p99_ms": 5.0, "round_trip_over_floor": 25.0, "button_to_wire_ms": 16.0,
                              "idle_cpu_fraction": 0.15, "camera_to_screen_p99_ms": 100.0}
     finally:

@@ -56,7 +56,7 @@ def test_replay_reproduces_the_recorded_positions_tip_and_camera(session):
         moved = {}
         for frac in (0.3, 0.55, 0.8, 1.0, 0.1):
             link.seek(frac * duration)
-            t = start + int(frac * duration * 1e9)
+            t = start + round(frac * duration * 1e9)
             want = last_at(joints, t)
             wait_for(m, lambda: m.joints is not None and m.joints.seq == want["seq"], 5, f"joints at {frac:.0%}")
             assert msgspec.to_builtins(m.joints) == want
@@ -65,10 +65,10 @@ def test_replay_reproduces_the_recorded_positions_tip_and_camera(session):
             tip = last_at(tips, t)
             wait_for(m, lambda: m.tip is not None and m.tip.seq == tip["seq"], 2, "tip")
             assert m.tip.position == tip["position"] and m.tip.branch == tip["branch"]
-            frame = last_at(frames, t)
+            frame, seq = last_at(frames, t), sum(lt <= t for lt, _ in frames) - 1  # the frame's place
+            wait_for(m, lambda: m.video.latest is not None and m.video.latest.seq == seq, 2, "camera frame")
             stamp = frame["timestamp"]["sec"] + frame["timestamp"]["nsec"] * 1e-9
-            wait_for(m, lambda: m.video.latest is not None and m.video.latest.stamp == pytest.approx(stamp, abs=1e-6),
-                     2, "camera frame")
+            assert m.video.latest.stamp == pytest.approx(stamp, abs=1e-6)
             image = cv2.imdecode(np.frombuffer(base64.b64decode(frame["data"]), np.uint8), cv2.IMREAD_COLOR)
             assert np.array_equal(m.video.latest.image, image), "the very frame the operator saw"
             assert m.connected and m.permission("jog").reason == NO_ROBOT

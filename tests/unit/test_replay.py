@@ -118,17 +118,17 @@ def test_seek_shows_the_recorded_state_at_that_moment(recording):
         assert m.info.robot_id == "synthetic" and m.cfg.master_id == "synthetic-console"
         for seconds in (3.0, 31.7, 12.25, 44.9, 0.5):  # forwards and backwards
             link.seek(seconds)
-            t = int(START * 1e9) + int(seconds * 1e9)
+            t = int(START * 1e9) + round(seconds * 1e9)
             want = last_at(joints, t)
             wait_for(m, lambda: m.joints is not None and m.joints.seq == want["seq"], 5, f"joints at {seconds} s")
             assert m.connected and m.state == "MOVING"
             assert msgspec.to_builtins(m.joints) == want, "the joint state exactly as recorded"
             wait_for(m, lambda: m.tip.seq == last_at(tips, t)["seq"], 2, "tip")
             assert m.tip.position == last_at(tips, t)["position"]
-            frame = last_at(frames, t)
+            frame, seq = last_at(frames, t), sum(lt <= t for lt, _ in frames) - 1  # the frame's place
+            wait_for(m, lambda: m.video.latest is not None and m.video.latest.seq == seq, 2, "camera frame")
             stamp = frame["timestamp"]["sec"] + frame["timestamp"]["nsec"] * 1e-9
-            wait_for(m, lambda: m.video.latest is not None and m.video.latest.stamp == pytest.approx(stamp), 2,
-                     "camera frame")
+            assert m.video.latest.stamp == pytest.approx(stamp, abs=1e-6)
             expected = cv2.imdecode(np.frombuffer(base64.b64decode(frame["data"]), np.uint8), cv2.IMREAD_COLOR)
             assert np.array_equal(m.video.latest.image, expected)
             w = m.history.window("axial", 30.0)

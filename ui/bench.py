@@ -109,6 +109,18 @@ class _Peer:
         self.session.close()
 
 
+def _make_ready(model, wait) -> None:
+    """Control, enable, home; `wait(cond, timeout_s)` keeps the model polled meanwhile."""
+    from console import commands as c
+
+    if not wait(lambda: model.has_control, 10):
+        raise RuntimeError("bench console got no control of the simulator")
+    for action, ok in ((p.ActionName.ENABLE, lambda: model.state == "READY"),
+                       (p.ActionName.HOME, lambda: model.status.homed and model.state == "READY")):
+        model.submit(c.RequestAction(action))
+        wait(ok, 10)
+
+
 def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
     """Touch-press the Advance button of the real window; time until the jog arrives on the wire."""
     from console import commands as c
@@ -130,12 +142,7 @@ def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
     win = build_window(model)
     win.show()
     try:
-        if not wait_until(lambda: model.has_control, 10):
-            raise RuntimeError("bench console got no control of the simulator")
-        for action, ok in ((p.ActionName.ENABLE, lambda: model.state == "READY"),
-                           (p.ActionName.HOME, lambda: model.status.homed and model.state == "READY")):
-            model.submit(c.RequestAction(action))
-            wait_until(ok, 10)
+        _make_ready(model, wait_until)
         touch, button = Touch(win), win.jog_buttons[("axial", 1)]
         ui_samples, floor_samples = [], []
         for _ in range(presses):
@@ -328,12 +335,7 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
     phases: dict[str, dict] = {name: {"wall_s": 0.0, "cpu_s": 0.0, "latency_s": [], "writer_cpu_s": 0.0,
                                       "messages": 0, "bytes": 0, "dropped": 0} for name in ("off", "on")}
     try:
-        if not poll_until(lambda: model.has_control, 10):
-            raise RuntimeError("bench console got no control of the simulator")
-        for action, ok in ((p.ActionName.ENABLE, lambda: model.state == "READY"),
-                           (p.ActionName.HOME, lambda: model.status.homed and model.state == "READY")):
-            model.submit(c.RequestAction(action))
-            poll_until(ok, 10)
+        _make_ready(model, poll_until)
         model.submit(c.SetSpeed("fine"))
         model.latency_ms = deque(maxlen=1_000_000)  # every sample, not the status strip's last 100
         model.submit(c.JogPress("rotation", 1))

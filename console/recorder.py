@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
 import msgspec
+import msgspec.inspect
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -74,9 +75,9 @@ CHANNELS: dict[str, type] = {
     "/state/status": p.Status,  # controller state, faults, refusals
     "/state/tip": p.TipState,
     "/state/camera": CompressedImage,  # from p.CameraFrame
+    "/state/em": p.EmSample,  # the EM tracker's poses (tracker frame; NaN, as JSON null, where not "ok")
     "/info": p.RobotInfo,
     "/console/event": OperatorEvent,
-    # "/sensor/em": p.EmPose,  — the EM tracker's poses, once they are on the wire
 }
 SCHEMA_NAMES = {CompressedImage: "foxglove.CompressedImage", Time: "foxglove.Time"}
 CAMERA_FRAME_ID = "bronchoscope"
@@ -88,13 +89,16 @@ def topic_of(key: str, robot_id: str) -> str:
 
 
 def json_schema(kind: type) -> dict:
-    """JSON Schema of a Struct with its references inlined (our messages are not recursive)."""
+    """JSON Schema of a Struct with its references inlined (our messages are not recursive). A number
+    may be null: JSON has no NaN, and msgspec writes a non-finite float (an EM sensor's NaN pose) as null."""
     (root,), defs = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
 
     def inline(node):
         if isinstance(node, dict):
             if "$ref" in node:
                 return inline(defs[node["$ref"].rsplit("/", 1)[1]])
+            if node.get("type") == "number":
+                return {**node, "type": ["number", "null"]}
             return {k: inline(v) for k, v in node.items()}
         if isinstance(node, list):
             return [inline(v) for v in node]
@@ -117,6 +121,43 @@ def camera_frame(image: CompressedImage, seq: int) -> p.CameraFrame:
     width, height = jpeg_size(image.data)
     return p.CameraFrame(v=p.PROTOCOL_VERSION, seq=seq, stamp=image.timestamp.sec + image.timestamp.nsec * 1e-9,
                          width=width, height=height, jpeg=image.data)
+
+
+def from_json(data: bytes, decoder: msgspec.json.Decoder) -> Any:
+    """A recorded message back as its Struct (`decoder`: a json.Decoder of its channel's Struct).
+    JSON has no NaN: the recorder wrote non-finite floats as null, so a null where the Struct wants a
+    float reads back as NaN (a null where None is allowed stays None)."""
+    try:
+        return decoder.decode(data)
+    except msgspec.ValidationError:
+        kind = decoder.type
+        return msgspec.convert(_null_to_nan(msgspec.json.decode(data), msgspec.inspect.type_info(kind)), kind)
+
+
+def _null_to_nan(value: Any, info: msgspec.inspect.Type) -> Any:
+    mi = msgspec.inspect
+    if value is None:
+        floats = info.types if isinstance(info, mi.UnionType) else (info,)
+        if any(isinstance(t, mi.FloatType) for t in floats) and not any(isinstance(t, mi.NoneType) for t in floats):
+            return float("nan")
+        return None
+    if isinstance(info, mi.UnionType):  # e.g. Refusal | None: the member that fits the value's kind
+        for member in info.types:
+            if isinstance(member, (mi.StructType, mi.DictType)) and isinstance(value, dict) or \
+                    isinstance(member, (mi.ListType, mi.TupleType, mi.VarTupleType)) and isinstance(value, list):
+                return _null_to_nan(value, member)
+        return value
+    if isinstance(info, mi.StructType) and isinstance(value, dict):
+        for f in info.fields:
+            if f.encode_name in value:
+                value[f.encode_name] = _null_to_nan(value[f.encode_name], f.type)
+    elif isinstance(info, (mi.ListType, mi.VarTupleType)) and isinstance(value, list):
+        return [_null_to_nan(v, info.item_type) for v in value]
+    elif isinstance(info, mi.TupleType) and isinstance(value, list):
+        return [_null_to_nan(v, t) for v, t in zip(value, info.item_types)]
+    elif isinstance(info, mi.DictType) and isinstance(value, dict):
+        return {k: _null_to_nan(v, info.value_type) for k, v in value.items()}
+    return value
 
 
 def to_wire(msg: Any, seq: int) -> msgspec.Struct:

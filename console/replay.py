@@ -36,9 +36,10 @@ from mcap.records import Channel, Chunk, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from console import protocol as p
+from console.em import TRAIL_S
 from console.history import WINDOW_S
 from console.link import AliveCallback, DataCallback, Link, ReplyCallback
-from console.recorder import CHANNELS, from_metadata, to_wire
+from console.recorder import CHANNELS, from_json, from_metadata, to_wire
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +47,8 @@ NO_ROBOT = "replay: no robot"
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0)  # the transport bar's buttons; any speed in between is allowed
 MIN_SPEED, MAX_SPEED = SPEEDS[0], SPEEDS[-1]
 # How much of a topic's past a seek delivers before the new position: the plots' window of joint
-# telemetry; every other subscribed topic gets its newest message.
-CONTEXT_S = {"/state/joints": WINDOW_S}
+# telemetry, the map's EM trail; every other subscribed topic gets its newest message.
+CONTEXT_S = {"/state/joints": WINDOW_S, "/state/em": TRAIL_S}
 _CHUNK_CACHE = 24  # decompressed chunks kept (~128 KiB each; ~6 s of a full-rate recording)
 _MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -518,7 +519,7 @@ class ReplayLink(Link):
                 continue
             key, decoder, callbacks = route
             try:
-                payload = p.encode(to_wire(decoder.decode(rec.data(i)), ordinal))
+                payload = p.encode(to_wire(from_json(rec.data(i), decoder), ordinal))
             except (msgspec.MsgspecError, ValueError) as exc:
                 self.undecodable += 1
                 log.warning("recorded %s message %d not replayed: %s", rec.topics[cid], i, exc)

@@ -1,5 +1,6 @@
 """Replay of a real session: recorded from the real simulator over zenoh, then played back into a
-console model with no robot; what the model holds is compared with the file, read independently."""
+console model with no robot; what the model holds (joints, tip, camera, EM) is compared with the
+file, read independently."""
 
 import base64
 import json
@@ -47,7 +48,7 @@ def read(path):
 def test_replay_reproduces_the_recorded_positions_tip_and_camera(session):
     path, master, robot_id = session
     recorded = read(path)
-    joints, tips, frames = recorded["/state/joints"], recorded["/state/tip"], recorded["/state/camera"]
+    joints, tips, frames, ems = (recorded[t] for t in ("/state/joints", "/state/tip", "/state/camera", "/state/em"))
     link, m = replay_model(path)
     try:
         assert (m.cfg.master_id, m.cfg.robot_id) == (master, robot_id), "the console that recorded it"
@@ -71,6 +72,11 @@ def test_replay_reproduces_the_recorded_positions_tip_and_camera(session):
             assert m.video.latest.stamp == pytest.approx(stamp, abs=1e-6)
             image = cv2.imdecode(np.frombuffer(base64.b64decode(frame["data"]), np.uint8), cv2.IMREAD_COLOR)
             assert np.array_equal(m.video.latest.image, image), "the very frame the operator saw"
+            em = last_at(ems, t)  # the EM tracker's newest sample and the map's trail (60 s: all of it here)
+            wait_for(m, lambda: m.em.sample is not None and m.em.sample.seq == em["seq"], 2, "EM sample")
+            assert json.loads(msgspec.json.encode(m.em.sample)) == em, "NaN poses read back as NaN"
+            trail = [d["sensors"][0]["position"] for lt, d in ems if lt <= t and d["sensors"][0]["state"] == "ok"]
+            assert m.em.trail()[1].tolist() == trail
             assert m.connected and m.permission("jog").reason == NO_ROBOT
         assert moved[0.1] < moved[0.3] < moved[0.55], "the scope advanced during the first part"
 

@@ -285,3 +285,29 @@ def test_replay_command_errors_are_one_line_and_exit_2(tmp_path, recording):
         out = subprocess.run([sys.executable, "-m", "console.cli", *argv], cwd=ROOT, capture_output=True,
                              text=True, timeout=60)
         assert out.returncode == 2 and words in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_nan_poses_recorded_as_null_replay_as_nan(tmp_path):
+    """JSON has no NaN: an EM sensor's missing pose is null in the file, NaN again on the wire."""
+    nan = float("nan")
+    rec = Recorder(tmp_path / "em.mcap", {"robot_id": "r1"}, clock=iter(range(10**9, 10**10, 10**8)).__next__)
+    for i, state in enumerate(("ok", "missing", "ok")):
+        pose = ([1.0 * i, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0]) if state == "ok" else ([nan] * 3, [nan] * 4)
+        rec.record("/state/em", p.EmSample(v=1, seq=i, stamp=10.0 + i, sensors=[p.EmSensor("tip", state, *pose)]))
+    rec.record("/state/status", p.Status(v=1, seq=1, stamp=12.5, state="READY", homed=True, holder="", reason="",
+                                         faults=[], last_refusal=None, rejected={}, loop_period_p99_us=nan))
+    rec.close()
+    link, _ = open_replay(rec.path)
+    got = []
+    link.subscribe("tbr/r1/**", lambda key, payload: got.append(payload))
+    try:
+        link.play()
+        wait_for(None, lambda: len(got) == 4, 5, "four messages")
+    finally:
+        link.close()
+    em = [p.decode(p.EmSample, payload) for payload in got[:3]]
+    assert [s.sensors[0].position[0] for s in em[::2]] == [0.0, 2.0]
+    assert all(np.isnan(em[1].sensors[0].position + em[1].sensors[0].orientation))
+    status = p.decode(p.Status, got[3])
+    assert status.last_refusal is None and np.isnan(status.loop_period_p99_us), "None stays None, null floats are NaN"
+    assert link.undecodable == 0

@@ -240,7 +240,7 @@ def _plots_redraw(seconds: float = 30.0, hz: float = 250.0, frames: int = 60) ->
 def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: int = 400) -> int:
     """A recording of a full-rate session that never ran, written as fast as the disk takes it:
     200 Hz joints (axial 300 ± 200 mm over a 20 s period, the other axes in step), 50 Hz heartbeats,
-    jogs and tip, 30 fps camera (a pool of noisy JPEGs), 10 Hz status. The recorder's clock is the
+    jogs and tip, 40 Hz EM, 30 fps camera (a pool of noisy JPEGs), 10 Hz status. The recorder's clock is the
     session's, so log times are `start` + t. Returns the messages written."""
     import cv2
 
@@ -279,6 +279,10 @@ def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: 
                      ("/state/tip", p.TipState(v=1, seq=k, stamp=start + t, position=[0.0, 0.0, x],
                                                direction=[0.0, 0.0, 1.0], bend=0.0, contact_force=[0.0] * 3,
                                                force=0.0, deflection=0.0, solve_ms=1.0))]
+        if k % 5 == 0:
+            msgs.append(("/state/em", p.EmSample(v=1, seq=k // 5, stamp=start + t, sensors=[
+                p.EmSensor("tip", "ok", [0.0, 0.0, x], [1.0, 0.0, 0.0, 0.0]),
+                p.EmSensor("reference", "ok", [50.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])))
         if k % 20 == 0:
             msgs.append(("/state/status", p.Status(v=1, seq=k, stamp=start + t, state="MOVING", homed=True,
                                                    holder="synthetic-console", reason="jogging", faults=[],

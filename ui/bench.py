@@ -337,7 +337,8 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
         return cond()
 
     phases: dict[str, dict] = {name: {"wall_s": 0.0, "cpu_s": 0.0, "latency_s": [], "writer_cpu_s": 0.0,
-                                      "messages": 0, "bytes": 0, "dropped": 0} for name in ("off", "on")}
+                                      "messages": 0, "bytes": 0, "dropped": 0, "states": []}
+                               for name in ("off", "on")}
     try:
         _make_ready(model, poll_until)
         model.submit(c.SetSpeed("fine"))
@@ -348,6 +349,8 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
         with tempfile.TemporaryDirectory() as folder:
             for k in range(2 * cycles):
                 name, direction = ("on", 1) if k % 2 else ("off", -1)  # back and forth: stays in its stroke
+                if model.state not in ("READY", "MOVING"):  # a protective stop (a loaded machine): again
+                    _make_ready(model, poll_until)
                 rec = model.start_recording(Path(folder) / f"bench-{k}.mcap") if name == "on" else None
                 model.submit(c.JogPress("rotation", direction))
                 poll_until(lambda: False, 0.3)  # settle into the phase
@@ -355,9 +358,9 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
                 writer = rec._thread.native_id if rec else None  # the recorder's writer thread
                 w0, c0, t0 = time.perf_counter(), time.process_time(), _thread_cpu_s(writer) if writer else 0.0
                 written0 = rec.written if rec else 0
-                poll_until(lambda: False, seconds)
-                wall, cpu = time.perf_counter() - w0, time.process_time() - c0
                 ph = phases[name]
+                poll_until(lambda: ph["states"].append(model.state), seconds)  # (append: None, so never true)
+                wall, cpu = time.perf_counter() - w0, time.process_time() - c0
                 ph["latency_s"] += [ms / 1e3 for ms in model.latency_ms]
                 ph["wall_s"] += wall
                 ph["cpu_s"] += cpu
@@ -376,7 +379,8 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
     def figures(name: str) -> dict:
         ph = phases[name]
         out = {"seconds": round(ph["wall_s"], 1), "console_cpu_fraction_of_one_core": round(ph["cpu_s"] / ph["wall_s"], 4),
-               "command_to_echo": _stats(ph["latency_s"])}
+               "command_to_echo": _stats(ph["latency_s"]),
+               "moving_fraction": round(ph["states"].count("MOVING") / max(1, len(ph["states"])), 3)}
         if name == "on":
             out.update({"messages_per_s": round(ph["messages"] / ph["wall_s"], 1),
                         "kB_per_s_on_disk": round(ph["bytes"] / ph["wall_s"] / 1e3, 1),

@@ -166,6 +166,11 @@ def _replay(args: argparse.Namespace) -> int:
         print(f"bronchoconsole: cannot replay: {exc}", file=sys.stderr)
         return 2
     rec = link.recording
+    if not 0 <= args.start < rec.duration_s:
+        link.close()
+        print(f"bronchoconsole: --start {args.start:g} is outside the recording (0 to {rec.duration_s:.1f} s)",
+              file=sys.stderr)
+        return 2
     if rec.truncated:
         print(f"bronchoconsole: {args.file} was cut short ({rec.error or 'no summary'}): replaying its "
               f"{len(rec)} messages; `bronchoconsole recover` makes it whole", file=sys.stderr)

@@ -133,8 +133,7 @@ def _replay_headless(window, model: ConsoleModel, link, out) -> int:
     out = Path(out or "replay-out")
     out.mkdir(parents=True, exist_ok=True)
     ended = wait_until(lambda: link.clock.at_end, link.clock.duration_s / link.clock.speed + 30)
-    wait_until(lambda: not model._inbox, 2.0)
-    pump(100)  # the views' timers show the end
+    pump(300)  # the poll and view timers take in and show the end
     window.grab().save(str(out / "replay-end.png"))
     rec = link.recording
     report = {"file": str(rec.path), "duration_s": round(rec.duration_s, 3), "messages": len(rec),

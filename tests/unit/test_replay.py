@@ -281,6 +281,7 @@ def test_replay_command_errors_are_one_line_and_exit_2(tmp_path, recording):
     for argv, words in ((["replay", str(bad)], "is not an MCAP recording"),
                         (["replay", str(tmp_path / "missing.mcap")], "no such recording"),
                         (["replay", str(recording), "--speed", "8"], "speed '8' must be a number from 0.25 to 4"),
+                        (["replay", str(recording), "--start", "50"], "--start 50 is outside the recording (0 to 45.0 s)"),
                         (["replay", str(recording), "--out", str(tmp_path)], "--out needs --headless")):
         out = subprocess.run([sys.executable, "-m", "console.cli", *argv], cwd=ROOT, capture_output=True,
                              text=True, timeout=60)

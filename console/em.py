@@ -52,6 +52,8 @@ class EmTrack:
         self._arrivals[self.received % len(self._arrivals)] = arrival
         s = self.sensors.get(self.sensor_name)
         if s is not None and s.state == "ok":
+            if self._n and sample.stamp < self._t[(self._n - 1) % len(self._t)]:
+                self._n = 0  # time went back (a replay seeked): the trail starts over
             k = self._n % len(self._t)
             self._t[k] = sample.stamp
             self._xyz[k] = s.position

@@ -55,7 +55,7 @@ class Permission:
 
 
 class ConsoleModel:
-    def __init__(self, cfg: ConsoleConfig, link: Link, clock=time.monotonic):
+    def __init__(self, cfg: ConsoleConfig, link: Link, clock=time.monotonic, wall_clock=time.time):
         self.cfg = cfg
         self.link = link
         self.keys = p.Keys(cfg.robot_id)
@@ -72,7 +72,7 @@ class ConsoleModel:
         self.axes: dict[str, p.AxisState] = {}
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
-        self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
+        self.video = VideoFeed(wall_clock)  # the bronchoscope camera, decoded off the GUI thread
         self.airway = Airway.load(cfg.navigation["airway"] or None)  # the map's tree and the planner's graph
         self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
         self._em_health: tuple = ()
@@ -118,6 +118,8 @@ class ConsoleModel:
         self.link.subscribe(k.camera, lambda key, payload: self._on_camera(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
+        if self.link.read_only:  # a replay: no robot to announce ourselves to, no heartbeats
+            return
         self.link.declare_token(k.master_alive(self.master_id))
         self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
         self._ticker.start()
@@ -247,7 +249,7 @@ class ConsoleModel:
 
     def _maybe_take_control(self) -> None:
         """Once per connection: ask for control if nobody holds it (config take_control_on_connect)."""
-        if self._asked_control or not self.connected or self.status is None:
+        if self._asked_control or not self.connected or self.status is None or self.link.read_only:
             return
         self._asked_control = True
         if self.cfg.take_control_on_connect and self.status.holder == "":
@@ -288,7 +290,11 @@ class ConsoleModel:
         return ordered[len(ordered) // 2]
 
     def permission(self, what: str) -> Permission:
-        """May the operator do `what` now? `what` is "jog", "move" or an ActionName value."""
+        """May the operator do `what` now? `what` is "jog", "move", "record" or an ActionName value."""
+        if self.link.read_only:
+            return Permission(False, self.link.read_only)
+        if what == "record":
+            return Permission(True)
         if what == p.ActionName.ESTOP.value:
             return Permission(True)  # always offered; delivery is reported if the link is down
         if not self.connected:
@@ -342,6 +348,10 @@ class ConsoleModel:
         elif isinstance(cmd, c.SetStepMode):
             self.step_mode = cmd.enabled
         elif isinstance(cmd, c.SetRecording):
+            perm = self.permission("record")
+            if cmd.enabled and not perm:
+                self.notice.emit(f"record: {perm.reason}", "warning")
+                return
             self.start_recording() if cmd.enabled else self.stop_recording()
         elif isinstance(cmd, (c.RecordLandmark, c.RefineRegistration, c.ResetRegistration)):
             self._register(cmd)
@@ -470,6 +480,8 @@ class ConsoleModel:
 
     def _publish(self, key: str, make) -> None:
         """Build a message around a fresh header and publish it, atomically with respect to order."""
+        if self.link.read_only:
+            return
         with self._send_lock:
             msg = make()
             payload = p.encode(msg)

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
 import msgspec
+import msgspec.inspect
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -112,6 +113,69 @@ def compressed_image(frame: p.CameraFrame) -> CompressedImage:
     sec = int(frame.stamp)
     return CompressedImage(Time(sec, min(999_999_999, int((frame.stamp - sec) * 1e9))),
                            CAMERA_FRAME_ID, frame.jpeg, "jpeg")
+
+
+def camera_frame(image: CompressedImage, seq: int) -> p.CameraFrame:
+    """The wire's CameraFrame back from a recorded image (replay). The recording keeps no frame number:
+    `seq` is the frame's place in the recording; the size is read from the JPEG itself."""
+    width, height = jpeg_size(image.data)
+    return p.CameraFrame(v=p.PROTOCOL_VERSION, seq=seq, stamp=image.timestamp.sec + image.timestamp.nsec * 1e-9,
+                         width=width, height=height, jpeg=image.data)
+
+
+def from_json(data: bytes, decoder: msgspec.json.Decoder) -> Any:
+    """A recorded message back as its Struct (`decoder`: a json.Decoder of its channel's Struct).
+    JSON has no NaN: the recorder wrote non-finite floats as null, so a null where the Struct wants a
+    float reads back as NaN (a null where None is allowed stays None)."""
+    try:
+        return decoder.decode(data)
+    except msgspec.ValidationError:
+        kind = decoder.type
+        return msgspec.convert(_null_to_nan(msgspec.json.decode(data), msgspec.inspect.type_info(kind)), kind)
+
+
+def _null_to_nan(value: Any, info: msgspec.inspect.Type) -> Any:
+    mi = msgspec.inspect
+    if value is None:
+        floats = info.types if isinstance(info, mi.UnionType) else (info,)
+        if any(isinstance(t, mi.FloatType) for t in floats) and not any(isinstance(t, mi.NoneType) for t in floats):
+            return float("nan")
+        return None
+    if isinstance(info, mi.UnionType):  # e.g. Refusal | None: the member that fits the value's kind
+        for member in info.types:
+            if isinstance(member, (mi.StructType, mi.DictType)) and isinstance(value, dict) or \
+                    isinstance(member, (mi.ListType, mi.TupleType, mi.VarTupleType)) and isinstance(value, list):
+                return _null_to_nan(value, member)
+        return value
+    if isinstance(info, mi.StructType) and isinstance(value, dict):
+        for f in info.fields:
+            if f.encode_name in value:
+                value[f.encode_name] = _null_to_nan(value[f.encode_name], f.type)
+    elif isinstance(info, (mi.ListType, mi.VarTupleType)) and isinstance(value, list):
+        return [_null_to_nan(v, info.item_type) for v in value]
+    elif isinstance(info, mi.TupleType) and isinstance(value, list):
+        return [_null_to_nan(v, t) for v, t in zip(value, info.item_types)]
+    elif isinstance(info, mi.DictType) and isinstance(value, dict):
+        return {k: _null_to_nan(v, info.value_type) for k, v in value.items()}
+    return value
+
+
+def to_wire(msg: Any, seq: int) -> msgspec.Struct:
+    """A recorded message as it travelled on the wire: the camera's image is the one channel whose
+    recorded form differs (`seq`: the message's place in its channel)."""
+    return camera_frame(msg, seq) if isinstance(msg, CompressedImage) else msg
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's start-of-frame marker; (0, 0) if there is none."""
+    i = 2
+    while i + 9 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOFn: precision, height, width
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        i += 2 + length
+    return 0, 0
 
 
 _WHY = {
@@ -290,6 +354,13 @@ def _publish_time(msg: Any, log_time: int) -> int:
     if stamp is None and hasattr(msg, "header"):
         stamp = msg.header.sent
     return int(stamp * 1e9) if isinstance(stamp, float) else log_time
+
+
+def from_metadata(kind: type, record: dict[str, str]) -> Any:
+    """A Struct back from a metadata record written by `add_metadata` (text stays text, the rest is JSON)."""
+    fields = {f.encode_name: f.type for f in msgspec.structs.fields(kind)}
+    values = {k: v if fields.get(k) is str else json.loads(v) for k, v in record.items()}
+    return msgspec.convert(values, kind)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -36,11 +36,10 @@ class NavFrame:
     trail: np.ndarray | None  # (n, 3) the recent registered trail
     guidance: Guidance | None
     sample_stamp: float  # the EM sample's stamp (slave clock, UNIX s); 0 without one
-    computed_at: float  # UNIX s when this frame was made (EM sample → map latency starts here)
     problem: str  # why nothing is drawn or what is wrong with the tracker, "" when all is well
 
 
-_EMPTY = NavFrame(False, None, None, None, None, 0.0, 0.0, "no EM samples yet")
+_EMPTY = NavFrame(False, None, None, None, None, 0.0, "no EM samples yet")
 
 
 class Navigation:
@@ -84,13 +83,13 @@ class Navigation:
         em, reg = self.em, self.registration
         stamp = em.sample.stamp if em.sample is not None else 0.0
         if not reg.registered:
-            return NavFrame(False, None, None, None, None, stamp, time.time(),
+            return NavFrame(False, None, None, None, None, stamp,
                             "not registered: record the landmarks (the tip is not drawn until then)")
         _, trail = em.trail(TRAIL_DRAWN_S)
         trail = reg.to_airway(trail) if len(trail) else None
         pose = em.tip_pose()
         if pose is None:
-            return NavFrame(True, None, None, trail, None, stamp, time.time(), em.problem or "no EM pose")
+            return NavFrame(True, None, None, trail, None, stamp, em.problem or "no EM pose")
         position, rotation = pose
         tip = reg.to_airway(position)
         heading, up = reg.direction_to_airway(rotation[:, 2]), reg.direction_to_airway(rotation[:, 1])
@@ -100,4 +99,4 @@ class Navigation:
         except ValueError as exc:  # a degenerate pose: show the tip, give no advice
             log.warning("no guidance for this pose: %s", exc)
             guidance = None
-        return NavFrame(True, tip, heading, trail, guidance, stamp, time.time(), em.problem)
+        return NavFrame(True, tip, heading, trail, guidance, stamp, em.problem)

@@ -202,6 +202,80 @@ def _camera_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
         model.close()
 
 
+def _nav_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
+    """The real window's navigation map at the tracker's 40 Hz with the full tree drawn: EM sample → the
+    registered tip painted (p50/p99), the map's paint cost against the same map without the tree, and the
+    navigation update (registration, localisation, guidance) per sample. The registration is set from the
+    simulator's truth channel (benchmark set-up only; the console's normal path never reads it)."""
+    import zenoh
+
+    from console.config import ConsoleConfig
+    from console.kinematics import matrix_from_quaternion
+    from console.link import ZenohLink
+    from console.model import ConsoleModel
+    from console.zenoh_config import session_config
+    from ui.app import build_window, make_app
+    from ui.nav_map import NavMap
+    from ui.tour import pump, wait_until
+
+    make_app(headless=True)
+    truth: list[p.EmTruth] = []
+    session = zenoh.open(session_config(connect=[endpoint]))
+    sub = session.declare_subscriber(p.Keys(robot_id).sim_em_truth,
+                                     lambda s: truth.append(p.decode(p.EmTruth, s.payload.to_bytes())))
+    model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint))
+    model.start()
+    win = build_window(model)
+    win.show()
+    try:
+        if not wait_until(lambda: truth and model.em.tip_ok, 15):
+            raise RuntimeError("no EM samples or truth from the simulator")
+        reg = model.registration
+        reg.R, reg.t = matrix_from_quaternion(truth[-1].rotation), np.array(truth[-1].translation)
+        reg.state, reg.fre_mm = "landmark", 0.0
+        if not wait_until(lambda: len(win.nav_panel.map.latency_ms) > 5, 10):
+            raise RuntimeError("the registered tip never reached the map")
+        nav_map = win.nav_panel.map
+        for q in (nav_map.latency_ms, nav_map.paint_ms, model.navigation.update_ms):
+            q.clear()
+        received = model.em.received
+        pump(int(seconds * 1000))
+        live = {"em_to_map_painted": {**_stats([v / 1e3 for v in nav_map.latency_ms]),
+                                      "samples_received": model.em.received - received, "seconds": seconds},
+                "map_paint_live": _stats([v / 1e3 for v in nav_map.paint_ms]),
+                "navigation_update": _stats([v / 1e3 for v in model.navigation.update_ms])}
+        size = nav_map.size()
+    finally:
+        win.close()
+        model.close()
+        sub.undeclare()
+        session.close()
+
+    def repaint_ms(view: NavMap, frames: int = 80) -> dict:
+        """ms per full repaint at 40 Hz content changes: the tip moves along the route every frame."""
+        route = model.navigation.plan.route_points
+        view.resize(size)
+        view.show()
+        pump(100)
+        times = []
+        for k in range(frames):
+            i = 20 + k % (len(route) - 40)
+            view.set_tip(route[i], np.array([0.0, 0.0, 1.0]), route[max(0, i - 800): i])
+            t0 = time.perf_counter()
+            view.grab()  # renders the whole view now, as a paint would
+            times.append(time.perf_counter() - t0)
+        view.close()
+        return _stats(times)
+
+    full = NavMap(model.airway, vertical=True)
+    bare = NavMap(model.airway, vertical=True)
+    for v in bare.views.values():  # the baseline: the same view without the tree's two line items
+        for item in v.plot.listDataItems()[:2]:
+            v.plot.removeItem(item)
+    return {"nav_map": {**live, "repaint_full_tree": repaint_ms(full), "repaint_without_tree": repaint_ms(bare),
+                        "branches_drawn": len(model.airway.branches), "target_repaint_ms": 5.0}}
+
+
 def _plots_redraw(seconds: float = 30.0, hz: float = 250.0, frames: int = 60) -> dict:
     """The Plots page with a full history (30 s of 250 Hz × 5 axes, synthetic): ms per frame to set
     the curves and to paint them, all five axes shown, at the window's left-pane size."""
@@ -518,7 +592,9 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
     model figures without this module importing the simulator."""
     robot_id = "bench"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    sim = start_simulator(endpoint, robot_id, log_level="WARNING")
+    truth_config = Path(tempfile.mkdtemp()) / "em-truth.toml"  # the navigation figures register from the truth
+    truth_config.write_text("[em]\ntruth = true\n")
+    sim = start_simulator(endpoint, robot_id, truth_config, log_level="WARNING")
     result: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                                 "eclipse-zenoh": importlib.metadata.version("eclipse-zenoh")}}
     try:
@@ -542,10 +618,16 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
         result["console_idle"] = idle_cpu(endpoint, robot_id)
         result.update(_in_subprocess("button_to_wire", endpoint, robot_id, 60))
         result.update(_in_subprocess("camera_to_screen", endpoint, robot_id, 5.0))
+        result.update(_in_subprocess("nav_to_screen", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("plots_redraw"))
         result.update(_in_subprocess("recording_cost", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("recorder_capacity"))
         result.update(_in_subprocess("replay_figures"))
+        from console.guidance import guidance_bench
+        from console.registration import registration_bench
+
+        result["registration_solve"] = registration_bench()
+        result["guidance"] = guidance_bench()
         result["targets"] = {"round_trip_p99_ms": 5.0, "round_trip_over_floor": 25.0, "button_to_wire_ms": 16.0,
                              "idle_cpu_fraction": 0.15, "camera_to_screen_p99_ms": 100.0}
     finally:

@@ -9,6 +9,9 @@ the screen's left), the sagittal view from the patient's left (anterior on the s
 
 from __future__ import annotations
 
+import time
+from collections import deque
+
 import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtGui, QtWidgets
@@ -101,7 +104,18 @@ class NavMap(pg.GraphicsLayoutWidget):
         self.message.setPos(0.0, 90.0)  # over the trachea, above the lungs
         coronal.addItem(self.message)
         self.repaints = 0
+        self.paint_ms: deque[float] = deque(maxlen=2000)  # per repaint of the view
+        self.latency_ms: deque[float] = deque(maxlen=2000)  # EM sample stamp → the tip it gave painted
+        self._unpainted_stamp = 0.0
         self.scene().sigMouseClicked.connect(self._on_click)
+
+    def paintEvent(self, e) -> None:
+        t0 = time.perf_counter()
+        super().paintEvent(e)
+        self.paint_ms.append((time.perf_counter() - t0) * 1e3)
+        if self._unpainted_stamp:
+            self.latency_ms.append((time.time() - self._unpainted_stamp) * 1e3)
+            self._unpainted_stamp = 0.0
 
     def set_message(self, text: str) -> None:
         if self.message.textItem.toPlainText() != text:
@@ -119,8 +133,12 @@ class NavMap(pg.GraphicsLayoutWidget):
             x, z = v.xy(center)
             v.target.setData(x, z, size=[2.0 * radius])
 
-    def set_tip(self, position: np.ndarray | None, heading: np.ndarray | None, trail: np.ndarray | None) -> None:
-        """The registered tip (None: not registered or no sample: nothing is drawn rather than a wrong tip)."""
+    def set_tip(self, position: np.ndarray | None, heading: np.ndarray | None, trail: np.ndarray | None,
+                stamp: float = 0.0) -> None:
+        """The registered tip (None: not registered or no sample: nothing is drawn rather than a wrong tip);
+        `stamp`, the EM sample's time (UNIX s), times it to the screen."""
+        if position is not None and stamp:
+            self._unpainted_stamp = stamp
         for v in self.views.values():
             if position is None:
                 v.tip.setData([], [])

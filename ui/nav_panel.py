@@ -84,8 +84,7 @@ class NavPanel(QtWidgets.QFrame):
         self.where.setFixedHeight(3 * self.where.fontMetrics().lineSpacing() + 4)
         self.where.setAlignment(QtCore.Qt.AlignLeft | QtCore.Qt.AlignTop)
         box.addWidget(self.where)
-        self.latency_ms: deque[float] = deque(maxlen=2000)  # EM sample made into a frame → drawn
-        self.paint_ms: deque[float] = deque(maxlen=2000)
+        self.update_ms: deque[float] = deque(maxlen=2000)  # setting a new frame's items (the paint: map.paint_ms)
         self._drawn_frame = None
         self._plan_version = -1
 
@@ -117,13 +116,12 @@ class NavPanel(QtWidgets.QFrame):
             return
         t0 = time.perf_counter()
         self._drawn_frame = frame
-        for view in self._maps():
-            view.set_tip(frame.tip, frame.heading, frame.trail)
+        self.map.set_tip(frame.tip, frame.heading, frame.trail, frame.sample_stamp)
+        if self.map_3d is not None:
+            self.map_3d.set_tip(frame.tip, frame.heading, frame.trail)
         self.map.set_message("" if frame.registered else "NOT REGISTERED — the tip is not drawn")
         self.where.setText(self._where(frame))
-        self.paint_ms.append((time.perf_counter() - t0) * 1e3)
-        if frame.computed_at:
-            self.latency_ms.append((time.time() - frame.sample_stamp) * 1e3)
+        self.update_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _where(self, frame) -> str:
         plan = self.model.navigation.plan

@@ -21,11 +21,14 @@ Model and choices:
   deepest node, fixed direction) is applied and its magnitude found by a 1-D (Illinois) search with the
   rod solve inside, until that node sits on the wall within `wall_tol` (capped at `max_force`). Level: "ok" below
   `force_warning`, "warning", "limit" from `force_limit` (DESIGN.md §3: 0.15 N / 0.2 N).
-- Branches: when the inserted length reaches the end of the route's last branch, the child whose
-  way in best aligns with the commanded (free, wall-less) tip tangent there is entered: where the
-  bent tip points. Not the wall-limited tangent: the developed lumen has no side openings, so near a
-  division it would hold back a turn into a side branch (the RUL leaves the RMB at 94°).
-  Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
+- Branches: when the inserted length reaches the end of the route's last branch, the bend's
+  direction picks the child (console.planning.entered_child, the rule the console's guidance
+  predicts it with): with the commanded (free, wall-less) tip tangent within 2° of the airway's
+  axis, the straightest child; else the child whose way in lies closest in azimuth about the axis to
+  the tip's deflection. The bend's size does not matter beyond that, so a gentle one (4°) does it at
+  little force: the RUL leaves the RMB at 94°, and a bend that points the free tip nearer to it than
+  to the BI (~45°) presses the RMB's wall with > 1 N. The commanded tangent, not the wall-limited
+  one: they lie in the same bend plane, and the console knows the commanded bend. Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
   (mean diameter) than scope_diameter + fit_margin, or an airway with no children, stops the
   advance at the division: the state says blocked, why, and the largest axial reachable. While
   stopped, the choice is re-made every update, so steering toward a wider sibling frees the scope.
@@ -53,7 +56,7 @@ import numpy as np
 
 from backend_sim.rod import Loads, RodParams, RodState, solve
 from console.airway import Airway
-from console.planning import forceps_branches
+from console.planning import entered_child, forceps_branches
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
 
@@ -207,7 +210,8 @@ class ScopeInLumen:
 
     def aim(self, branch: int | str) -> tuple[float, float]:
         """(rotation_deg, bend_deg) that point the free tip along `branch`'s way in, in the frame at
-        its parent's end; the parent must be the route's last branch."""
+        its parent's end; the parent must be the route's last branch. The rotation with any bend
+        over 2° enters it (entered_child)."""
         b = self.airway.branch(branch)
         if b.parent != self.track.ids[-1]:
             last = self.airway.branches[self.track.ids[-1]].name
@@ -216,10 +220,7 @@ class ScopeInLumen:
         return math.degrees(math.atan2(d[0], d[1])), math.degrees(math.acos(min(1.0, max(-1.0, d[2]))))
 
     def _choose(self, tip_direction: np.ndarray) -> int | None:
-        children = self.airway.branches[self.track.ids[-1]].children
-        if not children:
-            return None
-        return max(children, key=lambda c: float(np.dot(self.airway.branches[c].direction, tip_direction)))
+        return entered_child(self.airway, self.track.ids[-1], tip_direction)
 
     def _set_route(self, ids: list[int]) -> None:
         if ids != self.track.ids:

@@ -4,7 +4,7 @@ call, meant to run on every EM sample.
 
     g = Guide(airway)                                    # plans to the nodule (console.planning)
     r = g.update(position, direction, up, forceps_protrusion_mm=0.0, bend_deg=measured_bend)
-    r.instruction                                        # "Rotate CCW 91°, then bend up to 62° and advance into RUL"
+    r.instruction                                        # "Rotate CCW 91°, then bend up to 4° and advance into RUL"
     r.arrow_deg, r.target_xy                             # for the camera overlay
     g.retarget(point)                                    # a new target (e.g. snapped from the map)
 
@@ -15,15 +15,16 @@ than the drive's when the section presses on the wall).
 
 The operator's controls and how the advice uses them (console buttons):
 - Advance / Retract: the scope along the airway. The insertion tube follows the lumen by itself; at
-  a division it goes where the bent tip points.
+  a division the bend's direction picks the airway (console.planning.entered_child, the simulator's
+  rule): straight on with the tip straight, else the airway whose way in the bend points to.
 - Rotate CW / CCW: the rotation axis + / −. The whole scope rolls, and with it the camera: a positive
   rotation turns the image content clockwise, and turns the bending plane with the scope.
 - Bend up / down: the bend axis + / −, in one plane; "up" bends toward the image's top. So to aim at
   something on the image's right: rotate CCW 90° (it comes to the top), then bend up.
-The advice gives the rotation in degrees (`rotate_deg`, + = CW) and the bend to set (`bend_to_deg`,
-the bend axis value: the least that makes the scope take the next airway, plus 10°, at most the
-airway's own angle), bend up or down by the shorter move; and the arrow in the image toward where
-to go (`arrow_deg`, 0 = up, + clockwise).
+The advice at a division: rotate the bending plane onto the next airway's azimuth (`rotate_deg`,
++ = CW), bend gently (`bend_to_deg`, the bend axis value: ±ENTER_BEND_DEG, up or down by the shorter
+move), advance, and straighten once inside; for the straightest airway, straighten. Also the arrow
+in the image toward where to go (`arrow_deg`, 0 = up, + clockwise).
 
 The forceps leave the tip along its heading and at every division take the airway most in line with
 it (console.planning.forceps_branches, the simulator's rule too): at the scope's stop the advice aims
@@ -43,7 +44,7 @@ import numpy as np
 
 from console.airway import Airway
 from console.lens import Lens, camera_frame, check_position
-from console.planning import Plan, forceps_branches, plan as make_plan
+from console.planning import STRAIGHT_TIP_DEG, Plan, entered_child, forceps_branches, plan as make_plan, way_in_across
 
 # Actions
 ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT = (
@@ -55,12 +56,14 @@ STOP_TOL_MM = 3.0  # this close to the scope's stop, the forceps take over ...
 FORCEPS_HOLD_MM = 25.0  # ... until the tip is this far back from it
 RETRACT_CLEAR_MM = 5.0  # retract this far above the wrong airway's division
 HYSTERESIS_MM = 1.0  # another airway must be this much nearer to take over from the current one
-SETTLE_MM = 8.0  # in the first mm of an airway the bend that took the tip in is kept (not straightened)
+SETTLE_MM = 3.0  # in the first mm of an airway the bend that took the tip in is kept (not straightened)
 AIM_MM = 10.0  # the next airway's opening: the point this deep into it (or its end)
-CHOICE_MARGIN = 0.05  # cos difference the aimed airway must win by over its siblings
+ENTER_BEND_DEG = 4.0  # the bend set to enter a side airway: twice the straight-tip threshold, and gentle enough
+#                       to stay below ~0.15 N on the wall of the narrowest airway the scope fits as it enters
+ENTER_MARGIN_DEG = 1.0  # the bend's room to the straight-tip threshold, and how near bend_to counts as set
+ENTER_AZIMUTH_MARGIN_DEG = 10.0  # the bend's room in azimuth to a sibling's sector
 ROTATE_TOL_DEG = 10.0
-BEND_TOL_DEG = 8.0
-STRAIGHT_TOL_DEG = 15.0  # a bend above this is straightened for advancing and retracting
+STRAIGHT_TOL_DEG = STRAIGHT_TIP_DEG / 2  # a bend above this is straightened for advancing and retracting
 FORCEPS_OUT_MM = 0.5  # protrusion above which the forceps count as out of the scope
 AT_TARGET_MM = 1.0  # a point target (radius 0) counts as reached this close
 DELIVER_INTO_MM = 1.0  # deliver this far into a target (at most its radius)
@@ -185,11 +188,10 @@ def locate(airway: Airway, position, previous: int | None = None, plan: Plan | N
 
 
 class _Tree:
-    """The tree's segments and way-in directions as arrays, built once per airway, for per-frame queries."""
+    """The tree's segments as arrays, built once per airway, for per-frame queries."""
 
     def __init__(self, airway: Airway):
         bs = airway.branches
-        self.dirs = np.array([b.direction for b in bs])
         self.a = np.concatenate([b.points[:-1] for b in bs])
         self.d = np.concatenate([np.diff(b.points, axis=0) for b in bs])
         self.len2 = np.einsum("ij,ij->i", self.d, self.d)
@@ -250,23 +252,17 @@ def _bend_plane(axis: np.ndarray, d: np.ndarray, u: np.ndarray) -> tuple[np.ndar
     return plane, math.degrees(math.atan2(float(d @ plane), float(d @ axis)))
 
 
-def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, enough=None) -> tuple[float, float]:
+def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, tilt: float | None = None) -> tuple[float, float]:
     """(rotation, bend) that point the tip along `want`: the bend plane turned onto it with bend up,
     or opposite with bend down, whichever takes less time (a switch of side costs half a second more,
-    and up is preferred on a tie). With `enough(heading) -> bool`, the bend is cut to the least that
-    satisfies it plus 10° (`enough` takes headings (m, 3) and returns m bools): less bend, less pressure on the wall."""
+    and up is preferred on a tie). With `tilt`, the bend is that many degrees toward `want` instead."""
     across = want - (want @ axis) * axis
     n = _norm(across)
     if n < 1e-9:
         return 0.0, 0.0
     b = across / n
-    tilt = math.degrees(math.atan2(n, float(want @ axis)))
-    if enough is not None:
-        beta = np.arange(0.0, tilt, 2.0)
-        r = np.radians(beta)
-        ok = np.flatnonzero(enough(np.cos(r)[:, None] * axis + np.sin(r)[:, None] * b))
-        if len(ok):
-            tilt = min(tilt, float(beta[ok[0]]) + 10.0)
+    if tilt is None:
+        tilt = math.degrees(math.atan2(n, float(want @ axis)))
     # + rotation turns the bend plane from e2 toward e1, i.e. negatively about the axis
     up = -math.degrees(math.atan2(float(_cross(plane, b) @ axis), float(plane @ b)))
     options = [(up, tilt, 1), (_wrap(up + 180.0), -tilt, -1)]
@@ -355,21 +351,28 @@ class _Ctx:
             return self._answer(tb, s, True, None, "scope", ADVANCE, text, child.id, to_div, route=route,
                                 bend_to=0.0 if straighten else None)
 
-        # At the division: the scope enters the child most in line with where the bent tip points.
-        free = math.cos(math.radians(self.bend_now)) * self.axis + math.sin(math.radians(self.bend_now)) * self.plane
-        if _wins(self.airway, bs[tb], child.id, free)[0]:
+        # At the division the bend's direction picks the child (console.planning.entered_child): a gentle
+        # bend toward its azimuth, or a straight tip for the straightest child. The tip's heading as it
+        # gets there: the present bend, about the parent's end direction.
+        a = bs[tb].end_direction
+        across = self.plane - (self.plane @ a) * a
+        free = math.cos(math.radians(self.bend_now)) * a + math.sin(math.radians(self.bend_now)) * across / _norm(across)
+        if abs(self.bend_now) <= ENTER_BEND_DEG + ENTER_MARGIN_DEG and _enters(self.airway, tb, child.id, free):
             return self._answer(tb, s, True, None, "scope", ADVANCE, f"Advance into {child.name}", child.id, to_div,
                                 route=route, steering_for=child.id)
-        prev_sign = prev.bend_dir if prev is not None and prev.steering_for == child.id else 0
-        rot, bend_to = _aim(self.axis, self.plane, self.bend_now, child.direction, prev_sign,
-                            enough=lambda h: _wins(self.airway, bs[tb], child.id, h))
+        if entered_child(self.airway, tb, a) == child.id:
+            rot, bend_to = 0.0, 0.0  # straight on
+        else:
+            prev_sign = prev.bend_dir if prev is not None and prev.steering_for == child.id else 0
+            rot, bend_to = _aim(self.axis, self.plane, self.bend_now, way_in_across(self.airway, child.id), prev_sign,
+                                tilt=ENTER_BEND_DEG)
         parts = []
         if abs(rot) > ROTATE_TOL_DEG:
             parts.append(_rotation_words(rot))
         else:
             rot = 0.0
         bend_dir = 0
-        if abs(bend_to - self.bend_now) > BEND_TOL_DEG:
+        if abs(bend_to - self.bend_now) > ENTER_MARGIN_DEG:
             parts.append(("then " if parts else "") + _bend_words(bend_to, self.bend_now))
             bend_dir = 1 if bend_to > self.bend_now else -1
         text = ", ".join(parts) + f" and advance into {child.name}" if parts else f"Advance into {child.name}"
@@ -453,7 +456,7 @@ class _Ctx:
                 bend_to=None, bend_dir=0, steering_for=None, f_tip=None, f_on_plan=None, deliver=0.0,
                 aim_dir=None) -> Guidance:
         bs, plan, R, lens = self.airway.branches, self.plan, self.R, self.lens
-        if bend_to is not None and bend_dir == 0 and abs(bend_to - self.bend_now) > BEND_TOL_DEG:
+        if bend_to is not None and bend_dir == 0 and abs(bend_to - self.bend_now) > STRAIGHT_TOL_DEG:
             bend_dir = 1 if bend_to > self.bend_now else -1
         # where to go, in the image: the next airway's opening, or the heading to aim the forceps along
         if action not in (ADVANCE, STEER):
@@ -497,15 +500,24 @@ def opening(airway: Airway, branch: int) -> np.ndarray:
     return b.point_at(min(b.length, AIM_MM))
 
 
-def _wins(airway: Airway, parent, child: int, heading: np.ndarray) -> np.ndarray:
-    """For each heading (3,) or (m, 3): whether `child` is the parent's child most in line with it, by
-    CHOICE_MARGIN (the scope's rule at a division, backend_sim/lumen.py, with room to spare)."""
-    dots = np.atleast_2d(heading) @ _tree(airway).dirs[list(parent.children)].T
-    i = parent.children.index(child)
-    others = np.delete(dots, i, axis=1)
-    if others.shape[1] == 0:
-        return np.ones(len(dots), bool)
-    return dots[:, i] >= others.max(axis=1) + CHOICE_MARGIN
+def _enters(airway: Airway, parent: int, child: int, heading: np.ndarray) -> bool:
+    """Whether a tip along `heading` at the end of `parent` enters `child` by the scope's rule
+    (console.planning.entered_child, backend_sim/lumen.py) with room to spare: also with its
+    deflection ENTER_MARGIN_DEG less or more, and its azimuth ENTER_AZIMUTH_MARGIN_DEG either way."""
+    a = airway.branches[parent].end_direction
+    across = heading - (heading @ a) * a
+    n = _norm(across)
+    e1 = across / n if n > 1e-9 else _cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 = e1 / _norm(e1)
+    e2 = _cross(a, e1)
+    deflection = math.atan2(n, float(heading @ a))
+    m, az = math.radians(ENTER_MARGIN_DEG), math.radians(ENTER_AZIMUTH_MARGIN_DEG)
+    for d, phi in ((deflection, 0.0), (deflection - m, 0.0), (deflection + m, 0.0), (deflection, -az), (deflection, az)):
+        d = max(d, 0.0)
+        h = math.cos(d) * a + math.sin(d) * (math.cos(phi) * e1 + math.sin(phi) * e2)
+        if entered_child(airway, parent, h) != child:
+            return False
+    return True
 
 
 def _walk(airway: Airway, way: list[int], tb: int, s: float, length: float) -> np.ndarray:

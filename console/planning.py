@@ -9,6 +9,9 @@ and units (mm; +x patient left, +y anterior, +z caudal).
     p.route_points                           # (n, 3) polyline trachea → target, for drawing
 
 Rules, the same as the simulator's scope in the lumen (backend_sim/lumen.py):
+- At a division the bend's direction picks the airway the scope enters (`entered_child`, which the
+  simulator uses too): a straight tip (under 2°) the straightest child, a bent one the child whose
+  way in lies closest in azimuth about the airway's axis to the bend (`way_in_across`).
 - The scope goes down the path while the next airway's mean diameter (`Branch.diameter`) is at least
   the scope's; it stops at the division before the first narrower one (or at the target, if that is
   nearer).
@@ -199,6 +202,46 @@ def _reach(s: np.ndarray, p: np.ndarray, centre: np.ndarray, radius: float) -> t
     A, B, C = d @ d, 2 * a @ d, a @ a - radius * radius
     t = (-B - math.sqrt(max(B * B - 4 * A * C, 0.0))) / (2 * A) if A > 0 else 1.0
     return float(s[i - 1] + min(max(t, 0.0), 1.0) * (s[i] - s[i - 1])), 0.0
+
+
+STRAIGHT_TIP_DEG = 2.0  # a tip deflected less than this from the parent's axis counts as straight at a division
+
+
+def _ways_in(airway: Airway, parent: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The parent's end direction a, its children's way-in directions (k, 3) and their unit parts
+    across a (k, 3): the azimuths about the parent's axis at which they leave it."""
+    a = airway.branches[parent].end_direction
+    dirs = np.array([airway.branches[c].direction for c in airway.branches[parent].children])
+    across = dirs - np.outer(dirs @ a, a)  # every child of the phantom leaves its parent at >= 7°: not 0
+    return a, dirs, across / np.linalg.norm(across, axis=1, keepdims=True)
+
+
+def entered_child(airway: Airway, parent: int, tip_direction) -> int | None:
+    """The child the scope enters when its tip reaches the end of airway `parent` pointing along
+    `tip_direction` (airway frame; the commanded, wall-free tip tangent). The bend's direction picks
+    it, not its size: a tip within STRAIGHT_TIP_DEG of the parent's end direction goes on into the
+    straightest child; a deflected tip enters the child whose way in lies closest in azimuth about
+    the parent's axis to the tip's deflection (the tip catches that orifice's rim and is guided in as
+    the scope advances). None when `parent` has no children. The simulator's scope follows this rule
+    (backend_sim/lumen.py); the console's guidance predicts it with it."""
+    children = airway.branches[parent].children
+    if not children:
+        return None
+    a, dirs, across = _ways_in(airway, parent)
+    t = np.asarray(tip_direction, dtype=float)
+    deflection = t - (t @ a) * a
+    if math.degrees(math.atan2(float(np.linalg.norm(deflection)), float(t @ a))) < STRAIGHT_TIP_DEG:
+        return children[int(np.argmax(dirs @ a))]
+    return children[int(np.argmax(across @ deflection))]
+
+
+def way_in_across(airway: Airway, child: int) -> np.ndarray:
+    """The unit direction across its parent's end direction in which `child` leaves the parent: where
+    to point the bend to enter it (`entered_child`)."""
+    parent = airway.branches[child].parent
+    if parent is None:
+        raise ValueError(f"{airway.branches[child].name} has no parent")
+    return _ways_in(airway, parent)[2][airway.branches[parent].children.index(child)]
 
 
 def forceps_branches(airway: Airway, ids, heading, forceps_diameter: float,

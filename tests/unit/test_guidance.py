@@ -9,8 +9,8 @@ import pytest
 
 from backend_sim.camera import Camera
 from console.airway import Airway, Nodule
-from console.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, RETRACT, STEER, STOP_TOL_MM, WITHDRAW, Guide, guide,
-                              locate, opening)
+from console.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, ENTER_BEND_DEG, RETRACT, STEER, STOP_TOL_MM, WITHDRAW,
+                              Guide, guide, locate, opening)
 from console.lens import Lens, image_angle
 from console.planning import plan
 from tests.unit.test_lumen import ENTRY, scope
@@ -25,14 +25,14 @@ def cam(airway):
 
 
 def straight_pose(airway, p, axial, forceps=0.0, rotation_at_end=None):
-    """The simulator's scope driven down the plan to `axial` with a straight tip, bent toward the next
-    airway only in the last 1.5 mm before each division (so it enters it): a real pose, looking ahead.
-    Returns the scope, its state and the rotation (rotation_at_end, if given, rolls it there)."""
+    """The simulator's scope driven down the plan to `axial` with a straight tip, bent gently toward
+    the next airway only in the last 1.5 mm before each division (so it enters it): a real pose,
+    looking ahead. Returns the scope, its state and the rotation (rotation_at_end, if given, rolls it there)."""
     sc, rotation = scope(airway), 0.0
     for ax in np.arange(ENTRY, axial, 1.0):
         bend = 0.0
         if len(sc.track.ids) < len(p.path) and ax - ENTRY >= sc.track.length - 1.5:
-            rotation, bend = sc.aim(p.path[len(sc.track.ids)])
+            rotation, bend = sc.aim(p.path[len(sc.track.ids)])[0], ENTER_BEND_DEG
         sc.update(ax, rotation, bend)
     rotation = rotation if rotation_at_end is None else rotation_at_end
     return sc, sc.update(axial, rotation, 0.0, forceps), rotation
@@ -76,14 +76,19 @@ def test_at_the_upper_lobe_division_following_the_advice_takes_the_scope_into_it
     r = answer(airway, nodule_plan, st)
     assert r.branch_name == "RMB" and r.action == STEER and r.next_name == "RUL"
     assert r.instruction.startswith(("Rotate CW", "Rotate CCW")) and r.instruction.endswith("advance into RUL")
-    assert abs(r.rotate_deg) > 45 and r.bend_to_deg is not None and abs(r.bend_to_deg) > 30
+    # the RUL leaves at 94°, but its direction picks it: rotate its azimuth onto the bend plane, bend gently
+    assert abs(r.rotate_deg) > 45 and abs(r.bend_to_deg) == ENTER_BEND_DEG
     words = "up" if r.bend_to_deg > 0 else "down"
     assert f"bend {words} to {r.bend_to_deg:.0f}°" in r.instruction
-    # the operator does it: rotate, bend, advance past the division
+    # the operator does it: rotate, bend, advance past the division, with the tip off the wall
     rotation, bend = rotation + r.rotate_deg, r.bend_to_deg
+    forces = []
     for ax in np.arange(ENTRY + 142.0, ENTRY + 156.0, 0.5):
         st = sc.update(ax, rotation, bend)
+        forces.append(st.force)
     assert st.route[-1] == "RUL" and st.branch == "RUL"
+    assert max(forces) < 0.05
+    assert answer(airway, nodule_plan, st, bend=bend).instruction.startswith("Straighten")  # once inside
     # the same bend with the rotation the other way goes elsewhere: the sign is right
     other, _, _ = straight_pose(airway, nodule_plan, ENTRY + 142.0, rotation_at_end=0.0)
     for ax in np.arange(ENTRY + 142.0, ENTRY + 156.0, 0.5):
@@ -156,23 +161,46 @@ def test_at_the_scope_stop_the_forceps_take_over(airway, nodule_plan):
 
 # -- closed loop: a new operator doing what the screen says -----------------------------------------
 
+FORCE_LIMIT = 0.2  # N: the slave refuses to advance at or above it (backend_sim/controller.py)
+
+
+def _rotvec(v):
+    """The rotation matrix of rotation vector v (rad)."""
+    angle = np.linalg.norm(v)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = v / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
 class Operator:
     """Does what the guidance says, one control at a time, in small steps: the in-process stand-in for
-    the touch scenario (no controller; the lumen model's contact force is recorded, not enforced)."""
+    the touch scenario (no controller). An advance is refused while the wall force is at the slave's
+    limit, as the slave does; the force at every update in which the scope advances is recorded. With
+    `rng`, the guidance sees the pose with tracker-like noise (0.5 mm RMS, 0.3° RMS, as guidance_bench)."""
 
-    def __init__(self, airway, p, axial=ENTRY, rotation=0.0, bend=0.0, sc=None):
-        self.sc, self.guide = sc or scope(airway), Guide(airway, p)
+    def __init__(self, airway, p, axial=ENTRY, rotation=0.0, bend=0.0, sc=None, rng=None):
+        self.sc, self.guide, self.rng = sc or scope(airway), Guide(airway, p), rng
         self.axial, self.rotation, self.bend, self.forceps = axial, rotation, bend, 0.0
         self.log, self.max_force, self.states = [], {}, []
+        self.advancing, self.refused, self._advanced = [], 0, False  # forces (N) while advancing
 
     def step(self):
         st = self.sc.update(self.axial, self.rotation, self.bend, self.forceps)
-        r = self.guide.update(st.tip_position, st.tip_direction, st.tip_up,
-                              max(0.0, self.forceps - CHANNEL), self.bend)
+        if self._advanced:
+            self.advancing.append(st.force)
+        pose = (st.tip_position, st.tip_direction, st.tip_up)
+        if self.rng is not None:
+            turn = _rotvec(self.rng.normal(0.0, math.radians(0.3) / math.sqrt(3), 3))
+            pose = (st.tip_position + self.rng.normal(0.0, 0.5 / math.sqrt(3), 3), turn @ st.tip_direction,
+                    turn @ st.tip_up)
+        r = self.guide.update(*pose, max(0.0, self.forceps - CHANNEL), self.bend)
         self.states.append(st)
         self.max_force[st.branch] = max(self.max_force.get(st.branch, 0.0), st.force)
         if not self.log or self.log[-1][1] != r.instruction:
             self.log.append((st.branch, r.instruction))
+        self._advanced = False
         if r.action == STEER and r.rotate_deg:
             self.rotation += float(np.clip(r.rotate_deg, -5, 5))
         elif r.bend_to_deg is not None and r.bend_dir:
@@ -180,7 +208,12 @@ class Operator:
         elif r.action == STEER and r.bend_dir:
             self.bend += 2.0 * r.bend_dir
         elif r.action == ADVANCE:
-            self.axial += 0.5
+            if st.force >= FORCE_LIMIT:
+                self.refused += 1
+            else:
+                self.advancing.append(st.force)
+                self.axial += 0.5
+                self._advanced = True
         elif r.action == RETRACT:
             self.axial -= 0.5
         elif r.action == DELIVER:
@@ -197,8 +230,9 @@ class Operator:
         raise AssertionError(f"did not reach the target; last advice: {self.log[-3:]}")
 
 
-def test_following_the_instructions_reaches_the_scope_stop_and_then_the_nodule(airway, nodule_plan):
-    op = Operator(airway, nodule_plan)
+@pytest.mark.parametrize("noise", [None, 7], ids=["exact-pose", "em-noise"])
+def test_following_the_instructions_reaches_the_scope_stop_and_then_the_nodule(airway, nodule_plan, noise):
+    op = Operator(airway, nodule_plan, rng=None if noise is None else np.random.default_rng(noise))
     st, r = op.run()
     assert st.touches_nodule and st.nodule_distance < 0  # the simulator agrees: the forceps are in it
     assert r.forceps_to_target_mm <= 0.0 and r.forceps_on_plan
@@ -211,6 +245,10 @@ def test_following_the_instructions_reaches_the_scope_stop_and_then_the_nodule(a
         assert any(phrase in t for t in said), phrase
     # never off the plan on the way
     assert all(not t.startswith("Retract") for t in said)
+    # gentle bends: the wall never holds the scope back (the slave would refuse to advance at 0.2 N)
+    assert op.refused == 0 and len(op.advancing) > 300
+    assert max(op.advancing) < 0.15  # below the warning level, too
+    assert any("bend up to 4°" in t or "bend down to -4°" in t for t in said)
 
 
 def test_off_the_path_it_says_where_to_back_out_to_and_recovers(airway, nodule_plan):

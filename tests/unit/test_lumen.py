@@ -81,6 +81,24 @@ def test_the_bend_chooses_the_main_bronchus_and_retracting_lets_the_other_bend_c
     assert state.route[:2] == ("trachea", other) and state.branch == other
 
 
+def test_a_gentle_bend_toward_the_upper_lobe_takes_the_scope_in_below_the_force_limit(airway):
+    rmb_end = ENTRY + airway.branch("trachea").length + airway.branch("RMB").length
+    sc = scope(airway)
+    state = drive(sc, ENTRY, rmb_end - 10.0, 0.0, 0.0, step=5.0)  # straight: the trachea's straightest child
+    assert state.route == ("trachea", "RMB")
+    rotation, full = sc.aim("RUL")
+    to_bi = sc.aim("BI")[0]
+    assert full > 90.0  # pointing the tip along the RUL's way in would take 94°; its direction is enough
+    forces = [sc.update(ax, rotation, 4.0).force for ax in np.arange(rmb_end - 10.0, rmb_end + 5.0, 0.5)]
+    assert sc.track.ids[-1] == airway.branch("RUL").id and max(forces) < 0.05
+    # the same bend rotated toward the BI, or a bend under the straight-tip threshold, goes on into the BI
+    for rot, bend in ((to_bi, 4.0), (rotation, 1.5)):
+        sc.update(rmb_end - 10.0, rot, 0.0)
+        assert drive(sc, rmb_end - 10.0, rmb_end + 5.0, rot, bend, step=0.5).route[-1] == "BI"
+    # a bend big enough to point the free tip nearer the RUL's way in than the BI's presses the RMB's wall
+    assert sc.update(rmb_end - 10.0, rotation, 45.0).force > 1.0
+
+
 def test_on_the_way_to_the_nodule_the_scope_stops_at_the_first_airway_narrower_than_itself(airway):
     sc = scope(airway)
     state = drive_to(sc, airway, airway.nodule.branch)

@@ -1,10 +1,12 @@
 """Path planning on the committed phantom (console.planning), against the simulator's lumen model."""
 
+import math
+
 import numpy as np
 import pytest
 
 from console.airway import Airway
-from console.planning import PROJECTIONS, forceps_branches, plan, snap
+from console.planning import PROJECTIONS, STRAIGHT_TIP_DEG, entered_child, forceps_branches, plan, snap, way_in_across
 from tests.unit.test_lumen import ENTRY, drive_to, scope
 
 NODULE_ROUTE = ("trachea", "RMB", "RUL", "RB2", "RB2a", "RB2a.2", "RB2a.2.2", "RB2a.2.2.1")
@@ -64,6 +66,48 @@ def test_the_plans_forceps_heading_sends_the_simulators_forceps_into_the_nodule(
     drive_to(sc, airway, p.branch)
     end, path, branch, stopped = sc._forceps(45.0, p.scope_stop_point, p.forceps_heading, p.scope_stop_s)
     assert branch == "RB2a.2.2.1" and np.linalg.norm(end - p.target) < p.target_radius
+
+
+def bent(airway, parent, across, deg):
+    """A tip at the end of `parent` bent by `deg` toward the unit direction `across` its axis."""
+    a, r = airway.branches[parent].end_direction, math.radians(deg)
+    return math.cos(r) * a + math.sin(r) * across
+
+
+def test_at_a_division_the_bends_direction_picks_the_child_not_its_size(airway):
+    for b in airway.branches:
+        if not b.children:
+            assert entered_child(airway, b.id, b.end_direction) is None
+            continue
+        straightest = max(b.children, key=lambda c: float(airway.branches[c].direction @ b.end_direction))
+        assert entered_child(airway, b.id, b.end_direction) == straightest
+        for c in b.children:
+            across = way_in_across(airway, c)
+            assert abs(across @ b.end_direction) < 1e-9 and across @ airway.branches[c].direction > 0
+            for deg in (STRAIGHT_TIP_DEG + 0.1, 4.0, 30.0, 90.0):
+                assert entered_child(airway, b.id, bent(airway, b.id, across, deg)) == c, (b.name, c, deg)
+            # a bend under the threshold counts as a straight tip
+            assert entered_child(airway, b.id, bent(airway, b.id, across, STRAIGHT_TIP_DEG - 0.1)) == straightest
+
+
+def test_the_upper_lobe_is_entered_by_a_small_bend_toward_it_with_room_in_azimuth(airway):
+    rmb, rul, bi = (airway.branch(n) for n in ("RMB", "RUL", "BI"))
+    assert airway.branching_angle("RUL") > 90 and airway.branching_angle("BI") < 10  # a most-in-line rule would need a ~45° bend
+    a, to_rul, to_bi = rmb.end_direction, way_in_across(airway, rul.id), way_in_across(airway, bi.id)
+    apart = math.degrees(math.acos(to_rul @ to_bi))
+    assert 55 < apart < 65  # the two ways in, in azimuth about the RMB's axis
+
+    def turned(deg):  # RUL's azimuth turned by deg toward BI's
+        side = to_bi - (to_bi @ to_rul) * to_rul
+        side /= np.linalg.norm(side)
+        return math.cos(math.radians(deg)) * to_rul + math.sin(math.radians(deg)) * side
+
+    assert entered_child(airway, rmb.id, bent(airway, rmb.id, turned(apart / 2 - 5), 4.0)) == rul.id
+    assert entered_child(airway, rmb.id, bent(airway, rmb.id, turned(apart / 2 + 5), 4.0)) == bi.id
+    assert entered_child(airway, rmb.id, bent(airway, rmb.id, turned(-100.0), 4.0)) == rul.id
+    assert entered_child(airway, rmb.id, a) == bi.id
+    with pytest.raises(ValueError, match="trachea has no parent"):
+        way_in_across(airway, 0)
 
 
 def test_replanning_to_another_target(airway):

@@ -512,12 +512,10 @@ def _enters(airway: Airway, parent: int, child: int, heading: np.ndarray) -> boo
     e2 = _cross(a, e1)
     deflection = math.atan2(n, float(heading @ a))
     m, az = math.radians(ENTER_MARGIN_DEG), math.radians(ENTER_AZIMUTH_MARGIN_DEG)
-    for d, phi in ((deflection, 0.0), (deflection - m, 0.0), (deflection + m, 0.0), (deflection, -az), (deflection, az)):
-        d = max(d, 0.0)
-        h = math.cos(d) * a + math.sin(d) * (math.cos(phi) * e1 + math.sin(phi) * e2)
-        if entered_child(airway, parent, h) != child:
-            return False
-    return True
+    d = np.maximum(deflection + np.array([0.0, -m, m, 0.0, 0.0]), 0.0)[:, None]
+    phi = np.array([0.0, 0.0, 0.0, -az, az])[:, None]
+    h = np.cos(d) * a + np.sin(d) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    return bool(np.all(entered_child(airway, parent, h) == child))
 
 
 def _walk(airway: Airway, way: list[int], tb: int, s: float, length: float) -> np.ndarray:

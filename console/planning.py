@@ -207,32 +207,38 @@ def _reach(s: np.ndarray, p: np.ndarray, centre: np.ndarray, radius: float) -> t
 STRAIGHT_TIP_DEG = 2.0  # a tip deflected less than this from the parent's axis counts as straight at a division
 
 
-def _ways_in(airway: Airway, parent: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The parent's end direction a, its children's way-in directions (k, 3) and their unit parts
-    across a (k, 3): the azimuths about the parent's axis at which they leave it."""
+@lru_cache(maxsize=4096)
+def _ways_in(airway: Airway, parent: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """The parent's end direction a, the index of its straightest child (way in most along a), and
+    its children's way-in directions' unit parts across a (k, 3): the azimuths about the parent's
+    axis at which they leave it. Cached; read only."""
     a = airway.branches[parent].end_direction
     dirs = np.array([airway.branches[c].direction for c in airway.branches[parent].children])
     across = dirs - np.outer(dirs @ a, a)  # every child of the phantom leaves its parent at >= 7°: not 0
-    return a, dirs, across / np.linalg.norm(across, axis=1, keepdims=True)
+    return a, int(np.argmax(dirs @ a)), across / np.linalg.norm(across, axis=1, keepdims=True)
 
 
-def entered_child(airway: Airway, parent: int, tip_direction) -> int | None:
+def entered_child(airway: Airway, parent: int, tip_direction):
     """The child the scope enters when its tip reaches the end of airway `parent` pointing along
     `tip_direction` (airway frame; the commanded, wall-free tip tangent). The bend's direction picks
     it, not its size: a tip within STRAIGHT_TIP_DEG of the parent's end direction goes on into the
     straightest child; a deflected tip enters the child whose way in lies closest in azimuth about
     the parent's axis to the tip's deflection (the tip catches that orifice's rim and is guided in as
-    the scope advances). None when `parent` has no children. The simulator's scope follows this rule
-    (backend_sim/lumen.py); the console's guidance predicts it with it."""
+    the scope advances). None when `parent` has no children. For (m, 3) directions, an array of m
+    ids. The simulator's scope follows this rule (backend_sim/lumen.py); the console's guidance
+    predicts it with it."""
     children = airway.branches[parent].children
     if not children:
         return None
-    a, dirs, across = _ways_in(airway, parent)
+    a, straightest, across = _ways_in(airway, parent)
     t = np.asarray(tip_direction, dtype=float)
-    deflection = t - (t @ a) * a
-    if math.degrees(math.atan2(float(np.linalg.norm(deflection)), float(t @ a))) < STRAIGHT_TIP_DEG:
-        return children[int(np.argmax(dirs @ a))]
-    return children[int(np.argmax(across @ deflection))]
+    along = t @ a
+    deflection = t - along[..., None] * a
+    off = np.sqrt(np.einsum("...i,...i", deflection, deflection))
+    pick = np.where(off < math.tan(math.radians(STRAIGHT_TIP_DEG)) * along, straightest,
+                    np.argmax(deflection @ across.T, axis=-1))
+    ids = np.asarray(children)[pick]
+    return int(ids) if ids.ndim == 0 else ids
 
 
 def way_in_across(airway: Airway, child: int) -> np.ndarray:

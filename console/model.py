@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
+import numpy as np
 
 import resources
 from console import __version__, logs
@@ -27,16 +28,21 @@ from console import commands as c
 from console import protocol as p
 from console.airway import Airway
 from console.config import ConsoleConfig
+from console.em import EmTrack
 from console.events import Signal
 from console.history import JointHistory
 from console.link import Link
 from console.recorder import OperatorEvent, Recorder, topic_of
+from console.navigation import Navigation
+from console.registration import Registration, RegistrationError
 from console.video import VideoFeed
 
 log = logging.getLogger(__name__)
 
 _MOTION_STATES = (p.State.READY.value, p.State.MOVING.value)
 _LATENCY_WINDOW = 100
+LANDMARK_WINDOW_S = 0.5  # a landmark is the EM tip position averaged over this long
+LANDMARK_MAX_SPREAD_MM = 1.5  # the tip moved more than this (RMS) meanwhile: not held still, refused
 
 
 @dataclass(frozen=True)
@@ -68,6 +74,11 @@ class ConsoleModel:
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
         self.video = VideoFeed()  # the bronchoscope camera, decoded off the GUI thread
         self.airway = Airway.load(cfg.navigation["airway"] or None)  # the map's tree and the planner's graph
+        self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
+        self._em_health: tuple = ()
+        self.registration = Registration(self.airway)  # EM tracker → airway, "none" until the operator makes one
+        self.navigation = Navigation(self.em, self.registration)  # the registered tip, the plan, the guidance
+        self._navigation_due = False
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.rejected_incoming = 0
@@ -100,8 +111,10 @@ class ConsoleModel:
         on_joints = self._hand_on("joints", p.JointState, k.joints, k.joints)
         on_status = self._hand_on("status", p.Status, k.status, k.status)
         on_tip = self._hand_on("tip", p.TipState, k.tip, k.tip)
+        on_em = self._hand_on("em", p.EmSample, k.em, k.em)
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
         self.link.subscribe(k.tip, lambda key, payload: on_tip(payload))
+        self.link.subscribe(k.em, lambda key, payload: on_em(payload))
         self.link.subscribe(k.camera, lambda key, payload: self._on_camera(payload))
         self.link.subscribe(k.status, lambda key, payload: on_status(payload))
         self.link.watch_liveliness(k.slave_alive, self._on_slave_alive)
@@ -165,6 +178,9 @@ class ConsoleModel:
                 self._take_status(item)
             elif kind == "tip":
                 self.tip = item
+            elif kind == "em":
+                self.em.take(item, t)
+                self._navigation_due = True
             elif kind == "slave_alive":
                 self.slave_alive = item
                 if item:
@@ -187,6 +203,12 @@ class ConsoleModel:
             elif kind == "bad":
                 self.rejected_incoming += 1
                 log.warning("rejected incoming message %s", item)
+        if self._navigation_due:
+            self._update_navigation()
+        em_health = (self.em.stale, tuple(self.em.health.items()))
+        if em_health != self._em_health:  # the watchdog fires with no message arriving
+            self._em_health = em_health
+            dirty = True
         if self.connected != was_connected:
             dirty = True
             log.info("link to robot %s", "up" if self.connected else "down")
@@ -321,6 +343,11 @@ class ConsoleModel:
             self.step_mode = cmd.enabled
         elif isinstance(cmd, c.SetRecording):
             self.start_recording() if cmd.enabled else self.stop_recording()
+        elif isinstance(cmd, (c.RecordLandmark, c.RefineRegistration, c.ResetRegistration)):
+            self._register(cmd)
+            self._update_navigation()
+        elif isinstance(cmd, c.PickTarget):
+            self._pick_target(cmd)
         elif isinstance(cmd, c.RequestAction):
             if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
                 self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
@@ -332,6 +359,73 @@ class ConsoleModel:
         else:
             raise TypeError(f"not a console command: {cmd!r}")
         self.changed.emit()
+
+    # -- navigation ------------------------------------------------------------------------------
+    def _update_navigation(self) -> None:
+        """The registered tip and the guidance from the newest EM sample, with the drive's bend and how
+        far the forceps stand out of the working channel (delivered − channel length)."""
+        self._navigation_due = False
+        bend = self.axes["bend"].measured if "bend" in self.axes else None
+        protrusion = 0.0
+        if "forceps" in self.axes and self.info is not None and self.info.channel_length > 0:
+            protrusion = max(0.0, self.axes["forceps"].measured - self.info.channel_length)
+        self.navigation.update(protrusion, bend)
+
+    def _pick_target(self, cmd: c.PickTarget) -> None:
+        try:
+            plan = (self.navigation.retarget() if cmd.projection == "nodule"
+                    else self.navigation.pick(cmd.projection, cmd.a, cmd.b))
+        except ValueError as exc:
+            self.notice.emit(f"target: {exc}", "warning")
+            return
+        self.notice.emit(f"target set beyond {plan.names[-1]}: {plan.summary()['route_mm']} mm along the airways", "info")
+        self._record_event("target", "set", plan.summary())
+        self._update_navigation()
+
+    # -- registration ----------------------------------------------------------------------------
+    def _register(self, cmd) -> None:
+        """Landmark, refine or reset. What was done is an operator event; what could not be, a notice."""
+        reg = self.registration
+        detail: dict = {}
+        try:
+            if isinstance(cmd, c.ResetRegistration):
+                reg.reset()
+            elif isinstance(cmd, c.RecordLandmark):
+                detail = self._record_landmark(reg, cmd.name)
+                if detail is None:
+                    return
+                if len(reg.recorded) >= 3:
+                    reg.solve()
+            else:
+                _, trail = self.em.trail()
+                detail = {"trail_samples": len(trail)}
+                reg.refine(trail)
+        except RegistrationError as exc:  # the landmark, if any, is recorded: say why there is no solution
+            self.notice.emit(f"registration: {exc}", "warning")
+            if not detail:
+                return
+        log.info("registration %s (FRE %s mm, residual %s mm)", reg.state, reg.fre_mm, reg.residual_mm)
+        self._record_event("registration", reg.state, {**detail, **reg.summary()})
+
+    def _record_landmark(self, reg: Registration, name: str) -> dict | None:
+        """The EM tip position, averaged over LANDMARK_WINDOW_S, recorded as landmark `name`; None
+        (and a notice) when there is none to take or the tip was moving."""
+        if name not in reg.landmarks:
+            self.notice.emit(f"registration: no landmark {name!r} (landmarks: {', '.join(reg.landmarks)})", "warning")
+            return None
+        title = reg.landmarks[name].title
+        try:
+            point, spread, n = self.em.average(LANDMARK_WINDOW_S)
+        except ValueError as exc:
+            self.notice.emit(f"{title} not recorded: {exc}", "warning")
+            return None
+        if spread > LANDMARK_MAX_SPREAD_MM:
+            self.notice.emit(f"{title} not recorded: hold the scope still (the tip moved {spread:.1f} mm RMS)",
+                             "warning")
+            return None
+        reg.record(name, point)
+        return {"landmark": name, "tracker_point": np.round(point, 3).tolist(), "spread_mm": round(spread, 3),
+                "samples": n}
 
     def _jog_press(self, axis: str, direction: int) -> None:
         if axis not in p.AXES or direction not in (-1, 1):

@@ -234,7 +234,8 @@ def _nav_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
         reg.R, reg.t = matrix_from_quaternion(truth[-1].rotation), np.array(truth[-1].translation)
         reg.state, reg.fre_mm = "landmark", 0.0
         if not wait_until(lambda: len(win.nav_panel.map.latency_ms) > 5, 10):
-            raise RuntimeError("the registered tip never reached the map")
+            raise RuntimeError(f"the registered tip never reached the map: {model.navigation.frame.problem!r}, "
+                               f"tip {model.navigation.frame.tip}, paints {len(win.nav_panel.map.paint_ms)}")
         nav_map = win.nav_panel.map
         for q in (nav_map.latency_ms, nav_map.paint_ms, model.navigation.update_ms):
             q.clear()

@@ -26,7 +26,7 @@ COLORS = {
 # (name, index of the screen's horizontal axis in the airway frame, its sign, the screen's left and right sides)
 PROJECTIONS = (("coronal", 0, 1.0, ("R", "L")), ("sagittal", 1, -1.0, ("A", "P")))
 HEADING_MM = 15.0  # length of the drawn heading
-TOP_MM = 45.0  # the views start this far down the trachea: its upper part carries no information
+TOP_MM = -5.0  # the views start just above the trachea: the tip is on the map from the moment it enters
 
 
 def _segments(branches, axis: int, sign: float) -> tuple[np.ndarray, np.ndarray]:

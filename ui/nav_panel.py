@@ -59,7 +59,7 @@ class NavPanel(QtWidgets.QFrame):
         self.tracker_label = QtWidgets.QLabel("", objectName="axisDetail")
         for label in (self.registration_badge, self.tracker_label):
             label.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Fixed)
-        top.addWidget(self.registration_badge, 3)
+        top.addWidget(self.registration_badge, 5)
         top.addWidget(self.tracker_label, 2)
         self.view_3d_button = QtWidgets.QPushButton("3D", objectName="chip", checkable=True)
         self.view_3d_button.setFocusPolicy(QtCore.Qt.NoFocus)
@@ -157,8 +157,8 @@ class NavigationControls(QtWidgets.QWidget):
         for b in (self.record_button, self.refine_button, self.reset_button):
             b.setFocusPolicy(QtCore.Qt.NoFocus)
             b.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Fixed)  # texts change, widths do not
-            row.addWidget(b)
-        row.setStretch(0, 2)
+        for b, stretch in ((self.record_button, 2), (self.refine_button, 1), (self.reset_button, 1)):
+            row.addWidget(b, stretch)
         self.record_button.clicked.connect(self._record)
         self.refine_button.clicked.connect(lambda: self.model.submit(c.RefineRegistration()))
         self.reset_button.clicked.connect(lambda: self.model.submit(c.ResetRegistration()))

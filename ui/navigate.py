@@ -28,7 +28,23 @@ class Navigate(Tour):
     def __init__(self, window, model, out):
         super().__init__(window, model, out)
         self.distance: list[dict] = []  # over time: tip and forceps to the target
+        self.protective_stops: list[str] = []  # the slave's reasons, each re-enabled by touch as an operator would
         self._t0 = time.monotonic()
+
+    def hold_until(self, axis, direction, done, timeout_s) -> bool:
+        self.recover()
+        return super().hold_until(axis, direction, done, timeout_s)
+
+    def recover(self) -> None:
+        """After a protective stop (e.g. a heartbeat gap on a loaded machine) tap Enable, as the operator
+        would; each one is reported."""
+        from console.protocol import ActionName
+
+        if self.model.state != "PROTECTIVE_STOP":
+            return
+        self.protective_stops.append(self.model.status.reason if self.model.status else "?")
+        self.touch.tap(self.window.action_buttons[ActionName.ENABLE])
+        wait_until(lambda: self.model.state == "READY", 3.0)
 
     # -- driving -----------------------------------------------------------------------------------
     def speed(self, name: str) -> None:
@@ -194,7 +210,8 @@ class Navigate(Tour):
     def report(self) -> dict:
         first = self.distance[0] if self.distance else {}
         last = self.distance[-1] if self.distance else {}
-        return {"registration": self.model.registration.summary(), "plan": self.model.navigation.plan.summary(),
+        return {"protective_stops_recovered": self.protective_stops,
+                "registration": self.model.registration.summary(), "plan": self.model.navigation.plan.summary(),
                 "distance_to_target": self.distance,
                 "tip_to_target_mm": {"start": first.get("tip_to_target_mm"), "end": last.get("tip_to_target_mm")},
                 "forceps_to_target_mm_end": last.get("forceps_to_target_mm"),

@@ -67,6 +67,13 @@ class Touch:
         pump(40)
         self.release(widget)
 
+    def tap_at(self, widget: QtWidgets.QWidget, pos: QtCore.QPoint) -> None:
+        """A finger (while no other is down) on `pos` of `widget` and off again: a place on a map."""
+        point = widget.mapTo(self.window, pos)
+        QTest.touchEvent(self.window, self.device).press(0, point, self.window).commit()
+        pump(40)
+        QTest.touchEvent(self.window, self.device).release(0, point, self.window).commit()
+
 
 def pump(ms: int) -> None:
     """Run the event loop for `ms`. Unlike QTest.qWait, QEventLoop.exec releases the GIL, so the

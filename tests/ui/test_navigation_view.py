@@ -1,0 +1,87 @@
+"""The navigation map column and controls in the real window, on the real simulator's EM tracker."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+from PySide6 import QtCore
+
+from ui.tour import Touch, pump, wait_until
+
+
+def test_unregistered_map_draws_no_tip_and_says_so(window):
+    m, panel = window.model, window.nav_panel
+    assert wait_until(lambda: m.connected and m.em.tip_ok, 15), "EM samples arrive"
+    pump(300)
+    assert panel.registration_badge.text() == "NOT REGISTERED"
+    assert "NOT REGISTERED" in panel.map.message.textItem.toPlainText()
+    assert all(len(v.tip.data) == 0 for v in panel.map.views.values()), "no tip in a wrong place"
+    assert panel.tracker_label.text().startswith("EM ") and "Hz" in panel.tracker_label.text()
+    controls = window.navigation_controls
+    assert controls.record_button.isEnabled() and "Main carina" in controls.record_button.text()
+    assert not controls.refine_button.isEnabled()
+    assert all(b.width() > 40 for b in (controls.record_button, controls.refine_button, controls.reset_button))
+    # the path to the nodule is drawn from the start
+    path = panel.map.views["coronal"].path
+    x, z = path.getData()
+    assert len(x) > 50 and abs(z[-1] - m.navigation.plan.scope_stop_point[2]) < 2.0
+
+
+def test_a_tap_on_the_map_picks_the_target_and_the_plan_follows(window):
+    m, panel = window.model, window.nav_panel
+    assert wait_until(lambda: m.connected, 15)
+    view = panel.map.views["coronal"]
+    want = m.airway.branch("LB10").points[-1]
+    scene = view.plot.getViewBox().mapViewToScene(QtCore.QPointF(view.sign * want[0], want[2]))
+    Touch(window).tap_at(panel.map.viewport(), panel.map.mapFromScene(scene))
+    assert wait_until(lambda: m.navigation.plan.names[-1].startswith("LB10"), 3), m.navigation.plan.names
+    plan = m.navigation.plan
+    assert plan.names[:2] == ("trachea", "LMB") and np.linalg.norm(plan.target - want) < 3.0
+    pump(200)
+    x, z = view.forceps_path.getData() if view.forceps_path.getData()[0] is not None else view.path.getData()
+    assert abs(x[-1] - want[0]) < 5.0 and abs(z[-1] - want[2]) < 5.0, "the highlighted path ends at the new target"
+    tx, tz = view.target.getData()
+    assert abs(tx[0] - want[0]) < 3.0 and abs(tz[0] - want[2]) < 3.0
+
+
+FAST_DRIVES = """# the same drive in less time: faster axes (the scenario reads the screen, not the clock)
+[axes.axial]
+max_speed = 60.0
+max_accel = 300.0
+[axes.rotation]
+max_speed = 120.0
+max_accel = 600.0
+[axes.forceps]
+max_speed = 120.0
+max_accel = 600.0
+[axes.jaw]
+max_speed = 20.0
+max_accel = 120.0
+"""
+
+
+def test_headless_navigate_registers_follows_the_guidance_and_takes_a_biopsy(tmp_path):
+    """The issue's scenario end to end: the real window, the real simulator, by simulated touch."""
+    sim_config = tmp_path / "fast.toml"
+    sim_config.write_text(FAST_DRIVES)
+    out = tmp_path / "navigate"
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "demo", "--headless",
+                          "--scenario", "navigate", "--sim-config", str(sim_config), "--out", str(out)],
+                         env=env, capture_output=True, text=True, timeout=400)
+    assert run.returncode == 0, run.stdout + run.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    steps = {s["name"]: s for s in report["steps"]}
+    assert report["passed"] and all(s["passed"] for s in report["steps"])
+    reg = report["registration"]
+    assert reg["state"] == "refined" and len(reg["recorded"]) == 4 and reg["fre_mm"] < 1.5
+    assert report["plan"]["path"][-1] == "RB2a.2.2.1" and report["plan"]["scope_stops_in"] == "RB2"
+    assert "touches_nodule=True" in steps["biopsy"]["detail"]
+    d = report["distance_to_target"]
+    assert d[0]["tip_to_target_mm"] > 60 and d[-1]["forceps_to_target_mm"] <= 0.0, "from the trachea into the nodule"
+    assert {"RMB", "RUL", "RB2"} <= {row["branch"] for row in d}, "along the planned airways"
+    for name in ("to_scope_stop", "deliver_forceps", "biopsy"):
+        assert (out / steps[name]["screenshot"]).stat().st_size > 10_000
+        assert (out / steps[name]["screenshot"].replace(".png", "_camera.png")).is_file()

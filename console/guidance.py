@@ -391,6 +391,12 @@ class _Ctx:
                       and (j >= len(way) or way[j] != plan.path[j])), None)
         on_plan = wrong is None
         f_s = tip_s + self.protrusion  # the forceps tip's arc along the way
+        prev = self.previous
+        if (not on_plan and prev is not None and prev.stage == "forceps" and prev.forceps_on_plan
+                and self.protrusion > FORCEPS_OUT_MM and f_s > plan.start_s[wrong] + FORCEPS_OUT_MM):
+            # forceps already past that division on the plan stay in their airway: a wobble of the
+            # tracked heading (0.3° of EM noise) must not turn the advice into "withdraw"
+            way, on_plan = list(plan.path), True
         f_tip = _walk(self.airway, way, tb, s, self.protrusion)
         to_stop = plan.scope_stop_s - tip_s
         if not on_plan:

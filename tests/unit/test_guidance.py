@@ -251,6 +251,16 @@ def test_following_the_instructions_reaches_the_scope_stop_and_then_the_nodule(a
     assert any("bend up to 4°" in t or "bend down to -4°" in t for t in said)
 
 
+def test_at_the_target_em_noise_on_the_heading_does_not_call_the_forceps_back(airway, nodule_plan):
+    """Forceps in the nodule stay in their airway whatever 0.3° of heading noise predicts: the advice
+    holds at "At target" while the operator takes the biopsy (it said "Withdraw" before)."""
+    for seed in (0, 1):
+        op = Operator(airway, nodule_plan, rng=np.random.default_rng(seed))
+        op.run()
+        held = [op.step()[1].action for _ in range(300)]  # the scope still, the samples noisy
+        assert WITHDRAW not in held and held.count(AT_TARGET) >= 0.95 * len(held), {a: held.count(a) for a in set(held)}
+
+
 def test_off_the_path_it_says_where_to_back_out_to_and_recovers(airway, nodule_plan):
     sc = scope(airway)
     for ax in np.arange(ENTRY, ENTRY + 170.0, 1.0):  # straight on down the bronchus intermedius

@@ -115,7 +115,7 @@ def bill_of_materials() -> dict:
     own = {str(ROOT / p) for p in ("console", "ui", "backend_sim", "resources", "packaging")}
     stdlib = Path(sys.base_prefix).resolve()
     for _, src, kind in [*a.pure, *a.binaries, *a.datas]:
-        if not src or kind == "SYMLINK":
+        if not src or kind == "SYMLINK" or src == "-":  # "-": no file (a namespace package, e.g. PyOpenGL's)
             continue
         path = str(Path(src).resolve())
         dist = owner.get(path)

@@ -174,10 +174,18 @@ class Navigate(Tour):
         elif g.action in (gd.ADVANCE, gd.RETRACT):
             self.speed("normal")
             self.hold_until("axial", 1 if g.action == gd.ADVANCE else -1, lambda: not same(), 1.5)
+        elif g.action == gd.DELIVER and self.pos("forceps") < self.channel_mm() - 5.0:
+            # inside the scope nothing changes: fast and without stopping, to just short of the tip
+            self.speed("fast")
+            self.hold_until("forceps", 1, lambda: self.pos("forceps") >= self.channel_mm() - 5.0, 30.0)
         elif g.action in (gd.DELIVER, gd.WITHDRAW):
-            self.speed("fast" if g.deliver_mm > 40 else "normal")
+            self.speed("normal")
             self.hold_until("forceps", 1 if g.action == gd.DELIVER else -1, lambda: not same(), 3.0)
         pump(150)  # the next EM samples and guidance
+
+    def channel_mm(self) -> float:
+        """Forceps travel inside the scope's working channel (the robot info says)."""
+        return self.model.info.channel_length if self.model.info else 0.0
 
     def biopsy(self) -> tuple[bool, str]:
         touched = wait_until(lambda: self.tip().touches_nodule, 2.0)

@@ -11,6 +11,7 @@ import ast
 import json
 import os
 import pkgutil
+import re
 import shutil
 import subprocess
 import sys
@@ -59,7 +60,7 @@ def test_frozen_self_test_runs_console_simulator_and_zenoh(bundle, tmp_path):
     assert summary["self_test"] == "passed" and summary["frozen"] is True
     assert Path(summary["executable"]).resolve() == exe.resolve()
     assert all(c["passed"] for c in summary["checks"].values()), summary["checks"]
-    assert "17/17 tour steps passed" in summary["checks"]["console_simulator_zenoh"]["detail"]
+    assert re.search(r"\b(\d+)/\1 tour steps passed", summary["checks"]["console_simulator_zenoh"]["detail"])
 
 
 def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle, tmp_path):

@@ -48,9 +48,12 @@ def test_a_tap_on_the_map_picks_the_target_and_the_plan_follows(window):
 
 FAST_DRIVES = """# the same drive in less time: faster axes (the scenario reads the screen, not the clock)
 [axes.axial]
-max_speed = 60.0
-max_accel = 300.0
+max_speed = 100.0
+max_accel = 1000.0
 [axes.rotation]
+max_speed = 120.0
+max_accel = 600.0
+[axes.bend]
 max_speed = 120.0
 max_accel = 600.0
 [axes.forceps]

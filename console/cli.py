@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _experiment(args: argparse.Namespace) -> int:
     import json
 
-    from backend_sim.studies import report, run_study
+    from backend_sim.studies import run_study
+    from console import report
     from ui.figures import export_png
 
     result = run_study(args.study, quick=args.quick)

@@ -1,4 +1,4 @@
-"""Render study figures (backend_sim.studies.report.Figure, duck-typed) to PNG with pyqtgraph, offscreen."""
+"""Render study figures (console.report.Figure) to PNG with pyqtgraph, offscreen."""
 
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 
-from backend_sim.studies.report import Result
+from console.report import Result
 
 STUDIES = {
     "energy": "backend_sim.studies.energy",

@@ -34,7 +34,7 @@ import numpy as np
 
 from backend_sim.rod import Loads, RodParams, solve
 from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate, tip_angle
-from backend_sim.studies.report import Figure, Result, Series, Table
+from console.report import Figure, Result, Series, Table
 
 SEED_MODULUS = 19e3  # N/mm²
 EFFECTIVE_MODULUS = 104.0  # N/mm², the force-map study's identification (`experiment force-map`)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.rod import Loads, RodParams, solve
-from backend_sim.studies.report import Figure, Result, Series, Table
+from console.report import Figure, Result, Series, Table
 
 FREE_LENGTH, SECTION_LENGTH, PRESS_AT, MAX_FORCE = 60.0, 50.0, 40.0, 0.2  # mm, mm, mm, N
 GRAVITY = 9810.0  # mm/s²

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.config import SimConfig
-from backend_sim.studies.report import Figure, Result, Series, Table
+from console.report import Figure, Result, Series, Table
 from console.kinematics import BETA_AT_MAX_RADIUS, RHO_MAX, inverse_position, tip_position
 
 ADVANCE_SPEED = 5.0  # mm/s, steady insertion during the helical advancement

@@ -32,8 +32,9 @@ def test_console_is_qt_free_and_knows_neither_ui_nor_simulator():
 
 def test_simulator_uses_only_the_wire_contract_from_the_console():
     # plus the pure math both sides need (kinematics), and console.airway: the phantom's data model,
-    # pure numpy, read by the simulator (collisions, camera, EM) and the console (navigation map) alike.
-    allowed = {"console.protocol", "console.zenoh_config", "console.kinematics", "console.airway"}
+    # pure numpy, read by the simulator (collisions, camera, EM) and the console (navigation map) alike;
+    # console.report: the result format (tables, figure specs, summary) of the studies and the trials.
+    allowed = {"console.protocol", "console.zenoh_config", "console.kinematics", "console.airway", "console.report"}
     for path in (ROOT / "backend_sim").rglob("*.py"):
         mods = imports(path, top_level_only=False)
         bad = {m for m in mods if m.split(".")[0] in ("console", "ui", "PySide6") and m not in allowed}

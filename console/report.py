@@ -1,4 +1,5 @@
-"""What a study returns and how its tables and summary are written (plots are rendered by ui.figures)."""
+"""What a study or a trial returns and how its tables and summary are written (plots are rendered by
+ui.figures). Pure data, shared by the simulator's studies and the console's trials."""
 
 from __future__ import annotations
 

@@ -170,7 +170,8 @@ class SimServer:
         periods = np.zeros(1000)
         n_periods = 0
         tel_seq = status_seq = 0
-        next_tick = last_tick = time.monotonic()
+        next_tick = last_tick = state_t = time.monotonic()  # state_t: when the axes' state is from
+        last_stamp = 0.0
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         tip_seq = frame_seq = 0
@@ -181,12 +182,13 @@ class SimServer:
                 self._wake.clear()
                 now = time.monotonic()
                 self._drain()
-                c.apply_due(now)
                 catch_up = 0
-                while next_tick <= now and catch_up < 50:
-                    c.tick(next_tick)
+                while next_tick <= now and catch_up < 50:  # a late loop catches up, each tick with the
+                    c.tick(next_tick)  # commands that had arrived by its time, no later ones
                     next_tick += dt
+                    state_t = next_tick  # a tick moves the axes over [t, t + dt]: its state is at t + dt
                     catch_up += 1
+                c.apply_due(now)  # and what came since acts at once (its echo goes out below)
                 if catch_up:
                     periods[n_periods % len(periods)] = now - last_tick
                     n_periods += 1
@@ -198,7 +200,10 @@ class SimServer:
                 tel_due = now >= next_tel
                 if tel_due or c.telemetry_due:
                     tel_seq += 1
-                    joints_pub.put(p.encode(c.joint_state(tel_seq, time.time())))
+                    # stamped with its tick's time, not the publish time (which jitters with the loop); never
+                    # earlier than the last one
+                    stamp = last_stamp = max(last_stamp, state_t + (time.time() - time.monotonic()))
+                    joints_pub.put(p.encode(c.joint_state(tel_seq, stamp)))
                     if tel_due:
                         next_tel = max(next_tel + tel_period, now)
                 if rod.idle and now >= next_rod:

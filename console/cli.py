@@ -70,10 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--exit-with-parent", action="store_true",
                      help="exit when standard input closes (used by `demo` for its child simulator)")
 
-    experiment = sub.add_parser("experiment", help="run one of the seed's simulation studies; CSV, PNG, Markdown")
-    experiment.add_argument("study", choices=["energy", "force-map", "workspace"])
+    experiment = sub.add_parser("experiment", help="run one of the seed's studies or its tracking trial; CSV, PNG, Markdown")
+    experiment.add_argument("study", choices=["energy", "force-map", "workspace", "tracking"],
+                            help="tracking: the seed's tracking-performance trial on the bundled simulator")
     experiment.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
     experiment.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the published numbers)")
+    experiment.add_argument("--sim-config", type=_existing_file, metavar="FILE",
+                            help="tracking: simulator config overrides (TOML)")
 
     recover = sub.add_parser("recover", help="turn a recording whose writer was killed into a valid MCAP file")
     recover.add_argument("file", type=Path, metavar="FILE")
@@ -97,10 +100,16 @@ def _experiment(args: argparse.Namespace) -> int:
     from console import report
     from ui.figures import export_png
 
-    result = run_study(args.study, quick=args.quick)
+    if args.study == "tracking":
+        from console import trial
+
+        done = trial.run_headless(args.out, quick=args.quick, sim_config=args.sim_config)
+        result = trial.report(done)
+    else:
+        result = run_study(args.study, quick=args.quick)
     paths = report.write(result, args.out) + export_png(result.figures, args.out)
     print(json.dumps({"study": args.study, **result.numbers, "files": [str(p) for p in paths]}, indent=2))
-    return 0
+    return 0 if result.numbers.get("state", "done") == "done" else 1
 
 
 def _recover(args: argparse.Namespace) -> int:

@@ -40,10 +40,27 @@ class RequestAction:
 
 
 @dataclass(frozen=True)
+class JogVelocity:
+    """A program's velocity request (a trial's profile), axis -> units/s. Like a held button it lapses
+    unless repeated within the jog validity; it adds to what buttons hold; {} ends it."""
+
+    velocity: dict[str, float]
+
+
+@dataclass(frozen=True)
+class MoveAxes:
+    """Move the named axes to absolute targets at `speed` (fraction of each axis's max speed)."""
+
+    target: dict[str, float]
+    speed: float = 0.5
+
+
+@dataclass(frozen=True)
 class SetRecording:
     """Start (to a new file in the per-user recordings folder) or stop recording the session."""
 
     enabled: bool
 
 
-Command = JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction | SetRecording
+Command = (JogPress | JogRelease | ReleaseAllJogs | SetSpeed | SetStepMode | RequestAction | SetRecording
+           | JogVelocity | MoveAxes)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import platform
 import threading
 import time
@@ -85,6 +86,9 @@ class ConsoleModel:
         self._seq = 0
         self._sent: OrderedDict[int, float] = OrderedDict()
         self._held: dict[tuple[str, int], None] = {}
+        self._program: dict[str, float] = {}  # a program's jog (c.JogVelocity), valid until _program_until
+        self._program_until = 0.0
+        self.last_jog: p.Jog | None = None  # the newest jog sent (what a program's command became on the wire)
         self._last_poll = clock()
         self._stalled = False
         self._asked_control = False
@@ -195,9 +199,10 @@ class ConsoleModel:
             if self.recorder.state == "error":
                 self.notice.emit(f"Recording: {self.recorder.message}", "error")
         self._maybe_take_control()
-        if self._held and not self.permission("jog"):
+        if (self._held or self._program) and not self.permission("jog"):
             with self._lock:
                 self._held.clear()
+                self._program.clear()
             dirty = True
         if dirty:
             self.changed.emit()
@@ -317,6 +322,10 @@ class ConsoleModel:
             self._send_jog()  # held axes take the new speed at once
         elif isinstance(cmd, c.SetStepMode):
             self.step_mode = cmd.enabled
+        elif isinstance(cmd, c.JogVelocity):
+            self._jog_velocity(cmd.velocity)
+        elif isinstance(cmd, c.MoveAxes):
+            self._move_axes(cmd.target, cmd.speed)
         elif isinstance(cmd, c.SetRecording):
             self.start_recording() if cmd.enabled else self.stop_recording()
         elif isinstance(cmd, c.RequestAction):
@@ -356,9 +365,47 @@ class ConsoleModel:
         limit = self.limits[axis]
         start = self.axes[axis].commanded if axis in self.axes else limit.home
         target = min(limit.max, max(limit.min, start + direction * self.cfg.step[axis]))
-        speed = self.cfg.speed_presets[self.speed_preset]
+        self._send_move({axis: target}, self.cfg.speed_presets[self.speed_preset])
+
+    def _send_move(self, target: dict[str, float], speed: float) -> None:
         self._publish(self.keys.move, lambda: p.MoveTo(
-            v=p.PROTOCOL_VERSION, header=self._header(10_000.0), target={axis: target}, speed=speed))
+            v=p.PROTOCOL_VERSION, header=self._header(10_000.0), target=target, speed=speed))
+
+    def _checked(self, values: dict[str, float], what: str, bound) -> dict[str, float]:
+        """`values` per axis, each finite and within `bound(info) -> (lo, hi)`, else ValueError."""
+        for axis, x in values.items():
+            info = self.limits.get(axis)
+            if info is None:
+                raise ValueError(f"{what}: unknown axis {axis!r}" if axis not in p.AXES
+                                 else f"{what}: no robot info yet for {axis}")
+            lo, hi = bound(info)
+            if not (math.isfinite(x) and lo <= x <= hi):
+                raise ValueError(f"{what} {x} {info.unit} of {axis} outside [{lo}, {hi}]")
+        return dict(values)
+
+    def _jog_velocity(self, velocity: dict[str, float]) -> None:
+        velocity = self._checked(velocity, "jog velocity", lambda a: (-a.max_speed, a.max_speed))
+        perm = self.permission("jog")
+        if not perm:
+            with self._lock:
+                self._program.clear()
+            if velocity:
+                self.notice.emit(f"jog: {perm.reason}", "warning")
+            return
+        with self._lock:
+            self._program = velocity
+            self._program_until = self._clock() + self.cfg.jog_validity_ms * 1e-3
+        self._send_jog()
+
+    def _move_axes(self, target: dict[str, float], speed: float) -> None:
+        target = self._checked(target, "move target", lambda a: (a.min, a.max))
+        if not 0 < speed <= 1:
+            raise ValueError(f"move speed {speed} must be in (0, 1]")
+        perm = self.permission("move")
+        if not perm:
+            self.notice.emit(f"move: {perm.reason}", "warning")
+            return
+        self._send_move(target, speed)
 
     # -- sending ---------------------------------------------------------------------------------
     def _header(self, validity_ms: float, remember: bool = False) -> p.Header:
@@ -372,29 +419,32 @@ class ConsoleModel:
             return p.Header(master=self.master_id, epoch=self.epoch, seq=self._seq,
                             sent=time.time(), validity_ms=validity_ms)
 
-    def _publish(self, key: str, make) -> None:
+    def _publish(self, key: str, make):
         """Build a message around a fresh header and publish it, atomically with respect to order."""
         with self._send_lock:
             msg = make()
             payload = p.encode(msg)
             self.link.publish(key, payload)
             self._record(topic_of(key, self.cfg.robot_id), msg, len(payload))
+            return msg
 
     def jog_velocities(self) -> dict[str, float]:
+        """What held buttons and a running program's jog ask for together, each within max speed."""
         frac = self.cfg.speed_presets[self.speed_preset]
-        vel: dict[str, float] = {}
         with self._lock:
             held = list(self._held)
+            vel = dict(self._program) if self._clock() < self._program_until else {}
         for axis, direction in held:
             if axis in self.limits:
-                vel[axis] = vel.get(axis, 0.0) + direction * self.limits[axis].max_speed * frac
+                vmax = self.limits[axis].max_speed
+                vel[axis] = max(-vmax, min(vmax, vel.get(axis, 0.0) + direction * vmax * frac))
         return vel
 
     def _send_jog(self) -> None:
         if not self.slave_alive:
             return
         # The velocities are read under the send lock, so the newest held set leaves last.
-        self._publish(self.keys.jog, lambda: p.Jog(
+        self.last_jog = self._publish(self.keys.jog, lambda: p.Jog(
             v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True),
             velocity=self.jog_velocities()))
 

@@ -1,0 +1,104 @@
+"""The tracking trial through the whole stack: the console model, zenoh, the simulator as a real process."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from console import commands as c
+from console import protocol as p
+from console.trial import TrackingTrial, analyse_recording, drive, report, trial_profiles
+from tests.helpers import make_model, ready_model, wait_for
+
+pytestmark = pytest.mark.system
+
+
+def commanded_by_hand(sent, velocity, validity_s, p0, t):
+    """The commanded position at each t, summed jog by jog (independent of commanded_knots)."""
+    out = np.full(len(t), p0)
+    for i, (s, v) in enumerate(zip(sent, velocity)):
+        acts = min(validity_s, sent[i + 1] - s) if i + 1 < len(sent) else validity_s
+        out += v * np.clip(t - s, 0.0, acts)
+    return out
+
+
+def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_repeats_them(sim, tmp_path):
+    m = ready_model(sim)
+    try:
+        trial = TrackingTrial(m, trial_profiles(quick=True), record_to=tmp_path / "trial.mcap")
+        trial.start()
+        drive(m, lambda: trial.finished, 60, "the trial", step=trial.step)
+    finally:
+        m.close()
+    assert trial.state == "done", trial.message
+    assert [r.profile.axis for r in trial.runs] == ["rotation", "axial"]
+    for run in trial.runs:
+        pr, tr = run.profile, run.tracking
+        t = np.array(run.stamp)
+        inside = (t >= run.t0) & (t <= run.t_end + trial.settle_s)
+        error = np.array(run.measured)[inside] - commanded_by_hand(run.sent, run.velocity, trial.validity_s,
+                                                                   run.p0, t[inside])
+        assert tr.samples == inside.sum() > 200 * pr.duration_s, "200 Hz telemetry over the whole run"
+        assert (tr.error_min, tr.error_max) == (pytest.approx(error.min(), abs=1e-9),
+                                                pytest.approx(error.max(), abs=1e-9))
+        assert tr.error_rms == pytest.approx(np.sqrt(np.mean(error**2)), abs=1e-9)
+        assert max(run.measured) == pytest.approx(pr.end, abs=0.05), "the whole stroke was travelled"
+        assert run.measured[-1] == pytest.approx(pr.start, abs=0.05) and run.velocity[-1] == 0.0
+        assert 0.0 <= run.link_delay_ms < tr.delay_ms
+    rotation, axial = (r.tracking for r in trial.runs)
+    # the simulator's defaults: lags of 21 ms (rotation) and 4 ms (axial) at 20 °/s and 15 mm/s,
+    # near the seed's −0.472…0.365° and ±0.06 mm
+    assert 15.0 < rotation.delay_ms < 30.0 and -0.6 < rotation.error_min < -0.3 < 0.3 < rotation.error_max < 0.6
+    assert 2.0 < axial.delay_ms < 10.0 and -0.15 < axial.error_min < -0.03 < 0.03 < axial.error_max < 0.15
+    again = analyse_recording(trial.recording)
+    for run in trial.runs:
+        assert again[run.profile.axis] == pytest.approx(run.tracking), "the recording alone gives the same figures"
+    result = report(trial)
+    tables = {t.name: t for t in result.tables}
+    assert len(tables["tracking-rotation"].rows) == len(trial.runs[0].stamp)
+    assert [row[0] for row in tables["tracking-summary"].rows] == ["rotation", "axial"]
+    assert result.numbers["axial"]["error_max"] == pytest.approx(axial.error_max, abs=1e-6)
+
+
+def test_the_trial_needs_a_homed_ready_robot_and_stops_at_an_estop(sim):
+    m = make_model(sim)
+    try:
+        wait_for(m, lambda: m.has_control, 10, "control")
+        trial = TrackingTrial(m, trial_profiles(quick=True))
+        assert not trial.can_start() and "READY" in trial.can_start().reason
+        with pytest.raises(RuntimeError, match="READY"):
+            trial.start()
+        m.submit(c.RequestAction(p.ActionName.ENABLE))
+        wait_for(m, lambda: m.state == "READY", 5, "READY")
+        assert trial.can_start().reason == "home the robot first"
+        m.submit(c.RequestAction(p.ActionName.HOME))
+        wait_for(m, lambda: m.status.homed and m.state == "READY", 10, "homed")
+        assert trial.can_start()
+        trial.start()
+        drive(m, lambda: trial.phase == "running" and m.axes["rotation"].measured > 5.0, 10, "rotating",
+              step=trial.step)
+        m.submit(c.RequestAction(p.ActionName.ESTOP))
+        drive(m, lambda: trial.finished, 2, "the trial to stop", step=trial.step)
+        assert trial.state == "stopped" and trial.message.startswith("robot ESTOP: e-stop by")
+        wait_for(m, lambda: abs(m.axes["rotation"].velocity) < 1e-9, 3, "rotation stopped")
+        assert not trial.runs[0].tracking, "no figures from a stopped run"
+    finally:
+        m.close()
+
+
+def test_experiment_tracking_cli_runs_the_quick_trial_on_the_bundled_simulator(tmp_path):
+    out = tmp_path / "trial"
+    proc = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "experiment", "tracking",
+                           "--quick", "--out", str(out)], capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    numbers = json.loads(proc.stdout)
+    assert numbers["state"] == "done"
+    for axis in ("rotation", "axial"):
+        assert numbers[axis]["error_min"] < 0 < numbers[axis]["error_max"] and numbers[axis]["delay_ms"] > 0
+        for part in ("position", "error", "hysteresis"):
+            assert (out / f"tracking-{axis}-{part}.png").stat().st_size > 10_000
+        assert (out / f"tracking-{axis}.csv").is_file()
+    assert numbers["recording"] == str(out / "tracking.mcap") and (out / "tracking.mcap").stat().st_size > 0
+    assert "Radial rotation" in (out / "summary.md").read_text()

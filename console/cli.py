@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the published numbers)")
     experiment.add_argument("--sim-config", type=_existing_file, metavar="FILE",
                             help="tracking: simulator config overrides (TOML)")
+    experiment.add_argument("--recording", type=Path, metavar="FILE",
+                            help="tracking: no robot, the figures of the trial recorded in FILE (MCAP)")
 
     recover = sub.add_parser("recover", help="turn a recording whose writer was killed into a valid MCAP file")
     recover.add_argument("file", type=Path, metavar="FILE")
@@ -103,7 +105,14 @@ def _experiment(args: argparse.Namespace) -> int:
     if args.study == "tracking":
         from console import trial
 
-        done = trial.run_headless(args.out, quick=args.quick, sim_config=args.sim_config)
+        if args.recording is not None:
+            try:
+                done = trial.load_recording(args.recording)
+            except (OSError, ValueError) as exc:
+                print(f"bronchoconsole: {exc}", file=sys.stderr)
+                return 2
+        else:
+            done = trial.run_headless(args.out, quick=args.quick, sim_config=args.sim_config)
         result = trial.report(done)
     else:
         result = run_study(args.study, quick=args.quick)

@@ -219,10 +219,48 @@ class AxisRun:
         self.link_delay_ms = best_delay(t, np.array(self.slave_commanded)[inside], t_cmd, p_cmd) * 1e3
 
 
+class TrialResults:
+    """What a trial leaves: its runs and how they were commanded, its outcome, its recording. A live
+    `TrackingTrial` is one; `load_recording` makes one from a recording alone."""
+
+    runs: list[AxisRun]
+    validity_s: float  # how long each jog acts at most
+    settle_s: float  # telemetry kept after a run's last jog
+    dwell_s: float  # rest before a run's first jog
+    state: str  # "done", "stopped" (or "running", "idle" for a live trial)
+    message: str
+    recording: Path | None = None
+    recording_error: str = ""
+
+    def numbers(self) -> dict:
+        out: dict = {"state": self.state, "message": self.message}
+        for r in self.runs:
+            if r.tracking is None:
+                continue
+            pr = r.profile
+            out[pr.axis] = {
+                "unit": r.unit, **{k: round(v, 6) if isinstance(v, float) else v for k, v in asdict(r.tracking).items()},
+                "link_delay_ms": round(r.link_delay_ms, 3), "stroke": [pr.start, pr.end], "strokes": pr.strokes,
+                "duration_s": pr.duration_s, "cruise_speed": round(pr.speed, 6),
+                "seed_range": list(pr.seed_range) if pr.seed_range else None,
+            }
+        if self.recording is not None:
+            out["recording"] = str(self.recording)
+        if self.recording_error:
+            out["recording_error"] = self.recording_error
+        return out
+
+    def run_numbers(self) -> list[dict]:
+        """What the recording needs to analyse the trial again: each run's profile, start and end."""
+        return [{"profile": asdict(r.profile), "unit": r.unit, "p0": r.p0, "t0": r.t0, "t_end": r.t_end}
+                for r in self.runs]
+
+
+
 PHASES = ("idle", "preparing", "dwell", "running", "settling", "done", "stopped")
 
 
-class TrackingTrial:
+class TrackingTrial(TrialResults):
     """The profiles one after another on a ConsoleModel. Host: call `step()` every ~`period_s` (and the
     model's `poll()` as usual). `state`: idle → running (`phase`: preparing, dwell, running, settling per
     axis) → done, or stopped with `message` saying why."""
@@ -454,42 +492,18 @@ class TrackingTrial:
         if m.recording:
             m.recorder.add_metadata("trial", {"state": self.state, "message": self.message, "numbers": self.numbers(),
                                               "runs": self.run_numbers(), "validity_s": self.validity_s,
-                                              "settle_s": self.settle_s})
+                                              "settle_s": self.settle_s, "dwell_s": self.dwell_s})
         if self._own_recording:
             m.stop_recording()
             self._own_recording = False
 
     # -- results ----------------------------------------------------------------------------------------
-    def numbers(self) -> dict:
-        out: dict = {"state": self.state, "message": self.message}
-        for r in self.runs:
-            if r.tracking is None:
-                continue
-            pr = r.profile
-            out[pr.axis] = {
-                "unit": r.unit, **{k: round(v, 6) if isinstance(v, float) else v for k, v in asdict(r.tracking).items()},
-                "link_delay_ms": round(r.link_delay_ms, 3), "stroke": [pr.start, pr.end], "strokes": pr.strokes,
-                "duration_s": pr.duration_s, "cruise_speed": round(pr.speed, 6),
-                "seed_range": list(pr.seed_range) if pr.seed_range else None,
-            }
-        if self.recording is not None:
-            out["recording"] = str(self.recording)
-        if self.recording_error:
-            out["recording_error"] = self.recording_error
-        return out
-
-    def run_numbers(self) -> list[dict]:
-        """What the recording needs to analyse the trial again: each run's profile, start and end."""
-        return [{"profile": asdict(r.profile), "unit": r.unit, "p0": r.p0, "t0": r.t0, "t_end": r.t_end}
-                for r in self.runs]
-
-
 # -- report -------------------------------------------------------------------------------------------
 _COMMANDED, _MEASURED, _ERROR, _SEED = "#ff7f0e", "#1f77b4", "#9467bd", "#7f7f7f"
 AXIS_TITLES = {"rotation": "Radial rotation", "axial": "Axial movement"}
 
 
-def report(trial: TrackingTrial) -> Result:
+def report(trial: TrialResults) -> Result:
     """Tables (per axis: every telemetry sample; a summary), the seed's plots per axis (commanded and
     measured against time, error against time, error against commanded position) and summary.md."""
     tables, figures, rows = [], [], []
@@ -534,7 +548,7 @@ def report(trial: TrackingTrial) -> Result:
     return Result("tracking", summary_markdown(trial), tables, figures, trial.numbers())
 
 
-def summary_markdown(trial: TrackingTrial) -> str:
+def summary_markdown(trial: TrialResults) -> str:
     lines = ["# Tracking performance trial", "",
              "The seed's robotic performance verification through the whole stack (console → zenoh → slave → "
              "telemetry): error = measured − commanded, where commanded is the integral of the jog velocities "
@@ -567,15 +581,29 @@ def summary_markdown(trial: TrackingTrial) -> str:
 
 
 # -- the recording, analysed again ----------------------------------------------------------------------
-def analyse_recording(path: str | Path) -> dict[str, Tracking]:
-    """The trial's figures from its MCAP recording alone: the jogs (/cmd/jog) of the console that ran it,
-    the telemetry (/state/joints) and the "trial" metadata record (profiles, start and end times)."""
-    import json
+class RecordedTrial(TrialResults):
+    def __init__(self, path: Path, meta: dict[str, str]):
+        import json
 
+        self.recording = path
+        self.state, self.message = meta["state"], meta["message"]
+        self.validity_s, self.settle_s, self.dwell_s = (json.loads(meta[k]) for k in ("validity_s", "settle_s", "dwell_s"))
+        self.runs = []
+        for r in json.loads(meta["runs"]):
+            pr = r["profile"]
+            profile = Profile(**{**pr, "seed_range": tuple(pr["seed_range"]) if pr["seed_range"] else None})
+            self.runs.append(AxisRun(profile, r["unit"], p0=r["p0"], t0=r["t0"], t_end=r["t_end"]))
+
+
+def load_recording(path: str | Path) -> RecordedTrial:
+    """A trial from its MCAP recording alone: the jogs (/cmd/jog) of the console that ran it, the telemetry
+    (/state/joints) and the "trial" metadata record (profiles, start and end of each run); every run
+    analysed again as it was live."""
     import msgspec
 
     from console.recorder import Contents, stream
 
+    path = Path(path)
     contents = Contents()
     jogs, joints = [], []
     for msg in stream(path, contents):
@@ -586,23 +614,24 @@ def analyse_recording(path: str | Path) -> dict[str, Tracking]:
             joints.append(msgspec.json.decode(msg.data, type=p.JointState))
     meta = {m.name: m.metadata for m in contents.metadata}
     if "trial" not in meta:
-        raise ValueError(f"{path}: no trial metadata (not a trial's recording, or cut short)")
+        raise ValueError(f"{path}: no trial in this recording (no \"trial\" metadata record; cut short?)")
     master = meta["session"]["master_id"]
-    runs = json.loads(meta["trial"]["runs"])
-    validity_s = json.loads(meta["trial"]["validity_s"])
-    out = {}
-    for run in runs:
-        axis = run["profile"]["axis"]
-        mine = [j for j in jogs if j.header.master == master and run["t0"] - 1e-3 <= j.header.sent <= run["t_end"] + 1e-3]
-        t_cmd, p_cmd = commanded_knots(np.array([j.header.sent for j in mine]),
-                                       np.array([j.velocity.get(axis, 0.0) for j in mine]), validity_s, run["p0"],
-                                       until=run["t_end"] + 60.0)
-        settle_s = json.loads(meta["trial"]["settle_s"])
-        samples = [(js.stamp, a.measured) for js in joints for a in js.axes
-                   if a.name == axis and run["t0"] <= js.stamp <= run["t_end"] + settle_s]
-        t, measured = np.array(samples).T
-        out[axis] = analyse(t, measured, t_cmd, p_cmd)
-    return out
+    trial = RecordedTrial(path, meta["trial"])
+    for run in trial.runs:
+        axis = run.profile.axis
+        for j in jogs:  # the last one (velocity 0) leaves just after t_end was taken
+            if j.header.master == master and run.t0 <= j.header.sent <= run.t_end:
+                run.sent.append(j.header.sent)
+                run.velocity.append(j.velocity.get(axis, 0.0))
+        for js in joints:
+            if run.t0 - trial.dwell_s <= js.stamp <= run.t_end + trial.settle_s:
+                a = next(a for a in js.axes if a.name == axis)
+                run.stamp.append(js.stamp)
+                run.measured.append(a.measured)
+                run.slave_commanded.append(a.commanded)
+        if run.stamp:
+            run.finish(trial.validity_s, trial.settle_s)
+    return trial
 
 
 # -- headless: the bundled simulator, the trial, the files ---------------------------------------------

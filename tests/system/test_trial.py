@@ -9,7 +9,7 @@ import pytest
 
 from console import commands as c
 from console import protocol as p
-from console.trial import TrackingTrial, analyse_recording, drive, report, trial_profiles
+from console.trial import TrackingTrial, drive, load_recording, report, trial_profiles
 from tests.helpers import make_model, ready_model, wait_for
 
 pytestmark = pytest.mark.system
@@ -52,9 +52,12 @@ def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_r
     # near the seed's −0.472…0.365° and ±0.06 mm
     assert 15.0 < rotation.delay_ms < 30.0 and -0.6 < rotation.error_min < -0.3 < 0.3 < rotation.error_max < 0.6
     assert 2.0 < axial.delay_ms < 10.0 and -0.15 < axial.error_min < -0.03 < 0.03 < axial.error_max < 0.15
-    again = analyse_recording(trial.recording)
-    for run in trial.runs:
-        assert again[run.profile.axis] == pytest.approx(run.tracking), "the recording alone gives the same figures"
+    again = load_recording(trial.recording)
+    assert again.state == "done" and [r.profile for r in again.runs] == [r.profile for r in trial.runs]
+    for run, recorded in zip(trial.runs, again.runs):
+        assert recorded.sent == run.sent and recorded.velocity == run.velocity, "every jog is in the recording"
+        assert recorded.tracking == pytest.approx(run.tracking), "the recording alone gives the same figures"
+        assert recorded.link_delay_ms == pytest.approx(run.link_delay_ms)
     result = report(trial)
     tables = {t.name: t for t in result.tables}
     assert len(tables["tracking-rotation"].rows) == len(trial.runs[0].stamp)
@@ -102,3 +105,16 @@ def test_experiment_tracking_cli_runs_the_quick_trial_on_the_bundled_simulator(t
         assert (out / f"tracking-{axis}.csv").is_file()
     assert numbers["recording"] == str(out / "tracking.mcap") and (out / "tracking.mcap").stat().st_size > 0
     assert "Radial rotation" in (out / "summary.md").read_text()
+    # a colleague with the recording alone: the same figures, no robot
+    again = tmp_path / "again"
+    proc = subprocess.run([sys.executable, "-m", "console.cli", "experiment", "tracking", "--recording",
+                           numbers["recording"], "--out", str(again)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    recorded = json.loads(proc.stdout)
+    for axis in ("rotation", "axial"):
+        for key in ("error_min", "error_max", "error_rms", "delay_ms"):
+            assert recorded[axis][key] == pytest.approx(numbers[axis][key], abs=1e-6), (axis, key)
+    assert (again / "tracking-axial-error.png").is_file()
+    proc = subprocess.run([sys.executable, "-m", "console.cli", "experiment", "tracking", "--recording",
+                           str(out / "summary.md"), "--out", str(again)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "bronchoconsole:" in proc.stderr and "Traceback" not in proc.stderr

@@ -143,15 +143,19 @@ class Tracking:
 
 def best_delay(t: np.ndarray, measured: np.ndarray, t_cmd: np.ndarray, p_cmd: np.ndarray,
                search_s: tuple[float, float] = (-0.1, 0.5)) -> float:
-    """The shift D (seconds) minimising the mean of (measured(t) − commanded(t − D))²: a grid of 2 ms,
-    then golden-section search to 1 µs around the best grid point."""
-    def cost(d: float) -> float:
-        r = measured - np.interp(t - d, t_cmd, p_cmd)
-        return float(np.dot(r, r))
+    """The shift D (seconds) minimising the sum of (measured(t) − commanded(t − D))²: a 5 ms grid on
+    ≤ 2000 of the samples, a 0.5 ms grid around its best on all, then golden-section search to 1 µs.
+    Coarse first, so a 40 s run at 250 Hz takes ~20 ms (it runs on the GUI thread between runs)."""
+    def cost(d: float, every: int = 1) -> float:
+        r = measured[::every] - np.interp(t[::every] - d, t_cmd, p_cmd)
+        return float((r * r).sum())  # not np.dot: BLAS threads cost 4x here
 
-    grid = np.arange(search_s[0], search_s[1] + 1e-9, 0.002)
-    k = int(np.argmin([cost(d) for d in grid]))
-    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    def best_of(grid: np.ndarray, every: int = 1) -> float:
+        return float(grid[int(np.argmin([cost(d, every) for d in grid]))])
+
+    d = best_of(np.arange(search_s[0], search_s[1] + 1e-9, 0.005), max(1, len(t) // 2000))
+    d = best_of(np.arange(d - 0.005, d + 0.005 + 1e-9, 0.0005))
+    lo, hi = d - 0.0005, d + 0.0005
     g = (math.sqrt(5.0) - 1.0) / 2.0
     a, b = hi - g * (hi - lo), lo + g * (hi - lo)
     fa, fb = cost(a), cost(b)
@@ -256,8 +260,19 @@ class TrialResults:
                 for r in self.runs]
 
 
-
-PHASES = ("idle", "preparing", "dwell", "running", "settling", "done", "stopped")
+def can_start(model, profiles: tuple[Profile, ...]) -> Permission:
+    """May a trial of `profiles` start now? Only with control of a homed, READY robot."""
+    m = model
+    if not m.has_control:
+        return Permission(False, "take control of the robot first")
+    if m.state != p.State.READY.value:
+        return Permission(False, f"the robot must be READY (it is {m.state.replace('_', ' ')})")
+    if not m.status.homed:
+        return Permission(False, "home the robot first")
+    missing = [pr.axis for pr in profiles if pr.axis not in m.limits]
+    if missing:
+        return Permission(False, f"no robot info for {', '.join(missing)}")
+    return Permission(True)
 
 
 class TrackingTrial(TrialResults):
@@ -294,19 +309,13 @@ class TrackingTrial(TrialResults):
 
     # -- what the host asks -------------------------------------------------------------------------
     def can_start(self) -> Permission:
-        m = self.model
         if self.state == "running":
             return Permission(False, "a trial is running")
-        if not m.has_control:
-            return Permission(False, "take control of the robot first")
-        if m.state != p.State.READY.value:
-            return Permission(False, f"the robot must be READY (it is {m.state.replace('_', ' ')})")
-        if not m.status.homed:
-            return Permission(False, "home the robot first")
-        missing = [pr.axis for pr in self.profiles if pr.axis not in m.limits]
-        if missing:
-            return Permission(False, f"no robot info for {', '.join(missing)}")
-        return Permission(True)
+        return can_start(self.model, self.profiles)
+
+    @property
+    def current_axis(self) -> str:
+        return self.profiles[min(self._index, len(self.profiles) - 1)].axis
 
     @property
     def finished(self) -> bool:
@@ -374,7 +383,11 @@ class TrackingTrial(TrialResults):
                 self._begin_run(pr, now)
         elif self.phase == "running":
             run = self.runs[-1]
-            if now - run.t0 >= pr.duration_s:
+            gap = now - run.sent[-1]
+            if gap > self.validity_s:  # the slave let the jog lapse and braked: not what was commanded
+                self.stop(f"the console sent no jog for {gap * 1e3:.0f} ms (a jog acts {self.validity_s * 1e3:.0f} ms): "
+                          "this thread was held up, the run is void")
+            elif now - run.t0 >= pr.duration_s:
                 run.t_end = self._send(run, now, 0.0)
                 self._enter("settling")
             else:

@@ -15,6 +15,7 @@ from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
 from ui.camera_view import CameraView
 from ui.plots_view import PlotsView
+from ui.trials_view import TrialsView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
 
 
@@ -168,6 +169,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.left_views.addWidget(axes)
         self.plots_view = PlotsView(model)  # redraws itself on its own timer while shown
         self.left_views.addWidget(self.plots_view)
+        self.trials_view = TrialsView(model)  # the seed's tracking trial: steps itself while it runs
+        self.left_views.addWidget(self.trials_view)
         left.addWidget(self.left_views, 1)
         left.addWidget(self._build_robot_controls())
         body.addLayout(left, 11)
@@ -226,11 +229,11 @@ class MainWindow(QtWidgets.QMainWindow):
         return strip
 
     def _build_view_switch(self) -> QtWidgets.QHBoxLayout:
-        """Camera, axes or telemetry plots in the left pane (the camera by default)."""
+        """Camera, axes, telemetry plots or trials in the left pane (the camera by default)."""
         row = QtWidgets.QHBoxLayout()
         group = QtWidgets.QButtonGroup(self)
         self.view_buttons = {}
-        for i, name in enumerate(("Camera", "Axes", "Plots")):
+        for i, name in enumerate(("Camera", "Axes", "Plots", "Trials")):
             b = QtWidgets.QPushButton(name, objectName="preset", checkable=True)
             b.setChecked(i == 0)
             b.setFocusPolicy(QtCore.Qt.NoFocus)
@@ -436,6 +439,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.model.submit(c.ReleaseAllJogs())
 
     def closeEvent(self, e: QtGui.QCloseEvent) -> None:
+        self.trials_view.stop("the console window closed")
         self.release_all()
         QtWidgets.QApplication.instance().removeEventFilter(self)
         super().closeEvent(e)

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -65,7 +66,7 @@ def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_r
     assert result.numbers["axial"]["error_max"] == pytest.approx(axial.error_max, abs=1e-6)
 
 
-def test_the_trial_needs_a_homed_ready_robot_and_stops_at_an_estop(sim):
+def test_the_trial_needs_a_homed_ready_robot_and_stops_when_its_host_stalls_or_at_an_estop(sim):
     m = make_model(sim)
     try:
         wait_for(m, lambda: m.has_control, 10, "control")
@@ -81,6 +82,15 @@ def test_the_trial_needs_a_homed_ready_robot_and_stops_at_an_estop(sim):
         assert trial.can_start()
         trial.start()
         drive(m, lambda: trial.phase == "running" and m.axes["rotation"].measured > 5.0, 10, "rotating",
+              step=trial.step)
+        time.sleep(0.2)  # the host holds up its loop beyond a jog's validity: the slave brakes on its own
+        trial.step()
+        assert trial.state == "stopped" and "sent no jog for" in trial.message and "void" in trial.message
+        wait_for(m, lambda: m.state == "READY", 3, "the lapsed jog braked to a stop")
+
+        trial = TrackingTrial(m, trial_profiles(quick=True))
+        trial.start()
+        drive(m, lambda: trial.phase == "running" and m.axes["rotation"].measured > 5.0, 10, "rotating again",
               step=trial.step)
         m.submit(c.RequestAction(p.ActionName.ESTOP))
         drive(m, lambda: trial.finished, 2, "the trial to stop", step=trial.step)

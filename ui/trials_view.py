@@ -1,0 +1,274 @@
+"""The Trials page: the seed's tracking-performance trial, run from the console on the robot it drives.
+
+The operator picks the motions (rotation and axial, or one of them; Quick for a short version), reads
+what will move, and starts it: only with control of a homed, READY robot. The trial
+(console.trial.TrackingTrial) is stepped by this page's 10 ms timer on the GUI thread, like every other
+command; Stop, the E-STOP, or anything that takes the robot out of READY/MOVING ends it. Afterwards the
+page shows the figures per axis beside the seed's and the seed's plots (commanded and measured, error).
+The run is recorded to MCAP in the per-user trials folder; its tables, PNG plots and summary are written
+from that recording by a separate `bronchoconsole experiment tracking --recording` process, so
+rendering them never holds up this thread (nor, through it, the heartbeat).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6 import QtCore, QtWidgets
+
+from console import trial as tr
+from console.model import ConsoleModel
+from console.simproc import self_command
+from ui.plots_view import BACKGROUND, COLORS
+
+log = logging.getLogger(__name__)
+
+CHOICES = {"both": ("Rotation + axial", ("rotation", "axial")), "rotation": ("Rotation", ("rotation",)),
+           "axial": ("Axial", ("axial",))}
+_REPORT_DELAY_S = 1.0  # the recording's last chunk is on disk within 250 ms of the trial's end
+
+
+class TrialsView(QtWidgets.QFrame):
+    def __init__(self, model: ConsoleModel, out_dir=tr.default_out_dir, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent, objectName="panel")
+        self.model = model
+        self.out_dir = out_dir  # () -> a new folder for one trial's files
+        self.trial: tr.TrackingTrial | None = None
+        self.out: Path | None = None
+        self.report_proc: subprocess.Popen | None = None
+        self._report_due = 0.0
+        self.choice = "both"
+        self.quick = False
+        self.result_curves: dict[str, dict[str, pg.PlotDataItem]] = {}
+
+        box = QtWidgets.QVBoxLayout(self)
+        box.setContentsMargins(14, 10, 14, 14)
+        box.setSpacing(8)
+        box.addWidget(QtWidgets.QLabel("TRIALS — THE SEED'S TRACKING PERFORMANCE", objectName="panelTitle"))
+        row = QtWidgets.QHBoxLayout()
+        group = QtWidgets.QButtonGroup(self)
+        self.choice_buttons: dict[str, QtWidgets.QPushButton] = {}
+        for key, (text, _) in CHOICES.items():
+            b = self._button(text, checkable=True)
+            b.setChecked(key == self.choice)
+            b.clicked.connect(lambda _=False, k=key: self._choose(k))
+            group.addButton(b)
+            self.choice_buttons[key] = b
+            row.addWidget(b)
+        row.addStretch(1)
+        self.quick_button = self._button("Quick", checkable=True)
+        self.quick_button.toggled.connect(self._set_quick)
+        row.addWidget(self.quick_button)
+        box.addLayout(row)
+        self.plan = QtWidgets.QLabel("", objectName="reason", wordWrap=True)
+        self.plan.setProperty("level", "warn")  # it moves the robot: said in amber
+        box.addWidget(self.plan)
+
+        row = QtWidgets.QHBoxLayout()
+        self.start_button = QtWidgets.QPushButton("▶  Start trial", objectName="preset")
+        self.stop_button = QtWidgets.QPushButton("■  Stop", objectName="preset")
+        for b in (self.start_button, self.stop_button):
+            b.setFocusPolicy(QtCore.Qt.NoFocus)
+            row.addWidget(b)
+        self.start_button.clicked.connect(self.start)
+        self.stop_button.clicked.connect(lambda: self.stop("stopped by the operator"))
+        self.progress = QtWidgets.QProgressBar(textVisible=True)
+        self.progress.setRange(0, 1000)
+        row.addWidget(self.progress, 1)
+        box.addLayout(row)
+        self.status = QtWidgets.QLabel("", objectName="reason", wordWrap=True)
+        box.addWidget(self.status)
+        self.results = QtWidgets.QLabel("", objectName="axisDetail", textFormat=QtCore.Qt.RichText)
+        box.addWidget(self.results)
+        box.addWidget(QtWidgets.QLabel(
+            f"<span style='color:{COLORS['commanded']}'>━ commanded</span>&nbsp;&nbsp; "
+            f"<span style='color:{COLORS['measured']}'>━ measured</span>&nbsp;&nbsp; "
+            f"<span style='color:{COLORS['error']}'>━ error = measured − commanded</span>&nbsp;&nbsp; "
+            f"<span style='color:{COLORS['axis']}'>╌ the seed's range</span>", objectName="axisDetail"))
+        self.graphics = pg.GraphicsLayoutWidget()
+        self.graphics.setBackground(BACKGROUND)
+        box.addWidget(self.graphics, 1)
+        self.files = QtWidgets.QLabel("", objectName="axisDetail", wordWrap=True)
+        self.files.setTextInteractionFlags(QtCore.Qt.TextSelectableByMouse)
+        box.addWidget(self.files)
+
+        self._step_timer = QtCore.QTimer(self, interval=10, timerType=QtCore.Qt.PreciseTimer)
+        self._step_timer.timeout.connect(self._tick)
+        self._refresh_timer = QtCore.QTimer(self, interval=150)  # buttons and progress, not the trial
+        self._refresh_timer.timeout.connect(self.refresh)
+        self._refresh_timer.start()
+        self.refresh()
+
+    @staticmethod
+    def _button(text: str, checkable: bool = False) -> QtWidgets.QPushButton:
+        b = QtWidgets.QPushButton(text, objectName="chip", checkable=checkable)
+        b.setFocusPolicy(QtCore.Qt.NoFocus)
+        return b
+
+    # -- operator ------------------------------------------------------------------------------
+    def profiles(self) -> tuple[tr.Profile, ...]:
+        return tr.trial_profiles(self.quick, CHOICES[self.choice][1])
+
+    def _choose(self, key: str) -> None:
+        self.choice = key
+        self.refresh()
+
+    def _set_quick(self, on: bool) -> None:
+        self.quick = on
+        self.refresh()
+
+    def running(self) -> bool:
+        return self.trial is not None and self.trial.state == "running"
+
+    def permission(self):
+        return self.trial.can_start() if self.running() else tr.can_start(self.model, self.profiles())
+
+    def start(self) -> None:
+        perm = self.permission()
+        if not perm:
+            self.model.notice.emit(f"trial: {perm.reason}", "warning")
+            return
+        self.out = self.out_dir()
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.trial = tr.TrackingTrial(self.model, self.profiles(), record_to=self.out / "tracking.mcap")
+        self.trial.start()
+        self.results.setText("")
+        self.files.setText("")
+        self.graphics.clear()
+        self._step_timer.start()
+        self.refresh()
+
+    def stop(self, reason: str) -> None:
+        if self.running():
+            self.trial.stop(reason)
+            self._finish()
+
+    def _tick(self) -> None:
+        self.trial.step()
+        if self.trial.finished:
+            self._finish()
+
+    def _finish(self) -> None:
+        self._step_timer.stop()
+        self.show_results()
+        if self.trial.state == "done" and self.trial.recording is not None and not self.trial.recording_error:
+            self._report_due = time.monotonic() + _REPORT_DELAY_S
+        self.refresh()
+
+    # -- the report, written by a process of its own -----------------------------------------------
+    def _start_report(self) -> None:
+        cmd = [*self_command(), "--log-level", "WARNING", "experiment", "tracking", "--recording",
+               str(self.trial.recording), "--out", str(self.out)]
+        flags = (subprocess.CREATE_NO_WINDOW | subprocess.BELOW_NORMAL_PRIORITY_CLASS) if sys.platform == "win32" else 0
+        self.report_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                            creationflags=flags)
+        if hasattr(os, "setpriority"):  # the robot's console and simulator win the CPU over the plots
+            os.setpriority(os.PRIO_PROCESS, self.report_proc.pid, 10)
+        self.files.setText(f"Writing tables, plots and summary to {self.out} …")
+
+    def _check_report(self) -> None:
+        if self._report_due and time.monotonic() >= self._report_due:
+            self._report_due = 0.0
+            self._start_report()
+        proc = self.report_proc
+        if proc is None or proc.poll() is None:
+            return
+        self.report_proc = None
+        if proc.returncode == 0:
+            self.files.setText(f"Report: {self.out} (summary.md, CSV, PNG; the run in tracking.mcap)")
+        else:
+            why = (proc.stderr.read() or "").strip().splitlines()[-1:] or [f"exit code {proc.returncode}"]
+            self.files.setText(f"Report failed: {why[0]} — the recording is {self.trial.recording}")
+            log.error("trial report failed: %s", why[0])
+
+    # -- model -> view -----------------------------------------------------------------------------
+    def refresh(self) -> None:
+        m = self.model
+        running = self.running()
+        for b in (*self.choice_buttons.values(), self.quick_button):
+            b.setEnabled(not running)
+        units = {a: m.limits[a].unit if a in m.limits else "" for a in ("rotation", "axial")}
+        steps = [pr.describe(units[pr.axis]) for pr in self.profiles()]
+        self.plan.setText("⚠ The robot moves by itself: the scope is straightened (bend 0) and each axis taken to "
+                          "its start, then " + "; then ".join(steps) + ". E-STOP or Stop ends it at once.")
+        perm = self.permission()
+        self.start_button.setEnabled(bool(perm) and not running)
+        self.start_button.setToolTip("" if perm else perm.reason)
+        self.stop_button.setEnabled(running)
+        t = self.trial
+        if t is None:
+            self.progress.setValue(0)
+            self.status.setText("Ready to start." if perm else f"Cannot start: {perm.reason}.")
+        else:
+            self.progress.setValue(int(1000 * t.progress))
+            self.progress.setFormat(f"{100 * t.progress:.0f} %")
+            if running:
+                self.status.setText(f"Running: {t.current_axis}, {t.phase} — the robot is moving.")
+            elif t.state == "done":
+                self.status.setText("Done. " + ("" if perm else f"(Next: {perm.reason}.)"))
+            else:
+                self.status.setText(f"Stopped: {t.message}.")
+        self._check_report()
+
+    def show_results(self) -> None:
+        t = self.trial
+        done = [r for r in t.runs if r.tracking is not None]
+        rows = "".join(
+            f"<tr><td>{tr.AXIS_TITLES.get(r.profile.axis, r.profile.axis)}</td>"
+            f"<td>{r.tracking.error_min:+.3f} … {r.tracking.error_max:+.3f} {r.unit}</td>"
+            f"<td>{r.tracking.error_rms:.3f}</td><td>{r.tracking.delay_ms:.1f} ms</td>"
+            f"<td>{r.profile.seed_range[0]:g} … {r.profile.seed_range[1]:g} {r.unit}</td></tr>"
+            for r in done if r.profile.seed_range)
+        head = ("<tr><th align=left>motion</th><th align=left>error range</th><th align=left>RMS</th>"
+                "<th align=left>delay</th><th align=left>seed's range</th></tr>")
+        self.results.setText(f"<table cellspacing=0 cellpadding=3>{head}{rows}</table>" if done else "")
+        self.graphics.clear()
+        self.result_curves = {}
+        for i, r in enumerate(done):
+            self._plot_run(i, r)
+
+    def _plot_run(self, row: int, run: tr.AxisRun) -> None:
+        t_cmd, p_cmd = run.knots(self.trial.validity_s)
+        t = np.array(run.stamp)
+        measured = np.array(run.measured)
+        error = measured - np.interp(t, t_cmd, p_cmd)
+        pos = self._plot(row, 0, f"{run.profile.axis}  {run.unit}")
+        err = self._plot(row, 1, f"error  {run.unit}")
+        self.result_curves[run.profile.axis] = {
+            "commanded": pos.plot(t_cmd - run.t0, p_cmd, pen=pg.mkPen(COLORS["commanded"], width=3)),
+            "measured": pos.plot(t - run.t0, measured, pen=pg.mkPen(COLORS["measured"], width=1)),
+            "error": err.plot(t - run.t0, error, pen=pg.mkPen(COLORS["error"], width=1)),
+        }
+        lo, hi = run.profile.seed_range or (None, None)
+        for y in (lo, hi):
+            if y is not None:
+                err.addLine(y=y, pen=pg.mkPen(COLORS["axis"], width=1, style=QtCore.Qt.DashLine))
+        pos.setXRange(t[0] - run.t0, t[-1] - run.t0, padding=0.02)
+        err.setXLink(pos)
+
+    def _plot(self, row: int, col: int, title: str) -> pg.PlotItem:
+        plot = self.graphics.addPlot(row=row, col=col, title=title)
+        plot.setMenuEnabled(False)
+        plot.hideButtons()
+        plot.showGrid(x=True, y=True, alpha=COLORS["grid"])
+        plot.setClipToView(True)
+        plot.setDownsampling(auto=True, mode="peak")
+        for side in ("left", "bottom"):
+            ax = plot.getAxis(side)
+            ax.setPen(COLORS["axis"])
+            ax.setTextPen(COLORS["axis"])
+            ax.enableAutoSIPrefix(False)
+        plot.setLabel("bottom", "s")
+        return plot
+
+    def curve_data(self, axis: str, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        """What a result curve ("commanded", "measured", "error") of `axis` was given (x, y)."""
+        item = self.result_curves[axis][kind]
+        return item.xData, item.yData

@@ -165,6 +165,10 @@ class SimServer:
         log.info("simulated robot %r ready", self.cfg.robot_id)
 
         dt = 1.0 / self.cfg.loop_hz
+        # A late loop runs the ticks it missed, so simulated motion keeps real time (a 60 ms stall on a busy
+        # machine lost 60 ms of every moving axis's travel); beyond twice the watchdog (the robot has
+        # stopped by then: a suspended process) it resynchronises instead.
+        max_catch_up = int(2 * self.cfg.watchdog_ms * 1e-3 * self.cfg.loop_hz)
         tel_period = 1.0 / self.cfg.telemetry_hz
         status_period = 1.0 / self.cfg.status_hz
         periods = np.zeros(1000)
@@ -183,7 +187,7 @@ class SimServer:
                 now = time.monotonic()
                 self._drain()
                 catch_up = 0
-                while next_tick <= now and catch_up < 50:  # a late loop catches up, each tick with the
+                while next_tick <= now and catch_up < max_catch_up:  # a late loop catches up, each tick with the
                     c.tick(next_tick)  # commands that had arrived by its time, no later ones
                     next_tick += dt
                     state_t = next_tick  # a tick moves the axes over [t, t + dt]: its state is at t + dt

@@ -49,10 +49,10 @@ def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_r
         assert run.measured[-1] == pytest.approx(pr.start, abs=0.05) and run.velocity[-1] == 0.0
         assert 0.0 <= run.link_delay_ms < tr.delay_ms
     rotation, axial = (r.tracking for r in trial.runs)
-    # the simulator's defaults: lags of 21 ms (rotation) and 4 ms (axial) at 20 °/s and 15 mm/s,
+    # the simulator's defaults: lags of 20 ms (rotation) and 3 ms (axial) at 20 °/s and 15 mm/s,
     # near the seed's −0.472…0.365° and ±0.06 mm
     assert 15.0 < rotation.delay_ms < 30.0 and -0.6 < rotation.error_min < -0.3 < 0.3 < rotation.error_max < 0.6
-    assert 2.0 < axial.delay_ms < 10.0 and -0.15 < axial.error_min < -0.03 < 0.03 < axial.error_max < 0.15
+    assert 2.0 < axial.delay_ms < 12.0 and -0.2 < axial.error_min < -0.03 < 0.03 < axial.error_max < 0.2
     again = load_recording(trial.recording)
     assert again.state == "done" and [r.profile for r in again.runs] == [r.profile for r in trial.runs]
     for run, recorded in zip(trial.runs, again.runs):

@@ -165,10 +165,11 @@ class SimServer:
         log.info("simulated robot %r ready", self.cfg.robot_id)
 
         dt = 1.0 / self.cfg.loop_hz
-        # A late loop runs the ticks it missed, so simulated motion keeps real time (a 60 ms stall on a busy
-        # machine lost 60 ms of every moving axis's travel); beyond twice the watchdog (the robot has
-        # stopped by then: a suspended process) it resynchronises instead.
-        max_catch_up = int(2 * self.cfg.watchdog_ms * 1e-3 * self.cfg.loop_hz)
+        # A late loop runs the ticks it missed, at most 50 per pass with the events drained between passes
+        # (a heartbeat that arrived during the stall counts before the watchdog sees the later ticks), so
+        # simulated motion keeps real time: dropping them lost a 60 ms stall's travel on every moving axis.
+        # Only beyond twice the watchdog (a suspended process; the robot has stopped) it resynchronises.
+        resync_s = 2 * self.cfg.watchdog_ms * 1e-3
         tel_period = 1.0 / self.cfg.telemetry_hz
         status_period = 1.0 / self.cfg.status_hz
         periods = np.zeros(1000)
@@ -186,19 +187,21 @@ class SimServer:
                 self._wake.clear()
                 now = time.monotonic()
                 self._drain()
+                c.apply_due(now)
                 catch_up = 0
-                while next_tick <= now and catch_up < max_catch_up:  # a late loop catches up, each tick with the
-                    c.tick(next_tick)  # commands that had arrived by its time, no later ones
+                while next_tick <= now and catch_up < 50:
+                    c.tick(next_tick)
                     next_tick += dt
                     state_t = next_tick  # a tick moves the axes over [t, t + dt]: its state is at t + dt
                     catch_up += 1
-                c.apply_due(now)  # and what came since acts at once (its echo goes out below)
                 if catch_up:
                     periods[n_periods % len(periods)] = now - last_tick
                     n_periods += 1
                     last_tick = now
-                if next_tick <= now:  # hopelessly late (process stalled): resynchronise
+                if now - next_tick > resync_s:  # hopelessly late (process suspended): resynchronise
                     next_tick = now + dt
+                elif next_tick <= now:
+                    time.sleep(0)  # still behind: let the zenoh threads hand on what arrived meanwhile
                 # Fixed-rate samples, plus extra ones right after a command or a change; the
                 # extra ones do not shift the fixed schedule.
                 tel_due = now >= next_tel

@@ -476,13 +476,15 @@ class ConsoleModel:
         self._record_event("recording", "start", {"path": str(path)})
         return self.recorder
 
-    def stop_recording(self) -> None:
+    def stop_recording(self, wait_s: float = 5.0) -> None:
+        """Stop recording; wait up to `wait_s` for the file to be complete (0: it completes in the
+        background, `recorder.state` turns "stopped"; a GUI thread must not wait for a long file's index)."""
         rec = self.recorder
         if rec is not None and rec.state == "recording":
             self._record_event("recording", "stop")
-            rec.close()
-            log.info("recording %s: %d messages, %d dropped, %d bytes", rec.path, rec.written, rec.dropped,
-                     rec.bytes_written)
+            rec.close(wait_s)
+            log.info("recording %s: %d messages, %d dropped, %d bytes%s", rec.path, rec.written, rec.dropped,
+                     rec.bytes_written, "" if rec.state != "recording" else " so far, finishing")
 
     def session_metadata(self) -> dict:
         """The recording's "session" metadata record: software, where it ran, configuration, phantom."""

@@ -292,6 +292,7 @@ class TrackingTrial(TrialResults):
         self.record_to = record_to
         self.recording: Path | None = None  # the MCAP file this trial went to
         self.recording_error = ""  # why that recording failed ("" if it did not)
+        self._recorder = None  # our own recorder once stopped: it completes the file in the background
         self._own_recording = False
         self._clock = clock
         self.state = "idle"
@@ -316,6 +317,14 @@ class TrackingTrial(TrialResults):
     @property
     def current_axis(self) -> str:
         return self.profiles[min(self._index, len(self.profiles) - 1)].axis
+
+    @property
+    def recording_complete(self) -> bool:
+        """The trial's own recording is a complete file (or the trial went into the operator's)."""
+        rec = self._recorder
+        if rec is not None and rec.state == "error":
+            self.recording_error = rec.message
+        return rec is None or rec.state != "recording"
 
     @property
     def finished(self) -> bool:
@@ -507,7 +516,8 @@ class TrackingTrial(TrialResults):
                                               "runs": self.run_numbers(), "validity_s": self.validity_s,
                                               "settle_s": self.settle_s, "dwell_s": self.dwell_s})
         if self._own_recording:
-            m.stop_recording()
+            self._recorder = m.recorder
+            m.stop_recording(wait_s=0.0)  # the host's thread does not wait for the file's index
             self._own_recording = False
 
     # -- results ----------------------------------------------------------------------------------------
@@ -701,6 +711,7 @@ def run_headless(out: Path, quick: bool = False, sim_config: Path | None = None,
         trial.start()
         timeout = trial.total_s + 60.0 * len(trial.profiles)
         drive(model, lambda: trial.finished, timeout, "the trial", step=trial.step, period_s=trial.period_s)
+        drive(model, lambda: trial.recording_complete, 60.0, "the recording to be written")
         return trial
     finally:
         model.close()

@@ -46,7 +46,6 @@ class TrialsView(QtWidgets.QFrame):
         self._report_due = 0.0
         self.choice = "both"
         self.quick = False
-        self.result_curves: dict[str, dict[str, pg.PlotDataItem]] = {}
 
         box = QtWidgets.QVBoxLayout(self)
         box.setContentsMargins(14, 10, 14, 14)
@@ -94,6 +93,7 @@ class TrialsView(QtWidgets.QFrame):
             f"<span style='color:{COLORS['axis']}'>╌ the seed's range</span>", objectName="axisDetail"))
         self.graphics = pg.GraphicsLayoutWidget()
         self.graphics.setBackground(BACKGROUND)
+        self._build_plots()
         box.addWidget(self.graphics, 1)
         self.files = QtWidgets.QLabel("", objectName="axisDetail", wordWrap=True)
         self.files.setTextInteractionFlags(QtCore.Qt.TextSelectableByMouse)
@@ -141,7 +141,9 @@ class TrialsView(QtWidgets.QFrame):
         self.trial.start()
         self.results.setText("")
         self.files.setText("")
-        self.graphics.clear()
+        for plots in self.result_plots.values():
+            for plot in plots:
+                plot.setVisible(False)
         self._step_timer.start()
         self.refresh()
 
@@ -174,9 +176,12 @@ class TrialsView(QtWidgets.QFrame):
         self.files.setText(f"Writing tables, plots and summary to {self.out} …")
 
     def _check_report(self) -> None:
-        if self._report_due and time.monotonic() >= self._report_due:
+        if self._report_due and time.monotonic() >= self._report_due and self.trial.recording_complete:
             self._report_due = 0.0
-            self._start_report()
+            if self.trial.recording_error:
+                self.files.setText(f"No report: the recording failed ({self.trial.recording_error})")
+            else:
+                self._start_report()
         proc = self.report_proc
         if proc is None or proc.poll() is None:
             return
@@ -229,32 +234,55 @@ class TrialsView(QtWidgets.QFrame):
         head = ("<tr><th align=left>motion</th><th align=left>error range</th><th align=left>RMS</th>"
                 "<th align=left>delay</th><th align=left>seed's range</th></tr>")
         self.results.setText(f"<table cellspacing=0 cellpadding=3>{head}{rows}</table>" if done else "")
-        self.graphics.clear()
-        self.result_curves = {}
-        for i, r in enumerate(done):
-            self._plot_run(i, r)
+        shown = {r.profile.axis: r for r in done}
+        for axis, (pos, err) in self.result_plots.items():
+            run = shown.get(axis)
+            for plot in (pos, err):
+                plot.setVisible(run is not None)
+                plot.setLabel("bottom", "s since the start" if done and axis == done[-1].profile.axis else None)
+            if run is not None:
+                self._plot_run(run, pos, err)
 
-    def _plot_run(self, row: int, run: tr.AxisRun) -> None:
+    def _build_plots(self) -> None:
+        """Every result plot made once (a PlotItem takes ~0.1 s to make: at a trial's end the GUI thread
+        only sets data, or it would stall the heartbeat)."""
+        self.result_plots: dict[str, tuple[pg.PlotItem, pg.PlotItem]] = {}
+        self.result_curves: dict[str, dict[str, pg.PlotDataItem]] = {}
+        self._seed_lines: dict[str, tuple[pg.InfiniteLine, pg.InfiniteLine]] = {}
+        for row, axis in enumerate(("rotation", "axial")):
+            pos, err = self._plot(row, 0, axis), self._plot(row, 1, "error")
+            err.setXLink(pos)
+            self.result_plots[axis] = (pos, err)
+            self.result_curves[axis] = {
+                "commanded": pos.plot(pen=pg.mkPen(COLORS["commanded"], width=3)),
+                "measured": pos.plot(pen=pg.mkPen(COLORS["measured"], width=1)),
+                "error": err.plot(pen=pg.mkPen(COLORS["error"], width=1)),
+            }
+            dashed = pg.mkPen(COLORS["axis"], width=1, style=QtCore.Qt.DashLine)
+            self._seed_lines[axis] = (err.addLine(y=0, pen=dashed), err.addLine(y=0, pen=dashed))
+            for plot in (pos, err):
+                plot.setVisible(False)
+
+    def _plot_run(self, run: tr.AxisRun, pos: pg.PlotItem, err: pg.PlotItem) -> None:
         t_cmd, p_cmd = run.knots(self.trial.validity_s)
         t = np.array(run.stamp)
         measured = np.array(run.measured)
-        error = measured - np.interp(t, t_cmd, p_cmd)
-        pos = self._plot(row, 0, f"{run.profile.axis}  {run.unit}")
-        err = self._plot(row, 1, f"error  {run.unit}")
-        self.result_curves[run.profile.axis] = {
-            "commanded": pos.plot(t_cmd - run.t0, p_cmd, pen=pg.mkPen(COLORS["commanded"], width=3)),
-            "measured": pos.plot(t - run.t0, measured, pen=pg.mkPen(COLORS["measured"], width=1)),
-            "error": err.plot(t - run.t0, error, pen=pg.mkPen(COLORS["error"], width=1)),
-        }
-        lo, hi = run.profile.seed_range or (None, None)
-        for y in (lo, hi):
-            if y is not None:
-                err.addLine(y=y, pen=pg.mkPen(COLORS["axis"], width=1, style=QtCore.Qt.DashLine))
+        curves = self.result_curves[run.profile.axis]
+        curves["commanded"].setData(t_cmd - run.t0, p_cmd)
+        curves["measured"].setData(t - run.t0, measured)
+        curves["error"].setData(t - run.t0, measured - np.interp(t, t_cmd, p_cmd))
+        pos.setTitle(f"{run.profile.axis}  {run.unit}", size="10pt", color=COLORS["axis"])
+        err.setTitle(f"error  {run.unit}", size="10pt", color=COLORS["axis"])
+        for line, y in zip(self._seed_lines[run.profile.axis], run.profile.seed_range or (np.nan, np.nan)):
+            line.setValue(y)
+            line.setVisible(run.profile.seed_range is not None)
         pos.setXRange(t[0] - run.t0, t[-1] - run.t0, padding=0.02)
-        err.setXLink(pos)
+        for plot in (pos, err):
+            plot.enableAutoRange(axis="y")
 
     def _plot(self, row: int, col: int, title: str) -> pg.PlotItem:
-        plot = self.graphics.addPlot(row=row, col=col, title=title)
+        plot = self.graphics.addPlot(row=row, col=col)
+        plot.setTitle(title, size="10pt", color=COLORS["axis"])
         plot.setMenuEnabled(False)
         plot.hideButtons()
         plot.showGrid(x=True, y=True, alpha=COLORS["grid"])
@@ -265,7 +293,7 @@ class TrialsView(QtWidgets.QFrame):
             ax.setPen(COLORS["axis"])
             ax.setTextPen(COLORS["axis"])
             ax.enableAutoSIPrefix(False)
-        plot.setLabel("bottom", "s")
+        plot.getAxis("left").setWidth(48)  # the same for both rows, so the time axes line up
         return plot
 
     def curve_data(self, axis: str, kind: str) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ from PySide6 import QtCore, QtWidgets
 
 from console.model import ConsoleModel
 from console.protocol import AXES
+from ui.widgets import chip, chip_group
 
 BACKGROUND = "#161b22"  # the panels' colour in resources/dark.qss
 COLORS = {"commanded": "#e3b341", "measured": "#58a6ff", "error": "#d2a8ff", "axis": "#8b98a9", "grid": 0.12}
@@ -101,29 +102,16 @@ class PlotsView(QtWidgets.QFrame):
     def _build_controls(self) -> QtWidgets.QHBoxLayout:
         row = QtWidgets.QHBoxLayout()
         row.setSpacing(6)
-        group = QtWidgets.QButtonGroup(self)
-        self.axis_buttons: dict[str, QtWidgets.QPushButton] = {}
-        for key, text in (("all", "All"), *AXIS_LABELS.items()):
-            b = self._button(text, checkable=True)
-            b.setChecked(key == "all")
-            b.clicked.connect(lambda _=False, k=key: self.show_axes(AXES if k == "all" else (k,)))
-            group.addButton(b)
-            self.axis_buttons[key] = b
-            row.addWidget(b)
+        self.axis_buttons = chip_group(self, row, {"all": "All", **AXIS_LABELS}, "all",
+                                       lambda k: self.show_axes(AXES if k == "all" else (k,)))
         row.addStretch(1)
-        self.pause_button = self._button("Pause", checkable=True)
+        self.pause_button = chip("Pause", checkable=True)
         self.pause_button.toggled.connect(self.set_paused)
-        self.reset_button = self._button("Reset zoom")
+        self.reset_button = chip("Reset zoom")
         self.reset_button.clicked.connect(self.reset_zoom)
         row.addWidget(self.pause_button)
         row.addWidget(self.reset_button)
         return row
-
-    @staticmethod
-    def _button(text: str, checkable: bool = False) -> QtWidgets.QPushButton:
-        b = QtWidgets.QPushButton(text, objectName="chip", checkable=checkable)
-        b.setFocusPolicy(QtCore.Qt.NoFocus)
-        return b
 
     def _plot(self) -> pg.PlotItem:
         plot = pg.PlotItem()

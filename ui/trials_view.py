@@ -27,6 +27,7 @@ from console import trial as tr
 from console.model import ConsoleModel
 from console.simproc import self_command
 from ui.plots_view import BACKGROUND, COLORS
+from ui.widgets import chip, chip_group
 
 log = logging.getLogger(__name__)
 
@@ -52,17 +53,10 @@ class TrialsView(QtWidgets.QFrame):
         box.setSpacing(8)
         box.addWidget(QtWidgets.QLabel("TRIALS — THE SEED'S TRACKING PERFORMANCE", objectName="panelTitle"))
         row = QtWidgets.QHBoxLayout()
-        group = QtWidgets.QButtonGroup(self)
-        self.choice_buttons: dict[str, QtWidgets.QPushButton] = {}
-        for key, (text, _) in CHOICES.items():
-            b = self._button(text, checkable=True)
-            b.setChecked(key == self.choice)
-            b.clicked.connect(lambda _=False, k=key: self._choose(k))
-            group.addButton(b)
-            self.choice_buttons[key] = b
-            row.addWidget(b)
+        self.choice_buttons = chip_group(self, row, {k: text for k, (text, _) in CHOICES.items()}, self.choice,
+                                         self._choose)
         row.addStretch(1)
-        self.quick_button = self._button("Quick", checkable=True)
+        self.quick_button = chip("Quick", checkable=True)
         self.quick_button.toggled.connect(self._set_quick)
         row.addWidget(self.quick_button)
         box.addLayout(row)
@@ -105,12 +99,6 @@ class TrialsView(QtWidgets.QFrame):
         self._refresh_timer.timeout.connect(self.refresh)
         self._refresh_timer.start()
         self.refresh()
-
-    @staticmethod
-    def _button(text: str, checkable: bool = False) -> QtWidgets.QPushButton:
-        b = QtWidgets.QPushButton(text, objectName="chip", checkable=checkable)
-        b.setFocusPolicy(QtCore.Qt.NoFocus)
-        return b
 
     # -- operator ------------------------------------------------------------------------------
     def profiles(self) -> tuple[tr.Profile, ...]:

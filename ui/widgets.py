@@ -1,4 +1,4 @@
-"""Small touch widgets: a press-and-hold jog button and an axis stroke bar."""
+"""Small touch widgets: a press-and-hold jog button, an axis stroke bar, chip buttons."""
 
 from __future__ import annotations
 
@@ -169,3 +169,25 @@ class ForceBar(QtWidgets.QWidget):
             qp.setPen(QtGui.QPen(QtGui.QColor(color), 2))
             qp.drawLine(QtCore.QPointF(x, r.top() - 4), QtCore.QPointF(x, r.bottom() + 4))
         qp.end()
+
+
+def chip(text: str, checkable: bool = False) -> QtWidgets.QPushButton:
+    """A small page-control button (a "chip"), never taking the keyboard focus."""
+    b = QtWidgets.QPushButton(text, objectName="chip", checkable=checkable)
+    b.setFocusPolicy(QtCore.Qt.NoFocus)
+    return b
+
+
+def chip_group(parent: QtWidgets.QWidget, row: QtWidgets.QBoxLayout, choices: dict[str, str], checked: str,
+               on_choice) -> dict[str, QtWidgets.QPushButton]:
+    """Exclusive chips in `row`, one per key of `choices` (key -> text); `on_choice(key)` when one is tapped."""
+    group = QtWidgets.QButtonGroup(parent)
+    buttons = {}
+    for key, text in choices.items():
+        b = chip(text, checkable=True)
+        b.setChecked(key == checked)
+        b.clicked.connect(lambda _=False, k=key: on_choice(k))
+        group.addButton(b)
+        buttons[key] = b
+        row.addWidget(b)
+    return buttons

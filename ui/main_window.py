@@ -234,7 +234,7 @@ class MainWindow(QtWidgets.QMainWindow):
         group = QtWidgets.QButtonGroup(self)
         self.view_buttons = {}
         for i, name in enumerate(("Camera", "Axes", "Plots", "Trials")):
-            b = QtWidgets.QPushButton(name, objectName="preset", checkable=True)
+            b = QtWidgets.QPushButton(name, objectName="view", checkable=True)
             b.setChecked(i == 0)
             b.setFocusPolicy(QtCore.Qt.NoFocus)
             group.addButton(b, i)

@@ -21,18 +21,22 @@ Model and choices:
   deepest node, fixed direction) is applied and its magnitude found by a 1-D (Illinois) search with the
   rod solve inside, until that node sits on the wall within `wall_tol` (capped at `max_force`). Level: "ok" below
   `force_warning`, "warning", "limit" from `force_limit` (DESIGN.md §3: 0.15 N / 0.2 N).
-- Branches: when the inserted length reaches the end of the route's last branch, the child whose
-  way in best aligns with the commanded (free, wall-less) tip tangent there is entered: where the
-  bent tip points. Not the wall-limited tangent: the developed lumen has no side openings, so near a
-  division it would hold back a turn into a side branch (the RUL leaves the RMB at 94°).
-  Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
+- Branches: when the inserted length reaches the end of the route's last branch, the bend's
+  direction picks the child (console.planning.entered_child, the rule the console's guidance
+  predicts it with): with the commanded (free, wall-less) tip tangent within 2° of the airway's
+  axis, the straightest child; else the child whose way in lies closest in azimuth about the axis to
+  the tip's deflection. The bend's size does not matter beyond that, so a gentle one (4°) does it at
+  little force: the RUL leaves the RMB at 94°, and a bend that points the free tip nearer to it than
+  to the BI (~45°) presses the RMB's wall with > 1 N. The commanded tangent, not the wall-limited
+  one: they lie in the same bend plane, and the console knows the commanded bend. Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
   (mean diameter) than scope_diameter + fit_margin, or an airway with no children, stops the
   advance at the division: the state says blocked, why, and the largest axial reachable. While
   stopped, the choice is re-made every update, so steering toward a wider sibling frees the scope.
 - Forceps: forceps travel beyond `channel_length` protrudes from the tip. Its path starts at the tip
   and continues along the route ahead of it, then, at each division, into the planned path (`plan`,
   e.g. the nodule's airway) when the route lies on it, else into the child closest to the tip's
-  heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end.
+  heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end
+  (console.planning.forceps_branches: the rule the console's guidance predicts them with).
   `touches_nodule` when its tip is inside the nodule.
 
 Limits: one contact point, so beyond ~90° of bend in a segmental airway the section's middle goes
@@ -52,6 +56,7 @@ import numpy as np
 
 from backend_sim.rod import Loads, RodParams, RodState, solve
 from console.airway import Airway
+from console.planning import entered_child, forceps_branches
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
 
@@ -205,7 +210,8 @@ class ScopeInLumen:
 
     def aim(self, branch: int | str) -> tuple[float, float]:
         """(rotation_deg, bend_deg) that point the free tip along `branch`'s way in, in the frame at
-        its parent's end; the parent must be the route's last branch."""
+        its parent's end; the parent must be the route's last branch. The rotation with any bend
+        over 2° enters it (entered_child)."""
         b = self.airway.branch(branch)
         if b.parent != self.track.ids[-1]:
             last = self.airway.branches[self.track.ids[-1]].name
@@ -214,10 +220,7 @@ class ScopeInLumen:
         return math.degrees(math.atan2(d[0], d[1])), math.degrees(math.acos(min(1.0, max(-1.0, d[2]))))
 
     def _choose(self, tip_direction: np.ndarray) -> int | None:
-        children = self.airway.branches[self.track.ids[-1]].children
-        if not children:
-            return None
-        return max(children, key=lambda c: float(np.dot(self.airway.branches[c].direction, tip_direction)))
+        return entered_child(self.airway, self.track.ids[-1], tip_direction)
 
     def _set_route(self, ids: list[int]) -> None:
         if ids != self.track.ids:
@@ -296,19 +299,7 @@ class ScopeInLumen:
     # -- forceps -------------------------------------------------------------------------------
 
     def _forceps_ids(self, heading: np.ndarray) -> tuple[list[int], str]:
-        ids = list(self.track.ids)
-        while True:
-            b = self.airway.branches[ids[-1]]
-            if not b.children:
-                return ids, f"{b.name} ends"
-            plan = self.plan
-            on_plan = plan is not None and plan[:len(ids)] == ids and len(plan) > len(ids)
-            nxt = plan[len(ids)] if on_plan else max(
-                b.children, key=lambda c: float(np.dot(self.airway.branches[c].direction, heading)))
-            if self.airway.branches[nxt].diameter < self.forceps_diameter:
-                return ids, (f"{self.airway.branches[nxt].name} ({self.airway.branches[nxt].diameter:.1f} mm) "
-                             f"is narrower than the {self.forceps_diameter:.1f} mm forceps")
-            ids.append(nxt)
+        return forceps_branches(self.airway, self.track.ids, heading, self.forceps_diameter, self.plan)
 
     def _forceps(self, protrusion: float, tip: np.ndarray, heading: np.ndarray, s_tip: float):
         if protrusion <= 0:

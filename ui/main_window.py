@@ -14,6 +14,7 @@ from console import commands as c
 from console.model import ConsoleModel
 from console.protocol import AXES, ActionName
 from ui.camera_view import CameraView
+from ui.nav_panel import NavigationControls, NavPanel
 from ui.plots_view import PlotsView
 from ui.trials_view import TrialsView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
@@ -145,10 +146,14 @@ class TipRow(_Readout):
 
 
 class MainWindow(QtWidgets.QMainWindow):
-    def __init__(self, model: ConsoleModel, view_hz: float = 30.0):
+    def __init__(self, model: ConsoleModel, view_hz: float = 30.0, replay=None):
+        """`replay`: the ReplayLink when the console replays a recording (a transport bar takes the
+        ROBOT panel's place)."""
         super().__init__()
         self.model = model
-        self.setWindowTitle(f"BronchoConsole — robot {model.cfg.robot_id}")
+        self.replay = replay
+        self.setWindowTitle(f"BronchoConsole — robot {model.cfg.robot_id}" if replay is None else
+                            f"BronchoConsole — REPLAY {replay.recording.path.name} (robot {model.cfg.robot_id})")
         central = QtWidgets.QWidget(objectName="central")
         self.setCentralWidget(central)
         root = QtWidgets.QVBoxLayout(central)
@@ -163,7 +168,14 @@ class MainWindow(QtWidgets.QMainWindow):
         left.addLayout(self._build_view_switch())
         self.left_views = QtWidgets.QStackedWidget()
         self.camera_view = CameraView(model)
-        self.left_views.addWidget(self.camera_view)
+        self.nav_panel = NavPanel(model)
+        self.scope_page = QtWidgets.QWidget()  # the camera and the navigation map side by side: the main view
+        row = QtWidgets.QHBoxLayout(self.scope_page)
+        row.setContentsMargins(0, 0, 0, 0)
+        row.setSpacing(8)
+        row.addWidget(self.camera_view, 5)
+        row.addWidget(self.nav_panel, 4)
+        self.left_views.addWidget(self.scope_page)
         axes = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
         axes.setWidget(self._build_axes())  # scrolls only on screens smaller than the Surface Pro's
         self.left_views.addWidget(axes)
@@ -172,9 +184,16 @@ class MainWindow(QtWidgets.QMainWindow):
         self.trials_view = TrialsView(model)  # the seed's tracking trial: steps itself while it runs
         self.left_views.addWidget(self.trials_view)
         left.addWidget(self.left_views, 1)
-        left.addWidget(self._build_robot_controls())
-        body.addLayout(left, 11)
-        body.addWidget(self._build_jog_pad(), 9)
+        self.robot_panel = self._build_robot_controls()
+        left.addWidget(self.robot_panel)
+        if replay is not None:
+            from ui.replay_bar import TransportBar
+
+            self.robot_panel.hide()
+            self.transport = TransportBar(replay, view_hz)
+            left.addWidget(self.transport)
+        body.addLayout(left, 14)
+        body.addWidget(self._build_jog_pad(), 6)
         root.addLayout(body, 1)
 
         self._notice_timer = QtCore.QTimer(self, singleShot=True, interval=5000)
@@ -282,15 +301,18 @@ class MainWindow(QtWidgets.QMainWindow):
         return frame
 
     def _build_jog_pad(self) -> QtWidgets.QFrame:
-        frame, box = _panel("JOG — press and hold")
+        frame = QtWidgets.QFrame(objectName="panel")
+        box = QtWidgets.QVBoxLayout(frame)
+        box.setContentsMargins(14, 10, 14, 14)
+        box.setSpacing(8)
         grid = QtWidgets.QGridLayout()
-        grid.setSpacing(10)
+        grid.setSpacing(8)
         self.jog_buttons: dict[tuple[str, int], HoldButton] = {}
         self._jog_keys: dict[int, HoldButton] = {}
         r = 0
         for i, pair in enumerate(JOG_ROWS):
             if i in (0, 3):
-                grid.addWidget(QtWidgets.QLabel("BRONCHOSCOPE" if i == 0 else "BIOPSY FORCEPS",
+                grid.addWidget(QtWidgets.QLabel("BRONCHOSCOPE — press and hold" if i == 0 else "BIOPSY FORCEPS",
                                                 objectName="panelTitle"), r, 0, 1, 2)
                 r += 1
             for col, spec in enumerate(pair):
@@ -305,22 +327,25 @@ class MainWindow(QtWidgets.QMainWindow):
             r += 1
         box.addLayout(grid)
         box.addStretch(1)
+        self.navigation_controls = NavigationControls(self.model)
+        box.addWidget(self.navigation_controls)
+        box.addStretch(1)
 
         box.addWidget(QtWidgets.QLabel("SPEED", objectName="panelTitle"))
         speeds = QtWidgets.QHBoxLayout()
         self.speed_group = QtWidgets.QButtonGroup(frame)
         self.speed_buttons: dict[str, QtWidgets.QPushButton] = {}
         for name in self.model.cfg.speed_presets:
-            b = QtWidgets.QPushButton(name.capitalize(), objectName="preset", checkable=True)
+            b = QtWidgets.QPushButton(name.capitalize(), objectName="speed", checkable=True)
             b.setFocusPolicy(QtCore.Qt.NoFocus)
             b.clicked.connect(lambda _=False, n=name: self.model.submit(c.SetSpeed(n)))
             self.speed_group.addButton(b)
             self.speed_buttons[name] = b
             speeds.addWidget(b)
-        self.step_button = QtWidgets.QPushButton("Step mode", objectName="preset", checkable=True)
+        self.step_button = QtWidgets.QPushButton("Step mode", objectName="speed", checkable=True)
         self.step_button.setFocusPolicy(QtCore.Qt.NoFocus)
         self.step_button.toggled.connect(lambda on: self.model.submit(c.SetStepMode(on)))
-        speeds.addSpacing(16)
+        speeds.addSpacing(8)
         speeds.addWidget(self.step_button)
         box.addLayout(speeds)
         return frame
@@ -334,13 +359,19 @@ class MainWindow(QtWidgets.QMainWindow):
             self._dirty = False
             self.refresh()
         self._show_recording()  # its clock and size move every tick
-        if self.left_views.currentWidget() is self.camera_view:
+        self.navigation_controls.refresh()
+        if self.left_views.currentWidget() is self.scope_page:
             self.camera_view.refresh()  # every view tick: frames and their age arrive without model changes
+            self.nav_panel.refresh()
 
     def refresh(self) -> None:
         m = self.model
         state = m.state
-        if m.connected:
+        if self.replay is not None:
+            self.link_label.setText(f"▶ REPLAY {m.cfg.robot_id}" if m.connected else
+                                    f"▶ REPLAY {m.cfg.robot_id} (no telemetry here)")
+            _restyle(self.link_label, level="warn")
+        elif m.connected:
             self.link_label.setText(f"● {m.cfg.robot_id} connected")
             _restyle(self.link_label, level="ok")
         else:
@@ -350,6 +381,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.state_badge.setText(state.replace("_", " "))
         _restyle(self.state_badge, level=_STATE_LEVEL.get(state, "off"))
         self.reason.setText(m.status.reason.capitalize() if (m.status and m.connected)
+                            else "No telemetry at this moment of the recording" if self.replay is not None
                             else f"Connecting to {m.cfg.connect}…")
         if m.has_control:
             self.control_label.setText("Control: you")
@@ -363,6 +395,9 @@ class MainWindow(QtWidgets.QMainWindow):
         rtt = m.round_trip_ms
         self.latency_label.setText("Round trip —" if rtt is None or not m.connected else f"Round trip {rtt:.1f} ms")
         _restyle(self.estop, latched=(state == "ESTOP"))
+        if m.link.read_only:  # a replay: there is no robot to stop
+            self.estop.setEnabled(False)
+            self.estop.setToolTip(m.link.read_only)
 
         for row in self.axis_rows.values():
             row.show(m)
@@ -377,9 +412,10 @@ class MainWindow(QtWidgets.QMainWindow):
         for action, b in self.action_buttons.items():
             perm = m.permission(action.value)
             b.setEnabled(bool(perm))
+            b.setToolTip("" if perm else perm.reason)
         self.action_buttons[ActionName.TAKE_CONTROL].setText(
             "Release control" if m.has_control else "Take control")
-        self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected)
+        self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected and not m.link.read_only)
         self.speed_buttons[m.speed_preset].setChecked(True)
 
     def _show_recording(self) -> None:
@@ -398,7 +434,9 @@ class MainWindow(QtWidgets.QMainWindow):
             text = "● Record"
         if b.text() != text:
             b.setText(text)
-        b.setToolTip(tip)
+        record = self.model.permission("record")
+        b.setEnabled(bool(record))
+        b.setToolTip(tip if record else f"record: {record.reason}")
         if b.isChecked() != self.model.recording:
             b.setChecked(self.model.recording)
         _restyle(b, level=level)

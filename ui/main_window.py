@@ -182,7 +182,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.plots_view = PlotsView(model)  # redraws itself on its own timer while shown
         self.left_views.addWidget(self.plots_view)
         self.trials_view = TrialsView(model)  # the seed's tracking trial: steps itself while it runs
-        self.left_views.addWidget(self.trials_view)
+        trials = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
+        trials.setWidget(self.trials_view)  # scrolls only on screens smaller than the Surface Pro's
+        self.left_views.addWidget(trials)
         left.addWidget(self.left_views, 1)
         self.robot_panel = self._build_robot_controls()
         left.addWidget(self.robot_panel)

@@ -87,6 +87,9 @@ class TrialsView(QtWidgets.QFrame):
             f"<span style='color:{COLORS['axis']}'>╌ the seed's range</span>", objectName="axisDetail"))
         self.graphics = pg.GraphicsLayoutWidget()
         self.graphics.setBackground(BACKGROUND)
+        # the plots take the room that is left (their 480 px size hint would make the page scroll)
+        self.graphics.setSizePolicy(QtWidgets.QSizePolicy.Expanding, QtWidgets.QSizePolicy.Ignored)
+        self.graphics.setMinimumHeight(200)
         self._build_plots()
         box.addWidget(self.graphics, 1)
         self.files = QtWidgets.QLabel("", objectName="axisDetail", wordWrap=True)
@@ -189,8 +192,8 @@ class TrialsView(QtWidgets.QFrame):
             b.setEnabled(not running)
         units = {a: m.limits[a].unit if a in m.limits else "" for a in ("rotation", "axial")}
         steps = [pr.describe(units[pr.axis]) for pr in self.profiles()]
-        self.plan.setText("⚠ The robot moves by itself: the scope is straightened (bend 0) and each axis taken to "
-                          "its start, then " + "; then ".join(steps) + ". E-STOP or Stop ends it at once.")
+        self.plan.setText("⚠ The robot moves by itself: scope straightened (bend 0), each axis to its start, then "
+                          + "; then ".join(steps) + ". E-STOP or Stop ends it at once.")
         perm = self.permission()
         self.start_button.setEnabled(bool(perm) and not running)
         self.start_button.setToolTip("" if perm else perm.reason)

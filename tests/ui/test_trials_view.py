@@ -14,7 +14,7 @@ def wait(cond, timeout_s=10.0, what="condition"):
 def open_trials(win) -> tuple[Touch, object]:
     touch = Touch(win)
     touch.tap(win.view_buttons["Trials"])
-    assert win.left_views.currentWidget() is win.trials_view
+    assert win.left_views.currentWidget().widget() is win.trials_view and win.trials_view.isVisible()
     return touch, win.trials_view
 
 

@@ -170,12 +170,18 @@ class SimServer:
         log.info("simulated robot %r ready", self.cfg.robot_id)
 
         dt = 1.0 / self.cfg.loop_hz
+        # A late loop runs the ticks it missed, at most 50 per pass with the events drained between passes
+        # (a heartbeat that arrived during the stall counts before the watchdog sees the later ticks), so
+        # simulated motion keeps real time: dropping them lost a 60 ms stall's travel on every moving axis.
+        # Only beyond twice the watchdog (a suspended process; the robot has stopped) it resynchronises.
+        resync_s = 2 * self.cfg.watchdog_ms * 1e-3
         tel_period = 1.0 / self.cfg.telemetry_hz
         status_period = 1.0 / self.cfg.status_hz
         periods = np.zeros(1000)
         n_periods = 0
         tel_seq = status_seq = 0
-        next_tick = last_tick = time.monotonic()
+        next_tick = last_tick = state_t = time.monotonic()  # state_t: when the axes' state is from
+        last_stamp = 0.0
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
         tip_seq = frame_seq = 0
@@ -191,19 +197,25 @@ class SimServer:
                 while next_tick <= now and catch_up < 50:
                     c.tick(next_tick)
                     next_tick += dt
+                    state_t = next_tick  # a tick moves the axes over [t, t + dt]: its state is at t + dt
                     catch_up += 1
                 if catch_up:
                     periods[n_periods % len(periods)] = now - last_tick
                     n_periods += 1
                     last_tick = now
-                if next_tick <= now:  # hopelessly late (process stalled): resynchronise
+                if now - next_tick > resync_s:  # hopelessly late (process suspended): resynchronise
                     next_tick = now + dt
+                elif next_tick <= now:
+                    time.sleep(0)  # still behind: let the zenoh threads hand on what arrived meanwhile
                 # Fixed-rate samples, plus extra ones right after a command or a change; the
                 # extra ones do not shift the fixed schedule.
                 tel_due = now >= next_tel
                 if tel_due or c.telemetry_due:
                     tel_seq += 1
-                    joints_pub.put(p.encode(c.joint_state(tel_seq, time.time())))
+                    # stamped with its tick's time, not the publish time (which jitters with the loop); never
+                    # earlier than the last one
+                    stamp = last_stamp = max(last_stamp, state_t + (time.time() - time.monotonic()))
+                    joints_pub.put(p.encode(c.joint_state(tel_seq, stamp)))
                     if tel_due:
                         next_tel = max(next_tel + tel_period, now)
                 if rod.idle and now >= next_rod:

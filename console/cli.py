@@ -84,10 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--exit-with-parent", action="store_true",
                      help="exit when standard input closes (used by `demo` for its child simulator)")
 
-    experiment = sub.add_parser("experiment", help="run one of the seed's simulation studies; CSV, PNG, Markdown")
-    experiment.add_argument("study", choices=["energy", "force-map", "workspace"])
+    experiment = sub.add_parser("experiment", help="run one of the seed's studies or its tracking trial; CSV, PNG, Markdown")
+    experiment.add_argument("study", choices=["energy", "force-map", "workspace", "tracking"],
+                            help="tracking: the seed's tracking-performance trial on the bundled simulator")
     experiment.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
     experiment.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the published numbers)")
+    experiment.add_argument("--sim-config", type=_existing_file, metavar="FILE",
+                            help="tracking: simulator config overrides (TOML)")
+    experiment.add_argument("--recording", type=Path, metavar="FILE",
+                            help="tracking: no robot, the figures of the trial recorded in FILE (MCAP)")
 
     recover = sub.add_parser("recover", help="turn a recording whose writer was killed into a valid MCAP file")
     recover.add_argument("file", type=Path, metavar="FILE")
@@ -118,13 +123,27 @@ def build_parser() -> argparse.ArgumentParser:
 def _experiment(args: argparse.Namespace) -> int:
     import json
 
-    from backend_sim.studies import report, run_study
+    from backend_sim.studies import run_study
+    from console import report
     from ui.figures import export_png
 
-    result = run_study(args.study, quick=args.quick)
+    if args.study == "tracking":
+        from console import trial
+
+        if args.recording is not None:
+            try:
+                done = trial.load_recording(args.recording)
+            except (OSError, ValueError) as exc:
+                print(f"bronchoconsole: {exc}", file=sys.stderr)
+                return 2
+        else:
+            done = trial.run_headless(args.out, quick=args.quick, sim_config=args.sim_config)
+        result = trial.report(done)
+    else:
+        result = run_study(args.study, quick=args.quick)
     paths = report.write(result, args.out) + export_png(result.figures, args.out)
     print(json.dumps({"study": args.study, **result.numbers, "files": [str(p) for p in paths]}, indent=2))
-    return 0
+    return 0 if result.numbers.get("state", "done") == "done" else 1
 
 
 def _recover(args: argparse.Namespace) -> int:

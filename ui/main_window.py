@@ -16,6 +16,7 @@ from console.protocol import AXES, ActionName
 from ui.camera_view import CameraView
 from ui.nav_panel import NavigationControls, NavPanel
 from ui.plots_view import PlotsView
+from ui.trials_view import TrialsView
 from ui.widgets import ForceBar, HoldButton, StrokeBar
 
 
@@ -180,6 +181,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.left_views.addWidget(axes)
         self.plots_view = PlotsView(model)  # redraws itself on its own timer while shown
         self.left_views.addWidget(self.plots_view)
+        self.trials_view = TrialsView(model)  # the seed's tracking trial: steps itself while it runs
+        trials = QtWidgets.QScrollArea(widgetResizable=True, frameShape=QtWidgets.QFrame.NoFrame)
+        trials.setWidget(self.trials_view)  # scrolls only on screens smaller than the Surface Pro's
+        self.left_views.addWidget(trials)
         left.addWidget(self.left_views, 1)
         self.robot_panel = self._build_robot_controls()
         left.addWidget(self.robot_panel)
@@ -245,12 +250,12 @@ class MainWindow(QtWidgets.QMainWindow):
         return strip
 
     def _build_view_switch(self) -> QtWidgets.QHBoxLayout:
-        """Camera, axes or telemetry plots in the left pane (the camera by default)."""
+        """Camera, axes, telemetry plots or trials in the left pane (the camera by default)."""
         row = QtWidgets.QHBoxLayout()
         group = QtWidgets.QButtonGroup(self)
         self.view_buttons = {}
-        for i, name in enumerate(("Camera", "Axes", "Plots")):
-            b = QtWidgets.QPushButton(name, objectName="preset", checkable=True)
+        for i, name in enumerate(("Camera", "Axes", "Plots", "Trials")):
+            b = QtWidgets.QPushButton(name, objectName="view", checkable=True)
             b.setChecked(i == 0)
             b.setFocusPolicy(QtCore.Qt.NoFocus)
             group.addButton(b, i)
@@ -474,6 +479,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.model.submit(c.ReleaseAllJogs())
 
     def closeEvent(self, e: QtGui.QCloseEvent) -> None:
+        self.trials_view.stop("the console window closed")
         self.release_all()
         QtWidgets.QApplication.instance().removeEventFilter(self)
         super().closeEvent(e)

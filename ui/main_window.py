@@ -17,7 +17,7 @@ from ui.camera_view import CameraView
 from ui.nav_panel import NavigationControls, NavPanel
 from ui.plots_view import PlotsView
 from ui.trials_view import TrialsView
-from ui.widgets import ForceBar, HoldButton, StrokeBar
+from ui.widgets import ForceBar, HoldButton, StrokeBar, restyle
 
 
 @dataclass(frozen=True)
@@ -56,17 +56,6 @@ def _panel(title: str) -> tuple[QtWidgets.QFrame, QtWidgets.QVBoxLayout]:
     box.setSpacing(8)
     box.addWidget(QtWidgets.QLabel(title, objectName="panelTitle"))
     return frame, box
-
-
-def _restyle(w: QtWidgets.QWidget, **props) -> None:
-    changed = False
-    for k, v in props.items():
-        if w.property(k) != v:
-            w.setProperty(k, v)
-            changed = True
-    if changed:
-        w.style().unpolish(w)
-        w.style().polish(w)
 
 
 class _Readout:
@@ -116,7 +105,7 @@ class AxisRow(_Readout):
         at_limit = state.at_min or state.at_max
         self.bar.set_values(state.measured, state.commanded, at_limit)
         self.flag.setText("◀ MIN" if state.at_min else "MAX ▶" if state.at_max else "")
-        _restyle(self.flag, active=at_limit)
+        restyle(self.flag, active=at_limit)
 
 
 class TipRow(_Readout):
@@ -142,7 +131,7 @@ class TipRow(_Readout):
                             f"warn {info.force_warning:g} / limit {info.force_limit:g} N")
         self.bar.set_force(tip.force, info.force_warning, info.force_limit, level)
         self.flag.setText({"ok": "", "warning": "WARNING", "limit": "LIMIT"}[level])
-        _restyle(self.flag, active=level != "ok", level={"ok": "", "warning": "warn", "limit": "danger"}[level])
+        restyle(self.flag, active=level != "ok", level={"ok": "", "warning": "warn", "limit": "danger"}[level])
 
 
 class MainWindow(QtWidgets.QMainWindow):
@@ -372,31 +361,31 @@ class MainWindow(QtWidgets.QMainWindow):
         if self.replay is not None:
             self.link_label.setText(f"▶ REPLAY {m.cfg.robot_id}" if m.connected else
                                     f"▶ REPLAY {m.cfg.robot_id} (no telemetry here)")
-            _restyle(self.link_label, level="warn")
+            restyle(self.link_label, level="warn")
         elif m.connected:
             self.link_label.setText(f"● {m.cfg.robot_id} connected")
-            _restyle(self.link_label, level="ok")
+            restyle(self.link_label, level="ok")
         else:
             why = "robot not seen" if not m.slave_alive else "no telemetry"
             self.link_label.setText(f"○ {m.cfg.robot_id} DISCONNECTED ({why})")
-            _restyle(self.link_label, level="danger")
+            restyle(self.link_label, level="danger")
         self.state_badge.setText(state.replace("_", " "))
-        _restyle(self.state_badge, level=_STATE_LEVEL.get(state, "off"))
+        restyle(self.state_badge, level=_STATE_LEVEL.get(state, "off"))
         self.reason.setText(m.status.reason.capitalize() if (m.status and m.connected)
                             else "No telemetry at this moment of the recording" if self.replay is not None
                             else f"Connecting to {m.cfg.connect}…")
         if m.has_control:
             self.control_label.setText("Control: you")
-            _restyle(self.control_label, level="ok")
+            restyle(self.control_label, level="ok")
         elif m.holder:
             self.control_label.setText(f"Observer — {m.holder} has control")
-            _restyle(self.control_label, level="warn")
+            restyle(self.control_label, level="warn")
         else:
             self.control_label.setText("Control: free")
-            _restyle(self.control_label, level="warn")
+            restyle(self.control_label, level="warn")
         rtt = m.round_trip_ms
         self.latency_label.setText("Round trip —" if rtt is None or not m.connected else f"Round trip {rtt:.1f} ms")
-        _restyle(self.estop, latched=(state == "ESTOP"))
+        restyle(self.estop, latched=(state == "ESTOP"))
         if m.link.read_only:  # a replay: there is no robot to stop
             self.estop.setEnabled(False)
             self.estop.setToolTip(m.link.read_only)
@@ -441,11 +430,11 @@ class MainWindow(QtWidgets.QMainWindow):
         b.setToolTip(tip if record else f"record: {record.reason}")
         if b.isChecked() != self.model.recording:
             b.setChecked(self.model.recording)
-        _restyle(b, level=level)
+        restyle(b, level=level)
 
     def show_notice(self, text: str, level: str) -> None:
         self.notice.setText(text)
-        _restyle(self.notice, level="danger" if level == "error" else "warn")
+        restyle(self.notice, level="danger" if level == "error" else "warn")
         self._notice_timer.start()
 
     def _on_action(self, action: ActionName) -> None:

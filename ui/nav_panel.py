@@ -14,14 +14,7 @@ from console import commands as c
 from console.model import ConsoleModel
 from ui import nav_3d
 from ui.nav_map import NavMap
-
-
-def _restyle(w: QtWidgets.QWidget, **props) -> None:
-    for k, v in props.items():
-        if w.property(k) != v:
-            w.setProperty(k, v)
-            w.style().unpolish(w)
-            w.style().polish(w)
+from ui.widgets import restyle
 
 
 def registration_text(model: ConsoleModel) -> tuple[str, str]:
@@ -99,10 +92,10 @@ class NavPanel(QtWidgets.QFrame):
         m, nav = self.model, self.model.navigation
         text, level = registration_text(m)
         self.registration_badge.setText(text)
-        _restyle(self.registration_badge, level=level)
+        restyle(self.registration_badge, level=level)
         text, level = tracker_text(m)
         self.tracker_label.setText(text)
-        _restyle(self.tracker_label, level=level)
+        restyle(self.tracker_label, level=level)
         if nav.plan_version != self._plan_version:
             self._plan_version = nav.plan_version
             plan = nav.plan
@@ -188,4 +181,4 @@ class NavigationControls(QtWidgets.QWidget):
             text, level = frame.problem or "", "step"
         if self.instruction.text() != text:
             self.instruction.setText(text)
-        _restyle(self.instruction, level=level)
+        restyle(self.instruction, level=level)

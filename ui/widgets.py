@@ -191,3 +191,15 @@ def chip_group(parent: QtWidgets.QWidget, row: QtWidgets.QBoxLayout, choices: di
         buttons[key] = b
         row.addWidget(b)
     return buttons
+
+
+def restyle(w: QtWidgets.QWidget, **props) -> None:
+    """Set dynamic properties the stylesheet selects on, re-polishing only when one changed."""
+    changed = False
+    for k, v in props.items():
+        if w.property(k) != v:
+            w.setProperty(k, v)
+            changed = True
+    if changed:
+        w.style().unpolish(w)
+        w.style().polish(w)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,7 +53,7 @@ class Navigation:
             self.guide.retarget(None, scope_diameter=scope_diameter, forceps_diameter=forceps_diameter)
         self.frame: NavFrame = _EMPTY
         self.plan_version = 0  # bumped when the plan changes: the map redraws the path then
-        self.update_ms: list[float] = []  # per update, for the benchmark (bounded)
+        self.update_ms: deque[float] = deque(maxlen=2000)  # per update, for the benchmark
 
     @property
     def plan(self) -> Plan:
@@ -75,8 +76,7 @@ class Navigation:
     def update(self, forceps_protrusion_mm: float = 0.0, bend_deg: float | None = None) -> NavFrame:
         t0 = time.perf_counter()
         self.frame = self._compute(forceps_protrusion_mm, bend_deg)
-        if len(self.update_ms) < 10_000:
-            self.update_ms.append((time.perf_counter() - t0) * 1e3)
+        self.update_ms.append((time.perf_counter() - t0) * 1e3)
         return self.frame
 
     def _compute(self, protrusion: float, bend_deg: float | None) -> NavFrame:

@@ -67,7 +67,6 @@ class NavMap3D(QtWidgets.QWidget):
         for item in (self.path, self.forceps_path, self.trail, self.heading, self.target, self.tip):
             item.setGLOptions("translucent")
             self.view.addItem(item)
-        self.repaints = 0
 
     @staticmethod
     def _set(item, points: np.ndarray | None) -> None:
@@ -93,4 +92,3 @@ class NavMap3D(QtWidgets.QWidget):
             self.tip.setVisible(True)
             self._set(self.heading, np.stack([position, position + HEADING_MM * np.asarray(heading)]))
         self._set(self.trail, trail)
-        self.repaints += 1

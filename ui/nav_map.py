@@ -14,7 +14,7 @@ from collections import deque
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6 import QtCore, QtGui, QtWidgets
+from PySide6 import QtCore, QtWidgets
 
 from console.airway import Airway
 from ui.plots_view import BACKGROUND
@@ -103,7 +103,6 @@ class NavMap(pg.GraphicsLayoutWidget):
         self.message = pg.TextItem("", color=COLORS["target"], anchor=(0.5, 0.5))
         self.message.setPos(0.0, 90.0)  # over the trachea, above the lungs
         coronal.addItem(self.message)
-        self.repaints = 0
         self.paint_ms: deque[float] = deque(maxlen=2000)  # per repaint of the view
         self.latency_ms: deque[float] = deque(maxlen=2000)  # EM sample stamp → the tip it gave painted
         self._unpainted_stamp = 0.0
@@ -150,7 +149,6 @@ class NavMap(pg.GraphicsLayoutWidget):
                 v.trail.setData([], [])
             else:
                 v.trail.setData(*v.xy(trail))
-        self.repaints += 1
 
     def _on_click(self, event) -> None:
         for name, v in self.views.items():

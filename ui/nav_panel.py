@@ -5,8 +5,6 @@ registration buttons, the guidance instruction). Thin views over console.navigat
 
 from __future__ import annotations
 
-import time
-from collections import deque
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
@@ -77,7 +75,6 @@ class NavPanel(QtWidgets.QFrame):
         self.where.setFixedHeight(3 * self.where.fontMetrics().lineSpacing() + 4)
         self.where.setAlignment(QtCore.Qt.AlignLeft | QtCore.Qt.AlignTop)
         box.addWidget(self.where)
-        self.update_ms: deque[float] = deque(maxlen=2000)  # setting a new frame's items (the paint: map.paint_ms)
         self._drawn_frame = None
         self._plan_version = -1
 
@@ -107,14 +104,12 @@ class NavPanel(QtWidgets.QFrame):
         frame = nav.frame
         if frame is self._drawn_frame:
             return
-        t0 = time.perf_counter()
         self._drawn_frame = frame
         self.map.set_tip(frame.tip, frame.heading, frame.trail, frame.sample_stamp)
         if self.map_3d is not None:
             self.map_3d.set_tip(frame.tip, frame.heading, frame.trail)
         self.map.set_message("" if frame.registered else "NOT REGISTERED — the tip is not drawn")
         self.where.setText(self._where(frame))
-        self.update_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _where(self, frame) -> str:
         plan = self.model.navigation.plan

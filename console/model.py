@@ -10,7 +10,6 @@ operator command is handed to its recorder where it passes (a queue append that 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import platform
@@ -23,7 +22,6 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-import resources
 from console import __version__, logs
 from console import commands as c
 from console import protocol as p
@@ -82,6 +80,8 @@ class ConsoleModel:
         self._navigation_due = False
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
+        # Intervals between the heartbeats sent (ms); the slave stops the robot past its watchdog (100 ms).
+        self.heartbeat_intervals_ms: deque[float] = deque(maxlen=3000)  # the last minute
         self.rejected_incoming = 0
         self.telemetry_count = 0  # joint-state samples received
         self.speed_preset = "normal" if "normal" in cfg.speed_presets else next(iter(cfg.speed_presets))
@@ -193,8 +193,9 @@ class ConsoleModel:
                     self._asked_control = False
                     self.link.request(self.keys.info, None, self.cfg.request_timeout_s,
                                       self._hand_on("info", p.RobotInfo, "robot info", self.keys.info))
-                else:
+                else:  # what the robot said no longer holds: a restarted one starts afresh
                     log.warning("robot %s disappeared", self.cfg.robot_id)
+                    self.status = self.info = None
             elif kind == "info":
                 self.info = item
                 self.limits = {a.name: a for a in item.axes}
@@ -596,8 +597,7 @@ class ConsoleModel:
 
     def session_metadata(self) -> dict:
         """The recording's "session" metadata record: software, where it ran, configuration, phantom."""
-        with open(resources.path("phantom/default.json"), encoding="utf-8") as f:
-            phantom = json.load(f).get("generator", {})
+        phantom = self.airway.generator  # parsed once at start: a JSON parse here held the GIL past a heartbeat
         return {
             "software": f"bronchoconsole {__version__}",
             "protocol_version": str(p.PROTOCOL_VERSION),
@@ -610,7 +610,7 @@ class ConsoleModel:
             "platform": platform.platform(),
             "python": platform.python_version(),
             "config": dataclasses.asdict(self.cfg),
-            "phantom": {"file": "phantom/default.json", **phantom},  # the default phantom both sides load
+            "phantom": {"file": self.cfg.navigation["airway"] or "phantom/default.json", **phantom},
             "phantom_seed": str(phantom.get("params", {}).get("seed", "")),
         }
 
@@ -625,6 +625,7 @@ class ConsoleModel:
     def _tick_loop(self) -> None:
         period = 1.0 / self.cfg.heartbeat_hz
         next_t = self._clock()
+        last_beat = None
         while not self._stop.wait(max(0.0, next_t - self._clock())):
             next_t += period
             if self._clock() - next_t > 1.0:
@@ -636,9 +637,14 @@ class ConsoleModel:
                                                        "stalled" if stalled else "responsive",
                                                        "stopped" if stalled else "resumed")
             if stalled or not self.slave_alive:
+                last_beat = None
                 continue
             self._publish(self.keys.heartbeat, lambda: p.Heartbeat(
                 v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True)))
+            now = self._clock()
+            if last_beat is not None:
+                self.heartbeat_intervals_ms.append((now - last_beat) * 1e3)
+            last_beat = now
             with self._lock:
                 holding = bool(self._held)
             if holding:

@@ -104,8 +104,8 @@ def test_frozen_console_stops_its_heartbeats_and_the_robot(sim):
 
 
 def test_killed_simulator_shows_disconnected_and_reconnects(sim):
+    observer = RawPeer(sim, "observer")  # opened first: while it opens nobody polls the console's model
     m = ready_model(sim)
-    observer = RawPeer(sim, "observer")
     try:
         m.submit(c.JogPress("axial", 1))
         sim.kill()
@@ -129,9 +129,9 @@ def test_killed_simulator_shows_disconnected_and_reconnects(sim):
 
 
 def test_second_console_is_an_observer(sim):
-    first = ready_model(sim, master_id="first")
     second = make_model(sim, master_id="second")
     intruder = RawPeer(sim, "intruder")  # a master that ignores what its console would allow
+    first = ready_model(sim, master_id="first")  # last: nothing else keeps it from polling once enabled
     try:
         both = (first, second)
         wait_for(both, lambda: second.connected and second.status is not None, 5)

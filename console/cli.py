@@ -63,9 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--headless", action="store_true",
                         help="run offscreen and drive a scripted tour through the widgets by simulated touch")
         sp.add_argument("--out", type=Path, metavar="DIR", help="with --headless: screenshots and report.json here")
-        sp.add_argument("--scenario", default="tour", choices=["tour", "navigate"],
-                        help="with --headless: which script (tour: every control; navigate: register, follow the "
-                             "guidance to the nodule, biopsy)")
+        sp.add_argument("--scenario", default="tour", choices=["tour", "controls", "navigate"],
+                        help="with --headless: which script (tour: every control, then a drive into a segmental "
+                             "bronchus; controls: the controls only; navigate: register, follow the guidance to "
+                             "the nodule, biopsy)")
         sp.add_argument("--record", nargs="?", const="", metavar="FILE",
                         help="record the session to MCAP (default: a new file in the per-user recordings folder)")
 

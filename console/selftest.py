@@ -1,6 +1,6 @@
 """`bronchoconsole --self-test`: does this installation work, console, simulator and zenoh together?
 
-Runs the headless touch tour (`demo --headless`) as a child process of this same program (the
+Runs the headless touch tour of the controls (`demo --headless --scenario controls`) as a child process of this same program (the
 frozen executable, or this Python), so the console, the simulator it starts as `sim` and the zenoh
 session between them are all exercised for real. Prints one JSON summary; exit code 0 only if every
 check passed; the summary is also written to selftest.json in the log folder. Qt-free itself: the
@@ -48,7 +48,7 @@ def _check_bill_of_materials() -> tuple[bool, str]:
 def _check_tour(tmp: Path) -> tuple[bool, str, dict]:
     out, logs = tmp / "tour", tmp / "logs"
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen", BRONCHOCONSOLE_LOG_DIR=str(logs))
-    cmd = [*self_command(), "demo", "--headless", "--out", str(out)]
+    cmd = [*self_command(), "demo", "--headless", "--scenario", "controls", "--out", str(out)]
     flags = subprocess.CREATE_NO_WINDOW if sys.platform == "win32" else 0
     t0 = time.monotonic()
     try:

@@ -194,3 +194,22 @@ class RawPeer:
 
 def positions(js: p.JointState) -> dict[str, float]:
     return {a.name: a.measured for a in js.axes}
+
+
+FAST_DRIVES = """# the same drives in less time: faster axes (the scripted scenarios read the screen, not the clock)
+[axes.axial]
+max_speed = 100.0
+max_accel = 1000.0
+[axes.rotation]
+max_speed = 120.0
+max_accel = 600.0
+[axes.bend]
+max_speed = 120.0
+max_accel = 600.0
+[axes.forceps]
+max_speed = 120.0
+max_accel = 600.0
+[axes.jaw]
+max_speed = 20.0
+max_accel = 120.0
+"""

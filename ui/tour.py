@@ -104,8 +104,12 @@ class StepResult:
 
 
 class Tour:
-    def __init__(self, window, model: ConsoleModel, out: Path):
+    """Every control by touch, then (unless `drive_airways` is off: the "controls" scenario) a drive
+    from the trachea into a segmental bronchus."""
+
+    def __init__(self, window, model: ConsoleModel, out: Path, drive_airways: bool = True):
         self.window, self.model, self.out = window, model, out
+        self.drive_airways = drive_airways
         self.touch = Touch(window)
         self.results: list[StepResult] = []
         self.shots: list[tuple[str, object]] = []
@@ -275,7 +279,8 @@ class Tour:
                                                    "reset to DISABLED"))
         self.step("re_enable", lambda: self.tap_action(ActionName.ENABLE, lambda: self.model.state == "READY",
                                                        "READY again after reset"))
-        self.airway_drive()
+        if self.drive_airways:
+            self.airway_drive()
         return all(r.passed for r in self.results)
 
 
@@ -288,7 +293,7 @@ def run_scenario(name: str, window, model: ConsoleModel, out: Path | None) -> in
 
         tour = Navigate(window, model, out)
     else:
-        tour = Tour(window, model, out)
+        tour = Tour(window, model, out, drive_airways=name != "controls")
     passed = tour.run()
     for shot, pixmap in tour.shots:
         pixmap.save(str(out / shot))

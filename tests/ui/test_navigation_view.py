@@ -8,6 +8,7 @@ import sys
 import numpy as np
 from PySide6 import QtCore
 
+from tests.helpers import FAST_DRIVES
 from ui.tour import Touch, pump, wait_until
 
 
@@ -44,25 +45,6 @@ def test_a_tap_on_the_map_picks_the_target_and_the_plan_follows(window):
     assert abs(x[-1] - want[0]) < 5.0 and abs(z[-1] - want[2]) < 5.0, "the highlighted path ends at the new target"
     tx, tz = view.target.getData()
     assert abs(tx[0] - want[0]) < 3.0 and abs(tz[0] - want[2]) < 3.0
-
-
-FAST_DRIVES = """# the same drive in less time: faster axes (the scenario reads the screen, not the clock)
-[axes.axial]
-max_speed = 100.0
-max_accel = 1000.0
-[axes.rotation]
-max_speed = 120.0
-max_accel = 600.0
-[axes.bend]
-max_speed = 120.0
-max_accel = 600.0
-[axes.forceps]
-max_speed = 120.0
-max_accel = 600.0
-[axes.jaw]
-max_speed = 20.0
-max_accel = 120.0
-"""
 
 
 def test_headless_navigate_registers_follows_the_guidance_and_takes_a_biopsy(tmp_path):

@@ -10,6 +10,7 @@ from PySide6 import QtCore
 from PySide6.QtTest import QTest
 
 from console.protocol import ActionName
+from tests.helpers import FAST_DRIVES
 from ui.tour import Touch, pump, wait_until
 
 
@@ -131,9 +132,12 @@ def test_killed_robot_shows_disconnected_and_disables_jogging(qtbot, window, sim
 
 def test_headless_tour_passes(tmp_path):
     out = tmp_path / "tour"
+    sim_config = tmp_path / "fast.toml"
+    sim_config.write_text(FAST_DRIVES)
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
     run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "demo", "--headless",
-                          "--out", str(out)], env=env, capture_output=True, text=True, timeout=150)
+                          "--sim-config", str(sim_config), "--out", str(out)],
+                         env=env, capture_output=True, text=True, timeout=150)
     assert run.returncode == 0, run.stdout + run.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
     assert report["passed"] and len(report["steps"]) == 23

@@ -15,6 +15,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -123,7 +124,6 @@ def _make_ready(model, wait) -> None:
 
 def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
     """Touch-press the Advance button of the real window; time until the jog arrives on the wire."""
-    from console import commands as c
     from console.config import ConsoleConfig
     from console.link import ZenohLink
     from console.model import ConsoleModel

@@ -17,7 +17,7 @@ from ui.camera_view import CameraView
 from ui.nav_panel import NavigationControls, NavPanel
 from ui.plots_view import PlotsView
 from ui.trials_view import TrialsView
-from ui.widgets import ForceBar, HoldButton, StrokeBar, restyle
+from ui.widgets import ForceBar, HoldButton, StrokeBar, restyle, set_tooltip
 
 
 @dataclass(frozen=True)
@@ -388,7 +388,7 @@ class MainWindow(QtWidgets.QMainWindow):
         restyle(self.estop, latched=(state == "ESTOP"))
         if m.link.read_only:  # a replay: there is no robot to stop
             self.estop.setEnabled(False)
-            self.estop.setToolTip(m.link.read_only)
+            set_tooltip(self.estop, m.link.read_only)
 
         for row in self.axis_rows.values():
             row.show(m)
@@ -397,13 +397,13 @@ class MainWindow(QtWidgets.QMainWindow):
         held = m.held()
         for key, b in self.jog_buttons.items():
             b.setEnabled(bool(jog))
-            b.setToolTip(b.property("key_hint") + ("" if jog else f" — {jog.reason}"))
+            set_tooltip(b, b.property("key_hint") + ("" if jog else f" — {jog.reason}"))
             if b.is_held and key not in held and not m.step_mode:
                 b.let_go()
         for action, b in self.action_buttons.items():
             perm = m.permission(action.value)
             b.setEnabled(bool(perm))
-            b.setToolTip("" if perm else perm.reason)
+            set_tooltip(b, "" if perm else perm.reason)
         self.action_buttons[ActionName.TAKE_CONTROL].setText(
             "Release control" if m.has_control else "Take control")
         self.action_buttons[ActionName.TAKE_CONTROL].setEnabled(m.connected and not m.link.read_only)
@@ -427,7 +427,7 @@ class MainWindow(QtWidgets.QMainWindow):
             b.setText(text)
         record = self.model.permission("record")
         b.setEnabled(bool(record))
-        b.setToolTip(tip if record else f"record: {record.reason}")
+        set_tooltip(b, tip if record else f"record: {record.reason}")
         if b.isChecked() != self.model.recording:
             b.setChecked(self.model.recording)
         restyle(b, level=level)

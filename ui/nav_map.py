@@ -106,6 +106,7 @@ class NavMap(pg.GraphicsLayoutWidget):
         self.paint_ms: deque[float] = deque(maxlen=2000)  # per repaint of the view
         self.latency_ms: deque[float] = deque(maxlen=2000)  # EM sample stamp → the tip it gave painted
         self._unpainted_stamp = 0.0
+        self._blank = False  # neither tip nor trail drawn
         self.scene().sigMouseClicked.connect(self._on_click)
 
     def paintEvent(self, e) -> None:
@@ -136,6 +137,10 @@ class NavMap(pg.GraphicsLayoutWidget):
                 stamp: float = 0.0) -> None:
         """The registered tip (None: not registered or no sample: nothing is drawn rather than a wrong tip);
         `stamp`, the EM sample's time (UNIX s), times it to the screen."""
+        blank = position is None and (trail is None or len(trail) < 2)
+        if blank and self._blank:
+            return  # nothing drawn before, nothing now: no repaint (unregistered, every EM sample)
+        self._blank = blank
         if position is not None and stamp:
             self._unpainted_stamp = stamp
         for v in self.views.values():

@@ -12,7 +12,7 @@ from console import commands as c
 from console.model import ConsoleModel
 from ui import nav_3d
 from ui.nav_map import NavMap
-from ui.widgets import restyle
+from ui.widgets import restyle, set_tooltip
 
 
 def registration_text(model: ConsoleModel) -> tuple[str, str]:
@@ -165,7 +165,7 @@ class NavigationControls(QtWidgets.QWidget):
         self.record_button.setText(f"Record: {landmark.title}" if landmark else "Landmarks done")
         self.refine_button.setEnabled(reg.registered)
         self.reset_button.setEnabled(bool(reg.recorded))
-        self.instruction.setToolTip(landmark.instruction if landmark else "")
+        set_tooltip(self.instruction, landmark.instruction if landmark else "")
         if landmark is not None and (reg.state == "none" or len(reg.recorded) < len(reg.landmarks)):
             n = len(reg.recorded) + 1
             text = f"Landmark {n}/{len(reg.landmarks)}: {landmark.title}. Centre the tip on it, hold still, tap Record."

@@ -27,7 +27,7 @@ from console import trial as tr
 from console.model import ConsoleModel
 from console.simproc import self_command
 from ui.plots_view import BACKGROUND, COLORS
-from ui.widgets import chip, chip_group
+from ui.widgets import chip, chip_group, set_tooltip
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +196,7 @@ class TrialsView(QtWidgets.QFrame):
                           + "; then ".join(steps) + ". E-STOP or Stop ends it at once.")
         perm = self.permission()
         self.start_button.setEnabled(bool(perm) and not running)
-        self.start_button.setToolTip("" if perm else perm.reason)
+        set_tooltip(self.start_button, "" if perm else perm.reason)
         self.stop_button.setEnabled(running)
         t = self.trial
         if t is None:

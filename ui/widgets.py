@@ -193,6 +193,12 @@ def chip_group(parent: QtWidgets.QWidget, row: QtWidgets.QBoxLayout, choices: di
     return buttons
 
 
+def set_tooltip(w: QtWidgets.QWidget, text: str) -> None:
+    """setToolTip only on a change: each call posts an event, and the window refreshes at 30 Hz."""
+    if w.toolTip() != text:
+        w.setToolTip(text)
+
+
 def restyle(w: QtWidgets.QWidget, **props) -> None:
     """Set dynamic properties the stylesheet selects on, re-polishing only when one changed."""
     changed = False

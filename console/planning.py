@@ -18,7 +18,8 @@ Rules, the same as the simulator's scope in the lumen (backend_sim/lumen.py):
 - The forceps go on from there into airways at least as wide as themselves, to the target or to the
   division before the first narrower airway. At every division they take the child most in line
   with the tip's heading (`forceps_branches`, which the simulator uses too): the plan gives a heading
-  that sends them down the planned path (`forceps_heading`), when one exists.
+  that sends them down the planned path with 1° of room, the least tilted from the stop's axis, so
+  the least bend (`forceps_heading`), when one exists.
 
 Arc lengths `*_s` are along the route from the top of the trachea (the simulator's inserted length
 when the scope lies along it: axial = entry_offset + s, 100 mm by default).
@@ -283,26 +284,43 @@ def _cap_directions(n: int = 6000, max_tilt_deg: float = 60.0) -> tuple[np.ndarr
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1), np.degrees(np.arccos(z))
 
 
+FORCEPS_ROOM_DEG = 1.0  # the planned heading's room: turned this far any way it still sends the forceps down the
+#                        path (3x the EM tracker's 0.3° RMS on the heading the guidance aims with)
+
+
 def forceps_heading(airway: Airway, divisions, axis) -> np.ndarray | None:
     """A tip heading that makes the forceps take the planned child at every division (parent, child)
-    of `divisions`: among the headings within 60° of `axis` (the airway's direction at the scope's
-    stop) whose worst margin (min over divisions and siblings of child·h − sibling·h) is at least half
-    the best one, the one least tilted from the axis: a small bend with room to spare. None when no
-    heading does it."""
+    of `divisions`: of the headings within 60° of `axis` (the airway's direction at the scope's stop)
+    that still do it when turned FORCEPS_ROOM_DEG any way, the least tilted from the axis (when none
+    has that room, the one with the most). The least tilt is the least bend, and so the least wall
+    force: at its stop the scope is wedged in an airway barely wider than itself, and the wall's force
+    on the section grows with the tip's tilt (docs/navigation.md, Limits). None when no heading does it."""
     rows = [airway.branches[c].direction - airway.branches[o].direction
             for p, c in divisions for o in airway.branches[p].children if o != c]
     if not rows:
         return None
+    rows = np.array(rows)
+    rows /= np.linalg.norm(rows, axis=1, keepdims=True)  # the siblings' directions differ: never 0
     axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    cap, tilt = _cap_directions()
     R = _rotation_from_z(axis)
+    cap, tilt = _cap_directions()
     h = cap @ R.T
-    margin = (h @ np.array(rows).T).min(axis=1)
-    best = float(margin.max())
-    if best <= 0.0:
+    # (c − o)·h > 0 is "c rather than o"; over |c − o| it is the sine of the angle h can turn before the choice flips
+    room = (h @ rows.T).min(axis=1)
+    if float(room.max()) <= 0.0:
         return None
-    good = np.flatnonzero(margin >= 0.5 * best)
-    return h[good[np.argmin(tilt[good])]]
+    need = math.sin(math.radians(FORCEPS_ROOM_DEG))
+    good = np.flatnonzero(room >= need)
+    if not good.size:
+        return h[int(np.argmax(room))]
+    # The cap's points lie ~1.3° apart: refine the least tilted one on a fine patch around it, ordered by
+    # tilt (its azimuth is where the bend goes; a coarse one needs more tilt, so more force).
+    k = good[np.argmin(tilt[good])]
+    t, phi = np.meshgrid(np.radians(np.arange(max(tilt[k] - 1.5, 0.0), tilt[k] + 0.1, 0.1)),
+                         math.atan2(cap[k, 1], cap[k, 0]) + np.radians(np.arange(-12.0, 12.1, 0.5)), indexing="ij")
+    fine = np.stack([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)], axis=-1).reshape(-1, 3) @ R.T
+    ok = np.flatnonzero((fine @ rows.T).min(axis=1) >= need)
+    return fine[ok[0]] if ok.size else h[k]
 
 
 def _rotation_from_z(axis: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from console.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, ENTER_BEND_
 from console.lens import Lens, image_angle
 from console.planning import plan
 from tests.unit.test_lumen import ENTRY, scope
-from tests.unit.test_planning import airway, nodule_plan  # noqa: F401 (fixtures)
+from tests.unit.test_planning import airway, angle_deg, least_aim_tilt, nodule_plan  # noqa: F401 (fixtures)
 
 CHANNEL = 600.0  # forceps travel inside the scope (the lumen model's default)
 
@@ -157,6 +157,37 @@ def test_at_the_scope_stop_the_forceps_take_over(airway, nodule_plan):
     _, mid, _ = straight_pose(airway, nodule_plan, ENTRY + 95.0, forceps=CHANNEL + 8.0)
     w = answer(airway, nodule_plan, mid, forceps=CHANNEL + 8.0)
     assert w.action == WITHDRAW and w.instruction == "Withdraw the forceps into the scope (8 mm)"
+
+
+def test_at_the_stop_the_advised_rotation_lets_the_least_bend_aim_the_forceps(airway, nodule_plan):
+    """Wedged in RB2 (5.6 mm) the 5.2 mm scope's tip is held by the wall: the force grows with the bend
+    (~0.04 N a degree) and the tip tilts ~1/4 of it, the same at every rotation. So the rotation is
+    what the aim can choose: after the advised one, the least bend that sends the simulator's forceps
+    down the path tilts the tip no more than the least tilt any heading needs (before: 0.5° more,
+    17.7° of bend and 0.68 N for 15.9° and 0.61 N)."""
+    p = nodule_plan
+    axial = ENTRY + p.scope_stop_s
+    sc, st, rotation = straight_pose(airway, p, axial)
+    r = answer(airway, p, st)
+    assert r.action == STEER and r.rotate_deg != 0.0 and r.bend_dir != 0
+    rotation += r.rotate_deg
+    st = sc.update(axial, rotation, 0.0)
+    assert answer(airway, p, st).rotate_deg == 0.0  # rotated: only the bend is asked for now
+
+    def aimed(bend):
+        state = sc.update(axial, rotation, r.bend_dir * bend)
+        return sc._forceps_ids(state.tip_direction)[0][:len(p.path)] == list(p.path), state
+
+    lo, hi = 0.0, 40.0
+    assert aimed(hi)[0] and not aimed(lo)[0]
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if aimed(mid)[0] else (mid, hi)
+    ok, st = aimed(hi)
+    assert ok and angle_deg(st.tip_direction, airway.branch("RB2").end_direction) < least_aim_tilt(airway, p) + 0.15
+    # the guidance sees the same: the forceps go down the path; deliver them
+    done = answer(airway, p, st, bend=r.bend_dir * hi)
+    assert done.forceps_on_plan and done.action == DELIVER
 
 
 # -- closed loop: a new operator doing what the screen says -----------------------------------------

@@ -68,6 +68,50 @@ def test_the_plans_forceps_heading_sends_the_simulators_forceps_into_the_nodule(
     assert branch == "RB2a.2.2.1" and np.linalg.norm(end - p.target) < p.target_radius
 
 
+def tilted(axis, tilt_deg, azimuth_deg):
+    """Unit directions tilted by tilt_deg from `axis` toward azimuths azimuth_deg (arrays broadcast)."""
+    axis = np.asarray(axis, dtype=float)
+    e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    t, a = np.radians(np.asarray(tilt_deg, dtype=float))[..., None], np.radians(np.asarray(azimuth_deg, dtype=float))[..., None]
+    return np.cos(t) * axis + np.sin(t) * (np.cos(a) * e1 + np.sin(a) * e2)
+
+
+def forceps_down_the_path(airway, p, heading) -> bool:
+    ids, _ = forceps_branches(airway, p.path[:p.stop_index + 1], heading, p.forceps_diameter)
+    return ids[:len(p.path)] == list(p.path)
+
+
+def least_aim_tilt(airway, p) -> float:
+    """The least tilt (degrees, 0.1° steps, azimuths every 2°) from the stop airway's axis of a tip
+    heading that sends the forceps down the path (forceps_branches)."""
+    axis = airway.branches[p.stop_branch].end_direction
+    for t in np.arange(0.0, 30.0, 0.1):
+        if any(forceps_down_the_path(airway, p, h) for h in tilted(axis, t, np.arange(0.0, 360.0, 2.0))):
+            return float(t)
+    raise AssertionError("no heading within 30° sends the forceps down the path")
+
+
+def angle_deg(u, v) -> float:
+    return math.degrees(math.acos(min(1.0, max(-1.0, float(np.dot(u, v) / np.linalg.norm(u) / np.linalg.norm(v))))))
+
+
+def test_the_forceps_heading_is_the_least_tilted_with_a_degree_of_room(airway, nodule_plan):
+    """At the stop the scope is wedged (RB2 5.6 mm, the scope 5.2 mm): the wall's force grows with the tip's
+    tilt, so the plan asks for the least tilt that still sends the forceps down the path when the
+    heading is off by FORCEPS_ROOM_DEG (1°) any way (before: 14°, the least tilted with half the best margin)."""
+    p = nodule_plan
+    axis = airway.branches[p.stop_branch].end_direction
+    least = least_aim_tilt(airway, p)
+    assert 4.0 < least < 4.5  # along RB2 the forceps take RB2a.1 (47° off its axis; RB2a.2 54°): lean toward RB2a.2
+    tilt = angle_deg(p.forceps_heading, axis)
+    assert least + 0.9 < tilt < least + 1.3
+    # the room: every heading 0.95° off the planned one still sends the forceps down the path
+    ring = tilted(p.forceps_heading, 0.95, np.arange(0.0, 360.0, 15.0))
+    assert all(forceps_down_the_path(airway, p, h) for h in ring)
+
+
 def bent(airway, parent, across, deg):
     """A tip at the end of `parent` bent by `deg` toward the unit direction `across` its axis."""
     a, r = airway.branches[parent].end_direction, math.radians(deg)

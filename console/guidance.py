@@ -470,7 +470,6 @@ class _Ctx:
         elif aim_dir is not None:
             v = aim_dir @ R
         elif nxt is not None:
-            c = bs[nxt]
             v = (opening(self.airway, nxt) - self.pos) @ R
         else:
             v = None

@@ -6,6 +6,7 @@ alone touches the controller, publishes telemetry and replies to action queries.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import multiprocessing
@@ -166,6 +167,8 @@ class SimServer:
             rod.close()
             camera.close()
             raise
+        gc.collect()
+        gc.freeze()  # the start-up heap out of the collector's reach: full collections stay short in the loop
         token = session.liveliness().declare_token(k.slave_alive)
         log.info("simulated robot %r ready", self.cfg.robot_id)
 

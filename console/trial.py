@@ -27,6 +27,7 @@ control is lost or when the slave refuses one of its commands.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
@@ -700,6 +701,8 @@ def run_headless(out: Path, quick: bool = False, sim_config: Path | None = None,
     cfg = ConsoleConfig.load(robot_id="trial", connect=endpoint)
     sim = start_simulator(endpoint, cfg.robot_id, sim_config, log_level)
     model = ConsoleModel(cfg, ZenohLink(endpoint))
+    gc.collect()
+    gc.freeze()  # as the window does (ui.app.build_window): a long full collection would starve the heartbeats
     try:
         model.start()
         drive(model, lambda: model.has_control and model.status is not None, 60.0, "control of the simulator")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
@@ -31,11 +32,15 @@ def make_app(headless: bool):
         QtGui.QGuiApplication.setHighDpiScaleFactorRoundingPolicy(
             QtCore.Qt.HighDpiScaleFactorRoundingPolicy.PassThrough)  # crisp at 200 % (2880x1920)
         app = QtWidgets.QApplication(sys.argv[:1])
-    app.setApplicationName("BronchoConsole")
-    app.setOrganizationName("BronchoConsole")
-    app.setStyle("Fusion")
-    app.setStyleSheet(resources.path("dark.qss").read_text(encoding="utf-8"))
-    app.setWindowIcon(QtGui.QIcon(str(resources.path("icons/app.png"))))
+        app.setApplicationName("BronchoConsole")
+        app.setOrganizationName("BronchoConsole")
+        app.setWindowIcon(QtGui.QIcon(str(resources.path("icons/app.png"))))
+    # Theming re-polishes every widget there is: only when it would change anything.
+    if app.style().name().lower() != "fusion":
+        app.setStyle("Fusion")
+    qss = resources.path("dark.qss").read_text(encoding="utf-8")
+    if app.styleSheet() != qss:
+        app.setStyleSheet(qss)
     return app
 
 
@@ -86,6 +91,11 @@ def build_window(model: ConsoleModel, replay=None):
     timer.timeout.connect(model.poll)
     timer.start(int(1000 / POLL_HZ))
     window.poll_timer = timer
+    # What exists now (Qt wrappers, the airway, plot items) lives as long as the window: frozen out of the
+    # collector's reach, a full collection stays short. Unfrozen, one held the GIL for 70-110 ms, past
+    # the heartbeat thread's margin (the slave's watchdog is 100 ms).
+    gc.collect()
+    gc.freeze()
     return window
 
 

@@ -1,9 +1,12 @@
 """The real window on the real simulator (offscreen), for every ui test."""
 
+import gc
+
 import pytest
 
 from tests.helpers import make_model
 from ui.app import build_window, make_app
+from ui.tour import pump
 
 
 @pytest.fixture
@@ -18,3 +21,13 @@ def window(sim, qapp):
     finally:
         win.close()
         model.close()
+        discard(win)
+
+
+def discard(win) -> None:
+    """Free the test's window: build_window froze the heap it made out of the collector's reach (the
+    app keeps its window for life); here it goes, so the next test starts with no leftover widgets."""
+    win.deleteLater()
+    pump(20)
+    gc.unfreeze()
+    gc.collect()

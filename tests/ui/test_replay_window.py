@@ -12,6 +12,7 @@ from PySide6.QtTest import QTest
 
 from console.protocol import ActionName
 from console.replay import NO_ROBOT
+from tests.ui.conftest import discard
 from tests.unit.test_replay import START, replay_model
 from ui.app import build_window, make_app
 from ui.bench import synthetic_recording
@@ -39,6 +40,7 @@ def replay_window(recording, qapp):
     finally:
         win.close()
         model.close()
+        discard(win)
 
 
 def wait(cond, timeout_s=5.0):

@@ -1,8 +1,8 @@
 """`bronchoconsole --self-test`: does this installation work, console, simulator and zenoh together?
 
-Runs the headless touch tour of the controls (`demo --headless --scenario controls`) as a child process of this same program (the
-frozen executable, or this Python), so the console, the simulator it starts as `sim` and the zenoh
-session between them are all exercised for real. Prints one JSON summary; exit code 0 only if every
+Runs the headless touch tour of the controls (`demo --headless --scenario controls`) as a child
+process of this same program (the frozen executable, or this Python), so the console, the simulator
+it starts as `sim` and the zenoh session between them are all exercised for real. Prints one JSON summary; exit code 0 only if every
 check passed; the summary is also written to selftest.json in the log folder. Qt-free itself: the
 GUI runs in the child.
 """

@@ -32,9 +32,9 @@ def make_app(headless: bool):
         QtGui.QGuiApplication.setHighDpiScaleFactorRoundingPolicy(
             QtCore.Qt.HighDpiScaleFactorRoundingPolicy.PassThrough)  # crisp at 200 % (2880x1920)
         app = QtWidgets.QApplication(sys.argv[:1])
-        app.setApplicationName("BronchoConsole")
-        app.setOrganizationName("BronchoConsole")
-        app.setWindowIcon(QtGui.QIcon(str(resources.path("icons/app.png"))))
+    app.setApplicationName("BronchoConsole")
+    app.setOrganizationName("BronchoConsole")
+    app.setWindowIcon(QtGui.QIcon(str(resources.path("icons/app.png"))))
     # Theming re-polishes every widget there is: only when it would change anything.
     if app.style().name().lower() != "fusion":
         app.setStyle("Fusion")

@@ -19,6 +19,10 @@ def test_unregistered_map_draws_no_tip_and_says_so(window):
     assert panel.registration_badge.text() == "NOT REGISTERED"
     assert "NOT REGISTERED" in panel.map.message.textItem.toPlainText()
     assert all(len(v.tip.data) == 0 for v in panel.map.views.values()), "no tip in a wrong place"
+    repaints, samples = len(panel.map.paint_ms), m.em.received
+    pump(500)
+    assert m.em.received - samples >= 10 and len(panel.map.paint_ms) - repaints <= 1, \
+        "EM samples that draw nothing repaint nothing"
     assert panel.tracker_label.text().startswith("EM ") and "Hz" in panel.tracker_label.text()
     controls = window.navigation_controls
     assert controls.record_button.isEnabled() and "Main carina" in controls.record_button.text()

@@ -633,9 +633,10 @@ class ConsoleModel:
             stalled = self._clock() - self._last_poll > self.cfg.gui_stall_ms * 1e-3
             if stalled != self._stalled:
                 self._stalled = stalled
-                (log.warning if stalled else log.info)("GUI thread %s: heartbeats %s",
-                                                       "stalled" if stalled else "responsive",
-                                                       "stopped" if stalled else "resumed")
+                if self.slave_alive:  # else there were no heartbeats to stop (e.g. the window is being built)
+                    (log.warning if stalled else log.info)("GUI thread %s: heartbeats %s",
+                                                           "stalled" if stalled else "responsive",
+                                                           "stopped" if stalled else "resumed")
             if stalled or not self.slave_alive:
                 last_beat = None
                 continue

@@ -112,6 +112,8 @@ def test_killed_simulator_shows_disconnected_and_reconnects(sim):
         seen = wait_for(m, lambda: not m.connected, 0.5, "disconnected")
         assert not m.permission("jog") and m.held() == set(), "jogging disabled"
         assert m.state == "OFFLINE" and seen < 0.5
+        wait_for(m, lambda: not m.slave_alive, 2, "the robot's liveliness token gone")
+        assert m.status is None and m.info is None, "what a vanished robot said is not kept for its successor"
         restarted = SimProcess(sim.robot_id, port=sim.port)
         restarted.start()
         try:

@@ -3,7 +3,9 @@
 The link callback only stores the newest encoded frame; one decoder thread decodes it (OpenCV
 releases the GIL while it decodes); the GUI takes the newest decoded image. A frame that arrives
 before the previous one was decoded replaces it: under load the view drops frames, it never queues
-them, so what is shown is at most one decode old.
+them, so what is shown is at most one decode old. While nobody shows the video (`active` off: the
+camera page is hidden) frames are still received and counted but not decoded; the newest one is
+decoded as soon as it is shown again.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class VideoFeed:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = False
+        self.active = True  # decode what arrives (see set_active)
         self.latest: Picture | None = None
         self.received = 0
         self.decoded = 0
@@ -49,11 +52,16 @@ class VideoFeed:
     def offer(self, frame: p.CameraFrame) -> None:
         """From the link thread: keep only the newest."""
         with self._lock:
-            if self._pending is not None:
+            if self._pending is not None and self.active:
                 self.dropped += 1
             self._pending = frame
             self.received += 1
             self._arrivals.append(self._clock())
+        self._wake.set()
+
+    def set_active(self, active: bool) -> None:
+        """Decode frames (the video is on screen) or only keep the newest (it is not: ~3 % of a core saved)."""
+        self.active = active
         self._wake.set()
 
     def _decode_loop(self) -> None:
@@ -62,6 +70,8 @@ class VideoFeed:
             self._wake.clear()
             if self._stop:
                 return
+            if not self.active:
+                continue
             with self._lock:
                 frame, self._pending = self._pending, None
             if frame is None:

@@ -28,6 +28,14 @@ class CameraView(QtWidgets.QWidget):
         self.latency_ms: deque[float] = deque(maxlen=2000)  # capture → painted, per new frame
         self.paint_ms: deque[float] = deque(maxlen=2000)
 
+    def showEvent(self, e: QtGui.QShowEvent) -> None:
+        self.model.video.set_active(True)
+        super().showEvent(e)
+
+    def hideEvent(self, e: QtGui.QHideEvent) -> None:
+        self.model.video.set_active(False)  # another page is shown: nobody would see the frames decoded
+        super().hideEvent(e)
+
     def refresh(self) -> None:
         """Called at the window's view rate: repaint for a new frame, or to age the readouts."""
         self.update()

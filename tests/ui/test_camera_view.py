@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ui.tour import pump, wait_until
+from ui.tour import Touch, pump, wait_until
 
 
 def test_camera_frames_are_painted_change_as_the_scope_advances_and_go_stale_when_the_robot_goes(window, sim):
@@ -36,3 +36,19 @@ def test_camera_frames_are_painted_change_as_the_scope_advances_and_go_stale_whe
     seq = view.painted_seq
     pump(300)
     assert view.painted_seq == seq, "no new frames once the robot is gone"
+
+
+def test_frames_are_not_decoded_while_another_page_is_shown(window):
+    win, video = window, window.model.video
+    assert wait_until(lambda: win.camera_view.painted_seq > 5, 10), "frames reach the screen"
+    Touch(win).tap(win.view_buttons["Axes"])
+    assert not win.camera_view.isVisible()
+    pump(100)
+    received, decoded = video.received, video.decoded
+    pump(700)
+    assert video.received - received >= 10, "frames still arrive"
+    assert video.decoded == decoded, "none decoded while nobody sees them"
+    Touch(win).tap(win.view_buttons["Camera"])
+    assert wait_until(lambda: video.decoded > decoded and not video.stale, 1), "shown again: the newest is decoded"
+    seq = win.camera_view.painted_seq
+    assert wait_until(lambda: win.camera_view.painted_seq > seq, 1)

@@ -1,6 +1,7 @@
 """The real window on the real simulator (offscreen), for every ui test."""
 
 import gc
+from contextlib import contextmanager
 
 import pytest
 
@@ -11,9 +12,16 @@ from ui.tour import pump
 
 @pytest.fixture
 def window(sim, qapp):
+    with shown_window(make_model(sim)) as win:
+        yield win
+
+
+@contextmanager
+def shown_window(model, replay=None):
+    """The real window on `model` (with `replay`, its ReplayLink), shown at 1280×800; when done the
+    model is closed and the window freed."""
     make_app(headless=True)  # the theme
-    model = make_model(sim)
-    win = build_window(model)
+    win = build_window(model, replay=replay)
     win.resize(1280, 800)
     win.show()
     try:

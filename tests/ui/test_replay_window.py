@@ -12,9 +12,8 @@ from PySide6.QtTest import QTest
 
 from console.protocol import ActionName
 from console.replay import NO_ROBOT
-from tests.ui.conftest import discard
+from tests.ui.conftest import shown_window
 from tests.unit.test_replay import START, replay_model
-from ui.app import build_window, make_app
 from ui.bench import synthetic_recording
 from ui.replay_bar import clock_text
 from ui.tour import Touch, pump, wait_until
@@ -29,18 +28,10 @@ def recording(tmp_path_factory):
 
 @pytest.fixture
 def replay_window(recording, qapp):
-    make_app(headless=True)
     link, model = replay_model(recording)
-    win = build_window(model, replay=link)
-    win.resize(1280, 800)
-    win.show()
-    link.seek(0.0)
-    try:
+    with shown_window(model, replay=link) as win:
+        link.seek(0.0)
         yield win
-    finally:
-        win.close()
-        model.close()
-        discard(win)
 
 
 def wait(cond, timeout_s=5.0):

@@ -20,7 +20,7 @@ from typing import Callable
 from backend_sim.axes import Axis
 from backend_sim.config import SimConfig
 from console.protocol import (
-    AXES, PROTOCOL_VERSION, Action, ActionName, ActionReply, AxisState, Fault, Heartbeat, Jog,
+    AXES, PROTOCOL_VERSION, Action, ActionName, ActionReply, AxisState, EStop, Fault, Heartbeat, Jog,
     JointState, MoveTo, Refusal, State, Status,
 )
 
@@ -190,6 +190,11 @@ class Controller:
         self.drives_on = False
         self._set(State.FAULT, message)
 
+    def _estop(self, master: str) -> None:
+        if self.state != State.ESTOP:  # a repeat leaves the first stop's reason
+            self._stop_all(self.cfg.estop_decel_factor)
+            self._set(State.ESTOP, f"e-stop by {master}")
+
     def _refuse(self, master: str, seq: int, reason: str) -> None:
         self.last_refusal = Refusal(master=master, seq=seq, reason=reason)
         self.status_changed = True
@@ -230,6 +235,14 @@ class Controller:
 
     def _apply(self, now: float, msg, reply: ReplyFn | None) -> None:
         h = msg.header
+        if isinstance(msg, EStop) or (isinstance(msg, Action) and msg.action == ActionName.ESTOP.value):
+            # The one command no rule drops: not ordering, not epochs, not control, not the state.
+            self._estop(h.master)
+            if reply:
+                reply(self._reply(ActionName.ESTOP.value, True, ""))
+            self.echo_master, self.echo_seq = h.master, h.seq
+            self.telemetry_due = True
+            return
         if not self._fresh(msg):
             if reply:
                 reply(self._reply(msg.action, False, "stale sequence number"))
@@ -283,10 +296,6 @@ class Controller:
 
     def _action(self, now: float, master: str, action: ActionName) -> tuple[bool, str]:
         s = self.state
-        if action is ActionName.ESTOP:  # anyone, any time
-            self._stop_all(self.cfg.estop_decel_factor)
-            self._set(State.ESTOP, f"e-stop by {master}")
-            return True, ""
         if action is ActionName.TAKE_CONTROL:
             if self.holder in ("", master) or self.holder not in self._alive:
                 if self.holder != master:

@@ -57,17 +57,16 @@ class SimServer:
         self._contact: tuple[tuple[float, float, float], float] = ((0.0, 0.0, 0.0), -1.0)  # set by the loop
 
     # -- zenoh callbacks: decode and hand on, nothing else -------------------------------------
-    def _on_command(self, kind: type, key: str):
-        def callback(sample: zenoh.Sample) -> None:
-            now = time.monotonic()
-            try:
-                msg = p.decode(kind, sample.payload.to_bytes(), self.limits)
-            except p.ProtocolError as exc:
-                self._events.append(("reject", now, key, str(exc)))
-                return
-            self._events.append(("cmd", now, msg, None))
-            self._wake.set()
-        return callback
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        key = str(sample.key_expr)
+        try:
+            _, msg = p.decode_command(self.keys, key, sample.payload.to_bytes(), self.limits)
+        except p.ProtocolError as exc:
+            self._events.append(("reject", now, key, str(exc)))
+            return
+        self._events.append(("cmd", now, msg, None))
+        self._wake.set()
 
     def _on_contact(self, sample: zenoh.Sample) -> None:
         try:
@@ -79,11 +78,12 @@ class SimServer:
 
     def _on_action_query(self, query: zenoh.Query) -> None:
         now = time.monotonic()
+        key = str(query.key_expr)
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            msg = p.decode(p.Action, payload, self.limits)
+            _, msg = p.decode_command(self.keys, key, payload, self.limits)
         except p.ProtocolError as exc:
-            self._events.append(("reject", now, self.keys.action, str(exc)))
+            self._events.append(("reject", now, key, str(exc)))
             self._events.append(("bad_query", now, query, str(exc)))
             return
         self._events.append(("cmd", now, msg, query))
@@ -116,7 +116,7 @@ class SimServer:
                     query = b
 
                     def reply(r: p.ActionReply, q=query) -> None:
-                        q.reply(self.keys.action, p.encode(r))
+                        q.reply(q.key_expr, p.encode(r))
                         q.drop()
                 c.submit(arrival, a, reply)
             elif kind == "reject":
@@ -148,10 +148,9 @@ class SimServer:
         truth_pub = session.declare_publisher(k.sim_em_truth) if em is not None and self.cfg.em.truth else None
         declared = [
             session.declare_subscriber(k.sim_contact, self._on_contact),
-            session.declare_subscriber(k.jog, self._on_command(p.Jog, k.jog)),
-            session.declare_subscriber(k.move, self._on_command(p.MoveTo, k.move)),
-            session.declare_subscriber(k.heartbeat, self._on_command(p.Heartbeat, k.heartbeat)),
-            session.declare_queryable(k.action, self._on_action_query),
+            *(session.declare_subscriber(k.commands(name), self._on_command)
+              for name in p.COMMANDS if name != "action"),
+            session.declare_queryable(k.commands("action"), self._on_action_query),
             session.declare_queryable(k.info, self._on_info_query),
             session.liveliness().declare_subscriber(k.masters_alive, self._on_master_liveliness, history=True),
         ]

@@ -475,7 +475,7 @@ class ConsoleModel:
         self._send_move({axis: target}, self.cfg.speed_presets[self.speed_preset])
 
     def _send_move(self, target: dict[str, float], speed: float) -> None:
-        self._publish(self.keys.move, lambda: p.MoveTo(
+        self._publish("move", lambda: p.MoveTo(
             v=p.PROTOCOL_VERSION, header=self._header(10_000.0), target=target, speed=speed))
 
     def _checked(self, values: dict[str, float], what: str, bound) -> dict[str, float]:
@@ -526,15 +526,15 @@ class ConsoleModel:
             return p.Header(master=self.master_id, epoch=self.epoch, seq=self._seq,
                             sent=time.time(), validity_ms=validity_ms)
 
-    def _publish(self, key: str, make):
-        """Build a message around a fresh header and publish it, atomically with respect to order."""
+    def _publish(self, name: str, make):
+        """Build command `name` around a fresh header and publish it, atomically with respect to order."""
         if self.link.read_only:
             return
         with self._send_lock:
             msg = make()
             payload = p.encode(msg)
-            self.link.publish(key, payload)
-            self._record(topic_of(key, self.cfg.robot_id), msg, len(payload))
+            self.link.publish(self.keys.command(name, self.master_id), payload)
+            self._record(f"/cmd/{name}", msg, len(payload))
             return msg
 
     def jog_velocities(self) -> dict[str, float]:
@@ -553,7 +553,7 @@ class ConsoleModel:
         if not self.slave_alive:
             return
         # The velocities are read under the send lock, so the newest held set leaves last.
-        self.last_jog = self._publish(self.keys.jog, lambda: p.Jog(
+        self.last_jog = self._publish("jog", lambda: p.Jog(
             v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True),
             velocity=self.jog_velocities()))
 
@@ -561,9 +561,9 @@ class ConsoleModel:
         msg = p.Action(v=p.PROTOCOL_VERSION, header=self._header(1000.0), action=action.value)
         log.info("action %s", action.value)
         payload = p.encode(msg)
-        self.link.request(self.keys.action, payload, self.cfg.request_timeout_s,
-                          self._hand_on("reply", p.ActionReply, action.value, self.keys.action + "/reply"))
-        self._record(topic_of(self.keys.action, self.cfg.robot_id), msg, len(payload))
+        self.link.request(self.keys.command("action", self.master_id), payload, self.cfg.request_timeout_s,
+                          self._hand_on("reply", p.ActionReply, action.value, "/cmd/action/reply"))
+        self._record("/cmd/action", msg, len(payload))
 
     # -- recording -------------------------------------------------------------------------------
     @property
@@ -640,7 +640,7 @@ class ConsoleModel:
             if stalled or not self.slave_alive:
                 last_beat = None
                 continue
-            self._publish(self.keys.heartbeat, lambda: p.Heartbeat(
+            self._publish("heartbeat", lambda: p.Heartbeat(
                 v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True)))
             now = self._clock()
             if last_beat is not None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 import msgspec
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: commands on cmd/<master>/<name>, the estop command, MoveTo.speed required
 
 # Wire names of the five axes, in the order the slave reports them.
 AXES: tuple[str, ...] = ("axial", "rotation", "bend", "forceps", "jaw")
@@ -49,6 +49,15 @@ class ActionName(str, Enum):
 # ---------------------------------------------------------------------------------------------
 # Key expressions
 
+_KEY_UNSAFE = "/*$?#"
+
+
+def check_master_id(master: str) -> str:
+    """A master id as it goes into key expressions: 1-64 characters, none of / * $ ? #."""
+    if not master or len(master) > 64 or any(c in master for c in _KEY_UNSAFE):
+        raise ValueError(f"master id {master!r} must be 1-64 characters without / * $ ? #")
+    return master
+
 
 @dataclass(frozen=True)
 class Keys:
@@ -58,25 +67,25 @@ class Keys:
     prefix: str = field(init=False)
 
     def __post_init__(self) -> None:
-        if not self.robot_id or any(c in self.robot_id for c in "/*$?#"):
+        if not self.robot_id or any(c in self.robot_id for c in _KEY_UNSAFE):
             raise ValueError(f"robot id {self.robot_id!r} must be non-empty without / * $ ? #")
         object.__setattr__(self, "prefix", f"tbr/{self.robot_id}")
 
-    @property
-    def jog(self) -> str:
-        return f"{self.prefix}/cmd/jog"
+    def command(self, name: str, master: str) -> str:
+        """The key `master` sends command `name` (a COMMANDS key) on: cmd/<master>/<name>. The master
+        id in the key is what access control binds to a console's identity; the slave rejects a
+        command whose header names another master."""
+        if name not in COMMANDS:
+            raise ValueError(f"no command {name!r} (commands: {', '.join(COMMANDS)})")
+        return f"{self.prefix}/cmd/{check_master_id(master)}/{name}"
 
-    @property
-    def move(self) -> str:
-        return f"{self.prefix}/cmd/move"
+    def commands(self, name: str) -> str:
+        """Every master's command `name`: what the slave subscribes to."""
+        return f"{self.prefix}/cmd/*/{name}"
 
-    @property
-    def heartbeat(self) -> str:
-        return f"{self.prefix}/cmd/heartbeat"
-
-    @property
-    def action(self) -> str:  # queryable: request/reply
-        return f"{self.prefix}/cmd/action"
+    def master_of(self, key: str) -> str:
+        """The master id in a command key (`tbr/<robot>/cmd/<master>/<name>`)."""
+        return key.split("/")[-2]
 
     @property
     def joints(self) -> str:
@@ -115,7 +124,7 @@ class Keys:
         return f"{self.prefix}/alive/slave"
 
     def master_alive(self, master_id: str) -> str:
-        return f"{self.prefix}/alive/master/{master_id}"
+        return f"{self.prefix}/alive/master/{check_master_id(master_id)}"
 
     @property
     def masters_alive(self) -> str:
@@ -150,7 +159,7 @@ class MoveTo(msgspec.Struct):
     v: int
     header: Header
     target: dict[str, float]  # axis -> absolute position in axis units
-    speed: float = 1.0  # fraction of each axis's max speed, (0, 1]
+    speed: float  # fraction of each axis's max speed, (0, 1]
 
 
 class Action(msgspec.Struct):
@@ -160,6 +169,14 @@ class Action(msgspec.Struct):
 
 
 class Heartbeat(msgspec.Struct):
+    v: int
+    header: Header
+
+
+class EStop(msgspec.Struct):
+    """Emergency stop. The slave obeys it from any authenticated master, in any state, whatever its
+    sequence number, epoch or arrival order; the master repeats it until the status shows ESTOP."""
+
     v: int
     header: Header
 
@@ -323,6 +340,17 @@ class RobotInfo(msgspec.Struct):
 
 
 # ---------------------------------------------------------------------------------------------
+# What travels on which key, defined once (the slave's subscriptions, the console's, the recording's
+# channels all read these tables).
+
+# Commands, master → slave, on cmd/<master>/<name>; "action" is a queryable (request/reply).
+COMMANDS: dict[str, type] = {"jog": Jog, "move": MoveTo, "heartbeat": Heartbeat, "action": Action, "estop": EStop}
+# Telemetry, slave → masters, on state/<name>.
+STATE: dict[str, type] = {"joints": JointState, "status": Status, "tip": TipState, "camera": CameraFrame,
+                          "em": EmSample}
+
+
+# ---------------------------------------------------------------------------------------------
 # Encoding and validating decoding
 
 
@@ -377,6 +405,20 @@ def decode(kind: type, payload: bytes, limits: dict[str, AxisInfo] | None = None
     elif isinstance(msg, EmTruth):
         _check_em_truth(msg)
     return msg
+
+
+def decode_command(keys: Keys, key: str, payload: bytes, limits: dict[str, AxisInfo] | None = None):
+    """A command that arrived on `key` (cmd/<master>/<name>): its name and its validated message,
+    whose header must name the key's master (the identity access control let publish there)."""
+    name = key.rsplit("/", 1)[-1]
+    kind = COMMANDS.get(name)
+    if kind is None:
+        raise ProtocolError(f"no command {name!r} on {key}")
+    msg = decode(kind, payload, limits)
+    master = keys.master_of(key)
+    if msg.header.master != master:
+        raise ProtocolError(f"header.master {msg.header.master!r} is not the key's master {master!r}")
+    return name, msg
 
 
 def _finite(value: float, what: str) -> None:

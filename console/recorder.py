@@ -63,19 +63,14 @@ class OperatorEvent(msgspec.Struct):
     text: str = ""
 
 
-# Every channel of a recording: its topic (the wire key under tbr/<robot_id>, so a topic names the
-# key it came from) and the Struct its messages are. New sensors slot in with one line each.
+# Every channel of a recording: its topic and the Struct its messages are. A state topic is its wire
+# key under tbr/<robot_id>; a command topic is /cmd/<name> (this console's own commands: the master id
+# in their key is the recording's master id). New sensors slot into console.protocol's tables.
 CHANNELS: dict[str, type] = {
-    "/cmd/jog": p.Jog,
-    "/cmd/move": p.MoveTo,
-    "/cmd/heartbeat": p.Heartbeat,
-    "/cmd/action": p.Action,
+    **{f"/cmd/{name}": kind for name, kind in p.COMMANDS.items()},
     "/cmd/action/reply": p.ActionReply,
-    "/state/joints": p.JointState,
-    "/state/status": p.Status,  # controller state, faults, refusals
-    "/state/tip": p.TipState,
+    **{f"/state/{name}": kind for name, kind in p.STATE.items()},  # status: controller state, faults, refusals
     "/state/camera": CompressedImage,  # from p.CameraFrame
-    "/state/em": p.EmSample,  # the EM tracker's poses (tracker frame; NaN, as JSON null, where not "ok")
     "/info": p.RobotInfo,
     "/console/event": OperatorEvent,
 }

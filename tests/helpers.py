@@ -159,7 +159,7 @@ class RawPeer:
         return self.ask_raw(p.encode(msg), timeout)
 
     def ask_raw(self, payload: bytes, timeout: float = 2.0) -> p.ActionReply | None:
-        for reply in self.session.get(self.keys.action, payload=payload, timeout=timeout):
+        for reply in self.session.get(self.keys.command("action", self.master), payload=payload, timeout=timeout):
             body = reply.ok.payload.to_bytes() if reply.ok is not None else reply.err.payload.to_bytes()
             return p.decode(p.ActionReply, body)
         return None
@@ -167,10 +167,10 @@ class RawPeer:
     def heartbeat(self) -> None:
         with self._lock:
             msg = p.Heartbeat(v=p.PROTOCOL_VERSION, header=self.header())
-            self.put(self.keys.heartbeat, p.encode(msg))
+            self.put(self.keys.command("heartbeat", self.master), p.encode(msg))
 
     def jog(self, **velocity: float) -> None:
-        self.put(self.keys.jog, p.encode(p.Jog(v=p.PROTOCOL_VERSION, header=self.header(), velocity=velocity)))
+        self.put(self.keys.command("jog", self.master), p.encode(p.Jog(v=p.PROTOCOL_VERSION, header=self.header(), velocity=velocity)))
 
     def latest_status(self) -> p.Status | None:
         return self.status[-1][1] if self.status else None

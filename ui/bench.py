@@ -82,7 +82,7 @@ class _Peer:
         self.sub = self.session.declare_subscriber(self.keys.joints, self._on_joints)
         self.ssub = self.session.declare_subscriber(
             self.keys.status, lambda s: setattr(self, "status", p.decode(p.Status, s.payload.to_bytes())))
-        self.pub = self.session.declare_publisher(self.keys.jog, express=True)
+        self.pub = self.session.declare_publisher(self.keys.command("jog", "bench"), express=True)
 
     def _on_joints(self, sample: zenoh.Sample) -> None:
         js = p.decode(p.JointState, sample.payload.to_bytes())
@@ -94,7 +94,7 @@ class _Peer:
         for seq in range(1, n + 101):
             self.want = seq
             self.echo.clear()
-            jog = p.Jog(v=1, header=p.Header("bench", epoch, seq, time.time(), 100.0), velocity={})
+            jog = p.Jog(v=p.PROTOCOL_VERSION, header=p.Header("bench", epoch, seq, time.time(), 100.0), velocity={})
             t0 = time.perf_counter()
             self.pub.put(p.encode(jog))
             if not self.echo.wait(1.0):
@@ -138,7 +138,7 @@ def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
     model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint, tap))
     model.start()
     arrivals: list[float] = []
-    sub = wire.declare_subscriber(model.keys.jog, lambda s: arrivals.append(time.perf_counter()))
+    sub = wire.declare_subscriber(model.keys.command("jog", model.master_id), lambda s: arrivals.append(time.perf_counter()))
     win = build_window(model)
     win.show()
     try:
@@ -158,7 +158,7 @@ def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
             arrivals.clear()
             t0 = time.perf_counter()
             floor = p.Header("bench-floor", 1, len(floor_samples) + 1, time.time(), 150.0)
-            model.link.publish(model.keys.jog, p.encode(p.Jog(v=1, header=floor, velocity={})))
+            model.link.publish(model.keys.command("jog", model.master_id), p.encode(p.Jog(v=p.PROTOCOL_VERSION, header=floor, velocity={})))
             wait_until(lambda: bool(arrivals), 1.0)
             if arrivals:
                 floor_samples.append(arrivals[0] - t0)
@@ -339,7 +339,7 @@ def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: 
     rec = Recorder(path, {"software": "synthetic", "robot_id": "synthetic", "master_id": "synthetic-console"},
                    queue_bytes=1 << 40, clock=lambda: t_ns[0])
     axes_info = [p.AxisInfo(a, "mm", -1000.0, 1000.0, 100.0, 400.0, 0.001, 0.0) for a in p.AXES]
-    rec.record("/info", p.RobotInfo(v=1, robot_id="synthetic", software="synthetic", axes=axes_info,
+    rec.record("/info", p.RobotInfo(v=p.PROTOCOL_VERSION, robot_id="synthetic", software="synthetic", axes=axes_info,
                                     telemetry_hz=200.0, watchdog_ms=100.0, max_validity_ms=150.0,
                                     coil_turns_at_max=6.5, capabilities=[]))
     rec.record("/console/event", OperatorEvent("command", "JogPress", {"axis": "axial", "direction": 1}))
@@ -349,27 +349,27 @@ def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: 
         t_ns[0] = int((start + t) * 1e9)
         x = 300 + 200 * math.sin(2 * math.pi * t / 20)
         axes = [p.AxisState(a, x + i + 0.01, x + i, 1.0, False, False) for i, a in enumerate(p.AXES)]
-        msgs = [("/state/joints", p.JointState(v=1, seq=k, stamp=start + t, axes=axes, echo_master="",
+        msgs = [("/state/joints", p.JointState(v=p.PROTOCOL_VERSION, seq=k, stamp=start + t, axes=axes, echo_master="",
                                                echo_seq=-1, coil_turns=0.0))]
         if k % 4 == 0:
             seq += 1
             header = p.Header("synthetic-console", 1, seq, start + t, 150.0)
-            msgs += [("/cmd/heartbeat", p.Heartbeat(v=1, header=header)),
-                     ("/cmd/jog", p.Jog(v=1, header=header, velocity={"axial": 10.0})),
-                     ("/state/tip", p.TipState(v=1, seq=k, stamp=start + t, position=[0.0, 0.0, x],
+            msgs += [("/cmd/heartbeat", p.Heartbeat(v=p.PROTOCOL_VERSION, header=header)),
+                     ("/cmd/jog", p.Jog(v=p.PROTOCOL_VERSION, header=header, velocity={"axial": 10.0})),
+                     ("/state/tip", p.TipState(v=p.PROTOCOL_VERSION, seq=k, stamp=start + t, position=[0.0, 0.0, x],
                                                direction=[0.0, 0.0, 1.0], bend=0.0, contact_force=[0.0] * 3,
                                                force=0.0, deflection=0.0, solve_ms=1.0))]
         if k % 5 == 0:
-            msgs.append(("/state/em", p.EmSample(v=1, seq=k // 5, stamp=start + t, sensors=[
+            msgs.append(("/state/em", p.EmSample(v=p.PROTOCOL_VERSION, seq=k // 5, stamp=start + t, sensors=[
                 p.EmSensor("tip", "ok", [0.0, 0.0, x], [1.0, 0.0, 0.0, 0.0]),
                 p.EmSensor("reference", "ok", [50.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])))
         if k % 20 == 0:
-            msgs.append(("/state/status", p.Status(v=1, seq=k, stamp=start + t, state="MOVING", homed=True,
+            msgs.append(("/state/status", p.Status(v=p.PROTOCOL_VERSION, seq=k, stamp=start + t, state="MOVING", homed=True,
                                                    holder="synthetic-console", reason="jogging", faults=[],
                                                    last_refusal=None, rejected={}, loop_period_p99_us=1000.0)))
         if k % 20 in (0, 7, 13):  # 30 fps
             jpeg = frames[(k // 7) % len(frames)]
-            msgs.append(("/state/camera", p.CameraFrame(v=1, seq=k, stamp=start + t, width=image_side,
+            msgs.append(("/state/camera", p.CameraFrame(v=p.PROTOCOL_VERSION, seq=k, stamp=start + t, width=image_side,
                                                         height=image_side, jpeg=jpeg)))
         for topic, msg in msgs:
             rec.record(topic, msg, 200)

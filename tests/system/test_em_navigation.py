@@ -91,7 +91,7 @@ class Rig:
 
 def move(peer: RawPeer, model, **target) -> None:
     """MoveTo, then wait (polling the console) until the axes are there and at rest."""
-    peer.put(peer.keys.move, p.encode(p.MoveTo(v=1, header=peer.header(1000.0), target=target, speed=1.0)))
+    peer.put(peer.keys.command("move", peer.master), p.encode(p.MoveTo(v=p.PROTOCOL_VERSION, header=peer.header(1000.0), target=target, speed=1.0)))
     index = {a: i for i, a in enumerate(p.AXES)}
 
     def there():

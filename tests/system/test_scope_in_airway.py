@@ -45,7 +45,7 @@ def test_bend_chooses_the_main_bronchus_and_a_narrow_airway_stops_the_scope(sim)
         carina = cfg.lumen.entry_offset + airway.branch("trachea").length
 
         def move(**target):
-            peer.put(keys.move, p.encode(p.MoveTo(v=1, header=peer.header(1000.0), target=target, speed=1.0)))
+            peer.put(keys.command("move", peer.master), p.encode(p.MoveTo(v=p.PROTOCOL_VERSION, header=peer.header(1000.0), target=target, speed=1.0)))
 
         # A gentle 12° toward each main bronchus picks it (a hard bend in the trachea would press the wall)
         for name in ("LMB", "RMB"):

@@ -38,13 +38,13 @@ def _valid_header():
 payloads = st.one_of(
     st.binary(max_size=300),  # garbage
     st.builds(lambda d, n: p.encode(d)[:n], st.sampled_from([
-        p.Jog(v=1, header=p.Header(**_valid_header()), velocity={"axial": 20.0}),
-        p.MoveTo(v=1, header=p.Header(**_valid_header()), target={"bend": 100.0}),
+        p.Jog(v=p.PROTOCOL_VERSION, header=p.Header(**_valid_header()), velocity={"axial": 20.0}),
+        p.MoveTo(v=p.PROTOCOL_VERSION, header=p.Header(**_valid_header()), target={"bend": 100.0}, speed=1.0),
     ]), st.integers(0, 40)),  # truncated
     st.builds(lambda v: msgspec.msgpack.encode({"v": v, "header": _valid_header(), "velocity": {"axial": 20.0},
                                                "target": {"axial": 300.0}, "action": "home"}),
-              st.integers(-2**63, 2**64 - 1).filter(lambda v: v != 1)),  # wrong version
-    st.builds(lambda x: msgspec.msgpack.encode({"v": 1, "header": _valid_header(), "velocity": {"axial": x},
+              st.integers(-2**63, 2**64 - 1).filter(lambda v: v != p.PROTOCOL_VERSION)),  # wrong version
+    st.builds(lambda x: msgspec.msgpack.encode({"v": p.PROTOCOL_VERSION, "header": _valid_header(), "velocity": {"axial": x},
                                                "target": {"axial": x}}),
               st.sampled_from([float("nan"), float("inf"), 1e9, -1e9, 700.0])),  # out of range
 )
@@ -55,7 +55,7 @@ payloads = st.one_of(
 def test_bad_payloads_are_rejected_and_nothing_moves(armed_robot, data, key_name):
     sim, peer = armed_robot
     before = positions(peer.latest_joints())
-    key = getattr(peer.keys, key_name)
+    key = peer.keys.command(key_name, peer.master)
     if key_name == "action":
         reply = peer.ask_raw(data, timeout=1.0)
         assert reply is not None and not reply.ok and reply.reason.startswith("rejected:")
@@ -69,10 +69,11 @@ def test_bad_payloads_are_rejected_and_nothing_moves(armed_robot, data, key_name
 def test_rejections_were_counted_per_key_and_the_robot_still_answers(armed_robot):
     sim, peer = armed_robot
     n = len(peer.joints)
-    peer.put(peer.keys.jog, b"\x00\x01")
+    jog = peer.keys.command("jog", peer.master)
+    peer.put(jog, b"\x00\x01")
     peer.wait(lambda: len(peer.joints) > n + 20, 2, "telemetry still flowing")
-    peer.wait(lambda: peer.latest_status().rejected.get(peer.keys.jog, 0) >= 1, 2, "jog rejections counted")
+    peer.wait(lambda: peer.latest_status().rejected.get(jog, 0) >= 1, 2, "jog rejections counted")
     rejected = peer.latest_status().rejected
-    assert set(rejected) <= {peer.keys.jog, peer.keys.move, peer.keys.heartbeat, peer.keys.action}
+    assert set(rejected) <= {peer.keys.command(name, peer.master) for name in p.COMMANDS}
     assert peer.latest_status().state == "READY"
     assert peer.action(p.ActionName.DISABLE).ok

@@ -33,19 +33,19 @@ class Rig:
         self.c.submit(self.t, msg, self.replies.append if isinstance(msg, p.Action) else None)
 
     def action(self, name: ActionName, master=None) -> p.ActionReply:
-        self.send(p.Action(v=1, header=self.header(master, 1000.0), action=name.value))
+        self.send(p.Action(v=p.PROTOCOL_VERSION, header=self.header(master, 1000.0), action=name.value))
         self.run(DT)
         return self.replies[-1]
 
     def jog(self, master=None, **vel):
-        self.send(p.Jog(v=1, header=self.header(master), velocity=vel))
+        self.send(p.Jog(v=p.PROTOCOL_VERSION, header=self.header(master), velocity=vel))
 
     def run(self, seconds: float, jog: dict | None = None):
         end = self.t + seconds
         n = 0
         while self.t < end - 1e-12:
             if self.heartbeats and n % 20 == 0:
-                self.send(p.Heartbeat(v=1, header=self.header()))
+                self.send(p.Heartbeat(v=p.PROTOCOL_VERSION, header=self.header()))
             if jog is not None and n % 20 == 0:
                 self.jog(**jog)
             self.c.tick(self.t)
@@ -133,8 +133,8 @@ def test_only_the_holder_moves_the_robot():
 
 def test_stale_sequence_numbers_are_dropped():
     r = Rig().ready()
-    new = p.Jog(v=1, header=r.header(), velocity={})
-    old = p.Jog(v=1, header=p.Header("m1", 1, new.header.seq - 1, 0.0, 150.0), velocity={"axial": 10.0})
+    new = p.Jog(v=p.PROTOCOL_VERSION, header=r.header(), velocity={})
+    old = p.Jog(v=p.PROTOCOL_VERSION, header=p.Header("m1", 1, new.header.seq - 1, 0.0, 150.0), velocity={"axial": 10.0})
     r.send(new)
     r.send(old)
     r.run(0.5)
@@ -159,7 +159,7 @@ def test_random_command_sequences_never_exceed_a_limit(seq):
             r.jog(**{axis: x * CFG.axes[axis].max_speed})
         elif kind == "move":
             a = CFG.axes[axis]
-            r.send(p.MoveTo(v=1, header=r.header(validity_ms=10_000.0), target={axis: a.min + x * (a.max - a.min)}))
+            r.send(p.MoveTo(v=p.PROTOCOL_VERSION, header=r.header(validity_ms=10_000.0), target={axis: a.min + x * (a.max - a.min)}, speed=1.0))
         elif kind == "action":
             r.action(axis)
         end = r.t + (x * 3.0 if kind == "wait" else 0.2)
@@ -176,7 +176,7 @@ def test_jogging_into_a_limit_stops_at_it(axis, direction):
     r = Rig().ready()
     lim = CFG.axes[axis]
     target = lim.max if direction > 0 else lim.min
-    r.send(p.MoveTo(v=1, header=r.header(validity_ms=10_000.0), target={axis: target - direction * 2.0}))
+    r.send(p.MoveTo(v=p.PROTOCOL_VERSION, header=r.header(validity_ms=10_000.0), target={axis: target - direction * 2.0}, speed=1.0))
     r.run(abs(target) / lim.max_speed * 0.6 + 30.0 if axis == "axial" else 12.0)
     r.run(1.0, jog={axis: direction * lim.max_speed})
     assert r.c.axes[axis].cmd_pos == pytest.approx(target)

@@ -25,7 +25,7 @@ def sensor(name="tip", state="ok", position=(1.0, 2.0, 3.0), orientation=(1.0, 0
 
 
 def sample(seq=1, stamp=100.0, sensors=None):
-    return p.EmSample(v=1, seq=seq, stamp=stamp, sensors=[sensor()] if sensors is None else sensors)
+    return p.EmSample(v=p.PROTOCOL_VERSION, seq=seq, stamp=stamp, sensors=[sensor()] if sensors is None else sensors)
 
 
 # -- the wire ---------------------------------------------------------------------------------------
@@ -35,7 +35,7 @@ def test_em_messages_round_trip_and_nan_is_kept_for_a_sensor_without_pose():
     back = p.decode(p.EmSample, p.encode(s))
     assert back.sensors[0] == s.sensors[0] and back.sensors[1].state == "missing"
     assert all(math.isnan(x) for x in back.sensors[1].position + back.sensors[1].orientation)
-    truth = p.EmTruth(v=1, seq=1, stamp=1.0, rotation=[1.0, 0, 0, 0], translation=[1.0, 2, 3],
+    truth = p.EmTruth(v=p.PROTOCOL_VERSION, seq=1, stamp=1.0, rotation=[1.0, 0, 0, 0], translation=[1.0, 2, 3],
                       tip_position=[0.0, 0, 100], tip_direction=[0.0, 0, 1], tip_up=[0.0, 1, 0])
     assert p.decode(p.EmTruth, p.encode(truth)) == truth
     assert p.Keys("r1").em == "tbr/r1/state/em" and p.Keys("r1").sim_em_truth == "tbr/r1/sim/em_truth"
@@ -51,7 +51,7 @@ def test_em_messages_round_trip_and_nan_is_kept_for_a_sensor_without_pose():
     (sample(sensors=[sensor(name="")]), "empty"),
     (sample(seq=-1), "frame number"),
     (sample(stamp=math.inf), "EM stamp"),
-    (p.EmTruth(v=1, seq=1, stamp=1.0, rotation=[1.0, 0, 0, 0], translation=[1.0, 2], tip_position=[0.0, 0, 1],
+    (p.EmTruth(v=p.PROTOCOL_VERSION, seq=1, stamp=1.0, rotation=[1.0, 0, 0, 0], translation=[1.0, 2], tip_position=[0.0, 0, 1],
                tip_direction=[0.0, 0, 1], tip_up=[0.0, 1, 0]), "translation needs 3"),
 ])
 def test_bad_em_messages_are_rejected_with_a_reason(msg, fragment):

@@ -44,25 +44,26 @@ def sample(topic: str, i: int):
     axes = [p.AxisState(a, i * 0.5, i * 0.5 - 0.01, 1.5, False, i == 0) for a in p.AXES]
     info_axes = [p.AxisInfo(a, "mm", 0.0, 600.0, 50.0, 200.0, 0.001, 0.0) for a in p.AXES]
     return {
-        "/cmd/jog": lambda: p.Jog(v=1, header=header(i), velocity={"axial": 1.0 + i}),
-        "/cmd/move": lambda: p.MoveTo(v=1, header=header(i), target={"bend": 5.0 * i}, speed=0.5),
-        "/cmd/heartbeat": lambda: p.Heartbeat(v=1, header=header(i)),
-        "/cmd/action": lambda: p.Action(v=1, header=header(i), action="enable"),
-        "/cmd/action/reply": lambda: p.ActionReply(v=1, action="enable", ok=i % 2 == 0, reason="", state="READY"),
-        "/state/joints": lambda: p.JointState(v=1, seq=i, stamp=1.7e9 + i * 0.005, axes=axes, echo_master="m1",
+        "/cmd/jog": lambda: p.Jog(v=p.PROTOCOL_VERSION, header=header(i), velocity={"axial": 1.0 + i}),
+        "/cmd/move": lambda: p.MoveTo(v=p.PROTOCOL_VERSION, header=header(i), target={"bend": 5.0 * i}, speed=0.5),
+        "/cmd/heartbeat": lambda: p.Heartbeat(v=p.PROTOCOL_VERSION, header=header(i)),
+        "/cmd/estop": lambda: p.EStop(v=p.PROTOCOL_VERSION, header=header(i)),
+        "/cmd/action": lambda: p.Action(v=p.PROTOCOL_VERSION, header=header(i), action="enable"),
+        "/cmd/action/reply": lambda: p.ActionReply(v=p.PROTOCOL_VERSION, action="enable", ok=i % 2 == 0, reason="", state="READY"),
+        "/state/joints": lambda: p.JointState(v=p.PROTOCOL_VERSION, seq=i, stamp=1.7e9 + i * 0.005, axes=axes, echo_master="m1",
                                               echo_seq=i - 1, coil_turns=0.1 * i),
-        "/state/status": lambda: p.Status(v=1, seq=i, stamp=1.7e9 + i, state="FAULT", homed=True, holder="m1",
+        "/state/status": lambda: p.Status(v=p.PROTOCOL_VERSION, seq=i, stamp=1.7e9 + i, state="FAULT", homed=True, holder="m1",
                                           reason="drive fault", faults=[p.Fault("E42", "overcurrent", "bend")],
                                           last_refusal=p.Refusal("m1", i, "not homed") if i % 2 else None,
                                           rejected={"cmd/jog": i}, loop_period_p99_us=1100.0),
-        "/state/tip": lambda: p.TipState(v=1, seq=i, stamp=1.7e9 + i * 0.02, position=[1.0, 2.0, 3.0 + i],
+        "/state/tip": lambda: p.TipState(v=p.PROTOCOL_VERSION, seq=i, stamp=1.7e9 + i * 0.02, position=[1.0, 2.0, 3.0 + i],
                                          direction=[0.0, 0.0, 1.0], bend=10.0, contact_force=[0.0, 0.01, 0.0],
                                          force=0.01, deflection=0.2, solve_ms=4.5, shape=[[0.0, 0.0, 0.0]] * 3),
-        "/state/camera": lambda: p.CameraFrame(v=1, seq=i, stamp=1.7e9 + i / 30 + 0.123456789, width=4, height=4,
+        "/state/camera": lambda: p.CameraFrame(v=p.PROTOCOL_VERSION, seq=i, stamp=1.7e9 + i / 30 + 0.123456789, width=4, height=4,
                                                jpeg=bytes(range(256)) * (i + 1)),
-        "/state/em": lambda: p.EmSample(v=1, seq=i, stamp=1.7e9 + i * 0.025, sensors=[
+        "/state/em": lambda: p.EmSample(v=p.PROTOCOL_VERSION, seq=i, stamp=1.7e9 + i * 0.025, sensors=[
             p.EmSensor("tip", "ok", [10.0, -20.0, 300.0 + i], [0.6, 0.0, 0.8, 0.0])]),
-        "/info": lambda: p.RobotInfo(v=1, robot_id="r1", software="sim 0.1", axes=info_axes, telemetry_hz=200.0,
+        "/info": lambda: p.RobotInfo(v=p.PROTOCOL_VERSION, robot_id="r1", software="sim 0.1", axes=info_axes, telemetry_hz=200.0,
                                      watchdog_ms=100.0, max_validity_ms=150.0, coil_turns_at_max=6.5,
                                      capabilities=["jog"]),
         "/console/event": lambda: OperatorEvent("command", "JogPress", {"axis": "axial", "direction": 1}),
@@ -115,7 +116,7 @@ def test_camera_is_a_foxglove_compressed_image(tmp_path):
 
 def test_an_em_sensor_without_pose_records_its_nan_as_schema_valid_null(tmp_path):
     nan = float("nan")
-    msg = p.EmSample(v=1, seq=3, stamp=1.7e9, sensors=[p.EmSensor("tip", "out_of_volume", [nan] * 3, [nan] * 4)])
+    msg = p.EmSample(v=p.PROTOCOL_VERSION, seq=3, stamp=1.7e9, sensors=[p.EmSensor("tip", "out_of_volume", [nan] * 3, [nan] * 4)])
     rec = Recorder(tmp_path / "em.mcap", {"software": "test"})
     rec.record("/state/em", msg)
     rec.close()
@@ -135,7 +136,7 @@ from console.recorder import Recorder
 rec = Recorder(sys.argv[1], {"software": "killed"})
 i = 0
 while True:
-    rec.record("/state/joints", p.JointState(v=1, seq=i, stamp=time.time(), axes=[], echo_master="",
+    rec.record("/state/joints", p.JointState(v=p.PROTOCOL_VERSION, seq=i, stamp=time.time(), axes=[], echo_master="",
                                             echo_seq=-1, coil_turns=0.0), 200)
     i += 1
     if i % 100 == 0:

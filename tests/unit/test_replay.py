@@ -198,8 +198,8 @@ def test_nothing_is_sent_and_every_command_is_refused_with_the_reason(recording)
         assert m._ticker is None, "no heartbeat ticker"
         assert link.refused == 0, "nothing even tried to go out"
         got = []
-        link.request(m.keys.action, b"", 1.0, lambda payload, err: got.append((payload, err)))
-        link.publish(m.keys.jog, b"x")
+        link.request(m.keys.command("action", m.master_id), b"", 1.0, lambda payload, err: got.append((payload, err)))
+        link.publish(m.keys.command("jog", m.master_id), b"x")
         wait_for(m, lambda: got, 2, "the refusal")
         assert got == [(None, NO_ROBOT)] and link.refused == 2
     finally:
@@ -294,8 +294,8 @@ def test_nan_poses_recorded_as_null_replay_as_nan(tmp_path):
     rec = Recorder(tmp_path / "em.mcap", {"robot_id": "r1"}, clock=iter(range(10**9, 10**10, 10**8)).__next__)
     for i, state in enumerate(("ok", "missing", "ok")):
         pose = ([1.0 * i, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0]) if state == "ok" else ([nan] * 3, [nan] * 4)
-        rec.record("/state/em", p.EmSample(v=1, seq=i, stamp=10.0 + i, sensors=[p.EmSensor("tip", state, *pose)]))
-    rec.record("/state/status", p.Status(v=1, seq=1, stamp=12.5, state="READY", homed=True, holder="", reason="",
+        rec.record("/state/em", p.EmSample(v=p.PROTOCOL_VERSION, seq=i, stamp=10.0 + i, sensors=[p.EmSensor("tip", state, *pose)]))
+    rec.record("/state/status", p.Status(v=p.PROTOCOL_VERSION, seq=1, stamp=12.5, state="READY", homed=True, holder="", reason="",
                                          faults=[], last_refusal=None, rejected={}, loop_period_p99_us=nan))
     rec.close()
     link, _ = open_replay(rec.path)

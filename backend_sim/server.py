@@ -25,6 +25,7 @@ from backend_sim.controller import Controller
 from backend_sim.em_tracker import EmTracker
 from backend_sim.tip import TipModel
 from console import protocol as p
+from console.priority import raise_priority
 from console.zenoh_config import session_config
 
 log = logging.getLogger("backend_sim.server")
@@ -398,6 +399,10 @@ def _watch_parent(server: SimServer) -> None:
 
 
 def serve(cfg: SimConfig, exit_with_parent: bool = False) -> int:
+    # Before any thread exists (they inherit it): the robot's loop and watchdog keep their time on a busy
+    # machine, as an embedded controller would; its model workers drop to nice 10 below it.
+    raised, how = raise_priority()
+    (log.info if raised else log.warning)("simulator priority: %s", how)
     server = SimServer(cfg)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())

@@ -15,6 +15,7 @@ from typing import Callable
 
 import zenoh
 
+from console.heartbeat import Heartbeats, HeartbeatSpec
 from console.zenoh_config import session_config
 
 log = logging.getLogger(__name__)
@@ -46,6 +47,17 @@ class Link(abc.ABC):
         """Report tokens matching `key` appearing and disappearing (current ones included)."""
 
     @abc.abstractmethod
+    def urgent_publisher(self, key: str) -> Callable[[bytes], None]:
+        """A publisher of its own for `key`, declared now, at the highest priority, never dropping:
+        the e-stop's path, which waits behind nothing."""
+
+    @abc.abstractmethod
+    def start_heartbeats(self, key: str, master: str, epoch: int, hz: float, validity_ms: float,
+                         stall_ms: float) -> Heartbeats | None:
+        """Heartbeats on `key` from a keeper process of their own (console.heartbeat), or None when
+        this link sends nothing."""
+
+    @abc.abstractmethod
     def close(self) -> None: ...
 
 
@@ -55,7 +67,8 @@ class ZenohLink(Link):
 
     def __init__(self, connect: str, *more: str):
         self.endpoint = connect
-        self._session = zenoh.open(session_config(connect=[connect, *more]))
+        self._endpoints = (connect, *more)
+        self._session = zenoh.open(session_config(connect=list(self._endpoints)))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list = []
         self._lock = threading.Lock()
@@ -70,6 +83,20 @@ class ZenohLink(Link):
             if pub is None:
                 pub = self._publishers[key] = self._session.declare_publisher(key, express=True)
             pub.put(payload)
+
+    def urgent_publisher(self, key: str) -> Callable[[bytes], None]:
+        pub = self._session.declare_publisher(key, express=True, priority=zenoh.Priority.REAL_TIME,
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        self._publishers[key] = pub  # undeclared at close
+
+        def put(payload: bytes) -> None:
+            if not self._closed:
+                pub.put(payload)
+        return put
+
+    def start_heartbeats(self, key: str, master: str, epoch: int, hz: float, validity_ms: float,
+                         stall_ms: float) -> Heartbeats:
+        return Heartbeats(HeartbeatSpec(self._endpoints, key, master, epoch, hz, validity_ms, stall_ms))
 
     def subscribe(self, key: str, callback: DataCallback) -> None:
         def on_sample(sample: zenoh.Sample) -> None:

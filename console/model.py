@@ -1,10 +1,12 @@
 """The console model: what the operator sees of the robot, and what the operator may ask of it.
 
 Thread model: link callbacks decode and append to `_inbox`; `poll()` runs on the GUI thread,
-drains it, updates state and emits `changed`. A ticker thread sends heartbeats and refreshes held
-jogs at `heartbeat_hz`, but only while the GUI thread keeps polling: a frozen console goes silent
-and the slave's watchdog stops the robot. While a recording runs, every message in and out and every
-operator command is handed to its recorder where it passes (a queue append that never blocks).
+drains it, updates state and emits `changed`. The heartbeat comes from a keeper process of its own
+(console.heartbeat) that beats only while `poll()` keeps running; a ticker thread refreshes held jogs,
+each valid for no longer than the jog validity after the GUI thread's last poll. So a frozen console
+goes silent, its jogs expire, and the slave's watchdog stops the robot. The e-stop has a path of its
+own (console.estop). While a recording runs, every message in and out and every operator command is
+handed to its recorder where it passes (a queue append that never blocks).
 """
 
 from __future__ import annotations
@@ -28,18 +30,23 @@ from console import protocol as p
 from console.airway import Airway
 from console.config import ConsoleConfig
 from console.em import EmTrack
+from console.estop import EStopPath
 from console.events import Signal
+from console.heartbeat import Heartbeats
 from console.history import JointHistory
 from console.link import Link
 from console.recorder import OperatorEvent, Recorder, topic_of
 from console.navigation import Navigation
+from console.priority import raise_priority
 from console.registration import Registration, RegistrationError
 from console.video import VideoFeed
 
 log = logging.getLogger(__name__)
 
 _MOTION_STATES = (p.State.READY.value, p.State.MOVING.value)
+_STOP_STATES = (p.State.PROTECTIVE_STOP.value, p.State.FAULT.value, p.State.ESTOP.value)
 _LATENCY_WINDOW = 100
+CONSOLE_NICE = -5  # above the machine's other work, below the heartbeat keeper and the robot (-10)
 LANDMARK_WINDOW_S = 0.5  # a landmark is the EM tip position averaged over this long
 LANDMARK_MAX_SPREAD_MM = 1.5  # the tip moved more than this (RMS) meanwhile: not held still, refused
 
@@ -80,8 +87,9 @@ class ConsoleModel:
         self._navigation_due = False
         self.last_telemetry = -1e9
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
-        # Intervals between the heartbeats sent (ms); the slave stops the robot past its watchdog (100 ms).
-        self.heartbeat_intervals_ms: deque[float] = deque(maxlen=3000)  # the last minute
+        self.heartbeats: Heartbeats | None = None  # the heartbeat keeper process (a live link only)
+        self.heartbeat_heard = False  # the slave echoed one of our heartbeats since it appeared
+        self._estop: EStopPath | None = None
         self.rejected_incoming = 0
         self.telemetry_count = 0  # joint-state samples received
         self.speed_preset = "normal" if "normal" in cfg.speed_presets else next(iter(cfg.speed_presets))
@@ -96,15 +104,16 @@ class ConsoleModel:
         self._inbox: deque = deque()
         self._lock = threading.Lock()  # _sent and _held are shared with the ticker thread
         self._send_lock = threading.Lock()  # sequence numbers leave in the order they are given
-        self._seq = 0
+        self._seq = 0  # even: this process's commands (the heartbeat keeper's are odd)
         self._sent: OrderedDict[int, float] = OrderedDict()
         self._held: dict[tuple[str, int], None] = {}
         self._program: dict[str, float] = {}  # a program's jog (c.JogVelocity), valid until _program_until
         self._program_until = 0.0
         self.last_jog: p.Jog | None = None  # the newest jog sent (what a program's command became on the wire)
-        self._last_poll = clock()
+        self._last_poll = time.monotonic()  # the GUI thread's last poll (the real clock: threads compare it)
         self._stalled = False
         self._asked_control = False
+        self._last_echo = -1
         self._last_refusal_seen: p.Refusal | None = None
         self._stop = threading.Event()
         self._ticker: threading.Thread | None = None
@@ -113,7 +122,7 @@ class ConsoleModel:
     def start(self) -> None:
         k = self.keys
         on_joints = self._hand_on("joints", p.JointState, k.joints, k.joints)
-        on_status = self._hand_on("status", p.Status, k.status, k.status)
+        on_status = self._hand_on("status", p.Status, k.status, k.status, then=self._saw_status)
         on_tip = self._hand_on("tip", p.TipState, k.tip, k.tip)
         on_em = self._hand_on("em", p.EmSample, k.em, k.em)
         self.link.subscribe(k.joints, lambda key, payload: on_joints(payload))
@@ -125,6 +134,13 @@ class ConsoleModel:
         if self.link.read_only:  # a replay: no robot to announce ourselves to, no heartbeats
             return
         self.link.declare_token(k.master_alive(self.master_id))
+        # The GUI thread's polls keep the heartbeat going: on a busy machine they come first.
+        raised, how = raise_priority(CONSOLE_NICE)
+        (log.info if raised else log.warning)("console priority: %s", how)
+        self._estop = EStopPath(self.link.urgent_publisher(k.command("estop", self.master_id)), self._estop_payload)
+        self.heartbeats = self.link.start_heartbeats(
+            k.command("heartbeat", self.master_id), self.master_id, self.epoch, self.cfg.heartbeat_hz,
+            self.cfg.jog_validity_ms, self.cfg.gui_stall_ms)
         self._ticker = threading.Thread(target=self._tick_loop, name="console-ticker", daemon=True)
         self._ticker.start()
 
@@ -132,14 +148,18 @@ class ConsoleModel:
         self._stop.set()
         if self._ticker:
             self._ticker.join(timeout=1.0)
+        if self.heartbeats is not None:
+            self.heartbeats.close()
+        if self._estop is not None:
+            self._estop.close()
         self.link.close()
         self.video.close()
         self.stop_recording()
 
     # -- link callbacks (link threads): decode, timestamp and hand on -----------------------------
-    def _hand_on(self, tag: str, kind: type, what: str, key: str = ""):
+    def _hand_on(self, tag: str, kind: type, what: str, key: str = "", then=None):
         """A callback (payload, error) that decodes `kind` into the inbox as `tag`, or files why not;
-        with `key`, a good message is also recorded on that key's topic."""
+        with `key`, a good message is also recorded on that key's topic; `then(msg)` sees it first."""
         topic = topic_of(key, self.cfg.robot_id) if key else ""
 
         def callback(payload: bytes | None, error: str = "") -> None:
@@ -151,6 +171,8 @@ class ConsoleModel:
             except p.ProtocolError as exc:
                 self._inbox.append(("bad", self._clock(), f"{what}: {exc}"))
                 return
+            if then is not None:
+                then(msg)
             self._inbox.append((tag, self._clock(), msg))
             if topic:
                 self._record(topic, msg, len(payload))
@@ -165,14 +187,19 @@ class ConsoleModel:
         self.video.offer(frame)
         self._record("/state/camera", frame, len(payload))
 
+    def _saw_status(self, st: p.Status) -> None:
+        if st.state == p.State.ESTOP.value and self._estop is not None:
+            self._estop.confirm()  # here, not at the next poll: the repeats stop at once
+
     def _on_slave_alive(self, key: str, alive: bool) -> None:
         self._inbox.append(("slave_alive", self._clock(), alive))
 
     # -- GUI thread ----------------------------------------------------------------------------
     def poll(self) -> None:
         """Drain what the link delivered; emit `changed`. Call it often (e.g. 60 Hz) on one thread."""
-        now = self._clock()
-        self._last_poll = now
+        self._last_poll = time.monotonic()
+        if self.heartbeats is not None:
+            self.heartbeats.gui_alive()
         was_connected = self.connected
         dirty = False
         while self._inbox:
@@ -189,6 +216,7 @@ class ConsoleModel:
                 self._navigation_due = True
             elif kind == "slave_alive":
                 self.slave_alive = item
+                self.heartbeat_heard = False
                 if item:
                     self._asked_control = False
                     self.link.request(self.keys.info, None, self.cfg.request_timeout_s,
@@ -225,6 +253,10 @@ class ConsoleModel:
             dirty = True
             if self.recorder.state == "error":
                 self.notice.emit(f"Recording: {self.recorder.message}", "error")
+        if self._estop is not None and self._estop.unconfirmed:
+            self._estop.unconfirmed = False
+            self.notice.emit(f"E-STOP NOT CONFIRMED: the robot's status did not show ESTOP within "
+                             f"{self._estop.give_up_s:.0f} s", "error")
         self._maybe_take_control()
         if (self._held or self._program) and not self.permission("jog"):
             with self._lock:
@@ -241,12 +273,21 @@ class ConsoleModel:
         self.axes = {a.name: a for a in js.axes}
         self.last_telemetry = arrival
         if js.echo_master == self.master_id:
-            with self._lock:
-                sent = self._sent.pop(js.echo_seq, None)
-            if sent is not None:
-                self.latency_ms.append((arrival - sent) * 1e3)
+            if js.echo_seq % 2:  # one of the keeper's heartbeats: the slave hears this console
+                self.heartbeat_heard = True
+                sent = self.heartbeats.sent_at(js.echo_seq) if self.heartbeats is not None else None
+                if sent is not None and js.echo_seq != self._last_echo:
+                    self.latency_ms.append((arrival - sent) * 1e3)
+            else:
+                with self._lock:
+                    sent = self._sent.pop(js.echo_seq, None)
+                if sent is not None:
+                    self.latency_ms.append((arrival - sent) * 1e3)
+            self._last_echo = js.echo_seq
 
     def _take_status(self, st: p.Status) -> None:
+        if self.status is None or st.state != self.status.state:
+            (log.warning if st.state in _STOP_STATES else log.info)("robot %s: %s", st.state, st.reason)
         self.status = st
         r = st.last_refusal
         if r is not None and r.master == self.master_id and r != self._last_refusal_seen:
@@ -255,7 +296,8 @@ class ConsoleModel:
 
     def _maybe_take_control(self) -> None:
         """Once per connection: ask for control if nobody holds it (config take_control_on_connect)."""
-        if self._asked_control or not self.connected or self.status is None or self.link.read_only:
+        if (self._asked_control or not self.connected or self.status is None or self.link.read_only
+                or not self.heartbeat_heard):  # asked for before the slave hears us, it would stop at once
             return
         self._asked_control = True
         if self.cfg.take_control_on_connect and self.status.holder == "":
@@ -320,6 +362,8 @@ class ConsoleModel:
                 return Permission(False, f"{s.replace('_', ' ').lower()}: {st.reason}")
             return Permission(st.homed, "home the robot first")
         if what == p.ActionName.ENABLE.value:
+            if not self.heartbeat_heard:
+                return Permission(False, "the robot does not hear this console's heartbeat")
             return Permission(s in ("DISABLED", "PROTECTIVE_STOP"), f"already {s}")
         if what == p.ActionName.DISABLE.value:
             return Permission(s in ("READY", "MOVING", "HOMING", "PROTECTIVE_STOP"), f"not enabled ({s})")
@@ -369,8 +413,9 @@ class ConsoleModel:
         elif isinstance(cmd, c.PickTarget):
             self._pick_target(cmd)
         elif isinstance(cmd, c.RequestAction):
-            if cmd.action is p.ActionName.ESTOP and not self.slave_alive:
-                self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
+            if cmd.action is p.ActionName.ESTOP:
+                self._send_estop()
+                return
             perm = self.permission(cmd.action.value)
             if not perm:
                 self.notice.emit(f"{cmd.action.value}: {perm.reason}", "warning")
@@ -518,7 +563,7 @@ class ConsoleModel:
     def _header(self, validity_ms: float, remember: bool = False) -> p.Header:
         """The next header. Call with _send_lock held when the message is published right after."""
         with self._lock:
-            self._seq += 1
+            self._seq += 2
             if remember:
                 self._sent[self._seq] = self._clock()
                 while len(self._sent) > 512:
@@ -552,10 +597,33 @@ class ConsoleModel:
     def _send_jog(self) -> None:
         if not self.slave_alive:
             return
+        # A jog acts for no longer than the jog validity after the GUI thread's last poll: a frozen GUI
+        # cannot keep an axis moving. Sent from the GUI thread itself, that is the full validity.
+        validity = self.cfg.jog_validity_ms - 1e3 * (time.monotonic() - self._last_poll)
+        if validity < 1.0:
+            return
         # The velocities are read under the send lock, so the newest held set leaves last.
         self.last_jog = self._publish("jog", lambda: p.Jog(
-            v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True),
+            v=p.PROTOCOL_VERSION, header=self._header(min(validity, self.cfg.jog_validity_ms), remember=True),
             velocity=self.jog_velocities()))
+
+    def _send_estop(self) -> None:
+        """Out now on its own path and repeated until the status shows it; said when it cannot go."""
+        if self._estop is None:
+            perm = self.permission(p.ActionName.ESTOP.value)
+            self.notice.emit(f"estop: {perm.reason or 'no link'}", "error")
+            return
+        log.warning("E-STOP")
+        self._estop.trigger()
+        if not self.slave_alive:
+            self.notice.emit("E-STOP NOT DELIVERED: no connection to the robot", "error")
+        self.changed.emit()
+
+    def _estop_payload(self) -> bytes:
+        msg = p.EStop(v=p.PROTOCOL_VERSION, header=self._header(1000.0))
+        payload = p.encode(msg)
+        self._record("/cmd/estop", msg, len(payload))
+        return payload
 
     def _send_action(self, action: p.ActionName) -> None:
         msg = p.Action(v=p.PROTOCOL_VERSION, header=self._header(1000.0), action=action.value)
@@ -622,30 +690,26 @@ class ConsoleModel:
     def _record_event(self, kind: str, name: str, args: dict | None = None, text: str = "") -> None:
         self._record("/console/event", OperatorEvent(kind, name, args or {}, text))
 
+    def heartbeat_intervals_ms(self, last: int = 3000) -> list[float]:
+        """The intervals between the heartbeats sent (ms), the last minute by default; the slave stops
+        the robot past its watchdog (100 ms)."""
+        return self.heartbeats.intervals_ms(last) if self.heartbeats is not None else []
+
     def _tick_loop(self) -> None:
+        """Refresh held jogs at heartbeat_hz; say when the GUI thread stalls and the heartbeats stop."""
         period = 1.0 / self.cfg.heartbeat_hz
-        next_t = self._clock()
-        last_beat = None
-        while not self._stop.wait(max(0.0, next_t - self._clock())):
+        next_t = time.monotonic()
+        while not self._stop.wait(max(0.0, next_t - time.monotonic())):
             next_t += period
-            if self._clock() - next_t > 1.0:
-                next_t = self._clock()
-            stalled = self._clock() - self._last_poll > self.cfg.gui_stall_ms * 1e-3
+            if time.monotonic() - next_t > 1.0:
+                next_t = time.monotonic()
+            stalled = self.heartbeats is not None and self.heartbeats.stalled
             if stalled != self._stalled:
                 self._stalled = stalled
                 if self.slave_alive:  # else there were no heartbeats to stop (e.g. the window is being built)
                     (log.warning if stalled else log.info)("GUI thread %s: heartbeats %s",
                                                            "stalled" if stalled else "responsive",
                                                            "stopped" if stalled else "resumed")
-            if stalled or not self.slave_alive:
-                last_beat = None
-                continue
-            self._publish("heartbeat", lambda: p.Heartbeat(
-                v=p.PROTOCOL_VERSION, header=self._header(self.cfg.jog_validity_ms, remember=True)))
-            now = self._clock()
-            if last_beat is not None:
-                self.heartbeat_intervals_ms.append((now - last_beat) * 1e3)
-            last_beat = now
             with self._lock:
                 holding = bool(self._held)
             if holding:

@@ -399,6 +399,12 @@ class ReplayLink(Link):
         self.refused += 1
         self._call(lambda: callback(None, NO_ROBOT))
 
+    def urgent_publisher(self, key: str) -> Callable[[bytes], None]:
+        return lambda payload: self.publish(key, payload)
+
+    def start_heartbeats(self, *args) -> None:
+        return None  # no robot to beat for
+
     def declare_token(self, key: str) -> None:
         """Nothing is announced: no robot will see this console."""
 

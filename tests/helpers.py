@@ -42,9 +42,11 @@ class SimProcess:
             stop_simulator(self.proc)
 
 
-def make_model(sim: SimProcess, **overrides) -> ConsoleModel:
+def make_model(sim: SimProcess, also_connect: tuple[str, ...] = (), **overrides) -> ConsoleModel:
+    """A started console model on the simulator (and on `also_connect`: zenoh peers do not relay, so a
+    test's own peer that must reach the console listens there)."""
     cfg = ConsoleConfig.load(robot_id=sim.robot_id, connect=sim.endpoint, **overrides)
-    model = ConsoleModel(cfg, ZenohLink(sim.endpoint))
+    model = ConsoleModel(cfg, ZenohLink(sim.endpoint, *also_connect))
     model.start()
     return model
 
@@ -60,7 +62,7 @@ def wait_for(model: ConsoleModel | tuple | None, cond: Callable[[], bool], timeo
         if cond():
             return time.monotonic() - t0
         if time.monotonic() - t0 > timeout:
-            states = ", ".join(m.state for m in models) or "?"
+            states = ", ".join(f"{m.state}: {m.status.reason}" if m.status else m.state for m in models) or "?"
             raise AssertionError(f"timed out after {timeout} s waiting for {what} (state {states})")
         time.sleep(0.005)
 
@@ -71,11 +73,11 @@ def run_for(model: ConsoleModel | tuple, seconds: float) -> None:
     wait_for(model, lambda: time.monotonic() >= end, seconds + 1.0)
 
 
-def ready_model(sim: SimProcess, **overrides) -> ConsoleModel:
+def ready_model(sim: SimProcess, also_connect: tuple[str, ...] = (), **overrides) -> ConsoleModel:
     """A console holding control of an enabled, homed robot."""
     from console import commands as c
 
-    model = make_model(sim, **overrides)
+    model = make_model(sim, also_connect, **overrides)
     wait_for(model, lambda: model.has_control, 10, "control")
     model.submit(c.RequestAction(p.ActionName.ENABLE))
     wait_for(model, lambda: model.state == "READY", 5, "READY")

@@ -189,17 +189,17 @@ def _camera_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
             raise RuntimeError("no camera frame reached the screen")
         view, video = win.camera_view, model.video
         view.latency_ms.clear(), view.paint_ms.clear(), video.decode_ms.clear()
-        model.heartbeat_intervals_ms.clear()
+        beats_before = model.heartbeats.beats
         received, dropped = video.received, video.dropped
         pump(int(seconds * 1000))
 
         def ms(samples) -> dict:
             return _stats([v / 1e3 for v in samples])
-        beats = list(model.heartbeat_intervals_ms)
+        beats = model.heartbeat_intervals_ms(model.heartbeats.beats - beats_before)
         return {"camera_to_screen": {**ms(view.latency_ms), "frames_received": video.received - received,
                                      "dropped_before_decode": video.dropped - dropped, "seconds": seconds},
                 "camera_decode": ms(video.decode_ms), "camera_view_paint": ms(view.paint_ms),
-                # the console's ticker thread beside the video, against its period and the slave's watchdog
+                # the console's heartbeat keeper beside the video, against its period and the slave's watchdog
                 "heartbeat_interval": {**ms(beats), "nominal_ms": round(1000.0 / model.cfg.heartbeat_hz, 2),
                                        "slave_watchdog_ms": model.info.watchdog_ms if model.info else None}}
     finally:

@@ -8,9 +8,12 @@ import time
 
 import psutil
 import pytest
+import zenoh
 
 from console import commands as c
 from console import protocol as p
+from console.simproc import free_port
+from console.zenoh_config import session_config
 from tests.helpers import RawPeer, SimProcess, make_model, ready_model, run_for, wait_for
 
 pytestmark = pytest.mark.system
@@ -69,6 +72,54 @@ def test_estop_latches_and_reset_clears(sim):
         m.submit(c.RequestAction(p.ActionName.ENABLE))
         wait_for(m, lambda: m.state == "READY", 2, "READY")
     finally:
+        m.close()
+
+
+def test_the_estop_waits_behind_no_pending_request(sim):
+    """The console's link has requests pending on a responder that never answers (both request threads
+    busy for their 1 s timeout, a third queued), and the operator touches E-STOP."""
+    tap = f"tcp/127.0.0.1:{free_port()}"
+    staller = zenoh.open(session_config(listen=[tap]))  # the console connects to it as well
+    unanswered = []  # a query kept and never replied to: the asker waits for its timeout
+    slow = f"{p.Keys(sim.robot_id).prefix}/slow"
+    hang = staller.declare_queryable(slow, unanswered.append)
+    m = ready_model(sim, (tap,), master_id="holder")
+    try:
+        m.submit(c.JogPress("axial", 1))
+        wait_for(m, lambda: m.state == "MOVING", 3, "moving")
+        for _ in range(3):
+            m.link.request(slow, None, m.cfg.request_timeout_s, lambda payload, error: None)
+        m.submit(c.RequestAction(p.ActionName.ESTOP))
+        seen = wait_for(m, lambda: m.state == "ESTOP", 2, "ESTOP")
+        assert seen < 0.9, f"ESTOP shown {seen:.2f} s after the touch: behind the pending requests"
+        wait_for(m, lambda: not m._estop.pending, 2, "the repeats stopped once the status showed it")
+        sent = m._estop.sent
+        run_for(m, 0.2)
+        assert m._estop.sent == sent and not m._estop.unconfirmed
+    finally:
+        unanswered.clear()
+        hang.undeclare()
+        staller.close()
+        m.close()
+
+
+def test_a_stalled_gui_keeps_no_axis_moving_beyond_the_jog_validity(sim):
+    watcher = RawPeer(sim, "watcher")
+    m = ready_model(sim)
+    try:
+        m.submit(c.JogPress("rotation", 1))
+        run_for(m, 0.5)
+        assert m.state == "MOVING"
+        last_poll_wall = time.time() - (time.monotonic() - m._last_poll)
+        time.sleep(0.6)  # the GUI thread stops polling, the finger stays down
+        jog = m.last_jog  # the newest jog the refresh thread sent meanwhile
+        acts_until = jog.header.sent + jog.header.validity_ms * 1e-3
+        assert acts_until <= last_poll_wall + m.cfg.jog_validity_ms * 1e-3 + 0.005, \
+            f"a jog acts {1e3 * (acts_until - last_poll_wall):.0f} ms after the GUI's last poll"
+        watcher.wait(lambda: abs(watcher.latest_joints().axes[1].velocity) < 1e-9, 2, "rotation stopped")
+        assert watcher.latest_status().state == "PROTECTIVE_STOP", "and the heartbeats stopped with the GUI"
+    finally:
+        watcher.close()
         m.close()
 
 
@@ -154,6 +205,9 @@ def test_second_console_is_an_observer(sim):
         wait_for(both, lambda: second.holder == "", 2)
         second.submit(c.RequestAction(p.ActionName.TAKE_CONTROL))
         wait_for(both, lambda: second.has_control, 2, "second takes control")
+        first.submit(c.RequestAction(p.ActionName.ESTOP))  # now an observer: its e-stop still stops the robot
+        wait_for(both, lambda: second.state == "ESTOP", 2, "ESTOP from the observer")
+        assert second.status.reason == "e-stop by first"
     finally:
         intruder.close()
         second.close()

@@ -1,4 +1,4 @@
-"""The house rules of DESIGN.md §1, checked on the source: who may import whom."""
+"""The house rules (docs/architecture.md), checked on the source: who may import whom."""
 
 import ast
 from pathlib import Path
@@ -35,8 +35,9 @@ def test_simulator_uses_only_the_wire_contract_from_the_console():
     # pure numpy, read by the simulator (collisions, camera, EM) and the console (navigation map) alike;
     # console.lens: the camera's projection, shared by the renderer and the console's overlays;
     # console.planning: where the forceps go from the tip's heading, shared by the lumen model and guidance;
-    # console.report: the result format (tables, figure specs, summary) of the studies and the trials.
-    allowed = {"console.protocol", "console.zenoh_config", "console.kinematics", "console.airway", "console.lens",
+    # console.report: the result format (tables, figure specs, summary) of the studies and the trials;
+    # console.priority: raising the slave's process priority, as the console's heartbeat keeper does.
+    allowed = {"console.protocol", "console.zenoh_config", "console.priority", "console.kinematics", "console.airway", "console.lens",
                "console.planning", "console.report"}
     for path in (ROOT / "backend_sim").rglob("*.py"):
         mods = imports(path, top_level_only=False)

@@ -117,6 +117,48 @@ def test_estop_latches_until_reset_and_drives_go_off():
     assert r.action(ActionName.ENABLE).ok and r.c.state is State.READY
 
 
+def estop(master: str, seq: int, epoch: int = 1) -> p.EStop:
+    return p.EStop(v=p.PROTOCOL_VERSION, header=p.Header(master=master, epoch=epoch, seq=seq, sent=0.0,
+                                                         validity_ms=1000.0))
+
+
+@pytest.mark.parametrize("case", ["stale seq", "old epoch", "duplicate", "observer", "as a stale action"])
+def test_an_estop_is_obeyed_whatever_its_sequence_epoch_or_sender(case):
+    r = Rig().ready()
+    r.run(0.3, jog={"axial": 20.0})
+    assert r.c.state is State.MOVING
+    last = r.seq  # the holder's newest sequence number: every rule below would drop another command
+    if case == "stale seq":
+        r.send(estop("m1", seq=1))
+    elif case == "old epoch":
+        r.send(estop("m1", seq=last + 1, epoch=0))
+    elif case == "duplicate":
+        r.send(estop("m1", seq=last + 1))
+        r.send(estop("m1", seq=last + 1))
+    elif case == "observer":  # a console that does not hold control, with no liveliness token either
+        r.send(estop("watcher", seq=1))
+    else:  # the action form, stale: refused before wire v2
+        r.send(p.Action(v=p.PROTOCOL_VERSION, header=p.Header("m1", 1, 1, 0.0, 1000.0), action="estop"))
+    r.run(0.5, jog={"axial": 20.0})
+    assert r.c.state is State.ESTOP, case
+    if case == "as a stale action":
+        assert r.replies[-1].ok and r.replies[-1].action == "estop"
+    held = r.pos("axial")
+    r.run(0.3, jog={"axial": 20.0})
+    assert r.pos("axial") == held, "latched: the jogs that follow move nothing"
+
+
+def test_an_estop_overtakes_commands_ahead_of_it_and_a_repeat_keeps_the_first_reason():
+    r = Rig().ready()
+    r.send(p.Action(v=p.PROTOCOL_VERSION, header=r.header(validity_ms=1000.0), action="home"))  # pending
+    r.send(estop("other", seq=5))
+    r.send(estop("m1", seq=r.seq + 1))
+    r.run(0.5)
+    assert r.c.state is State.ESTOP and r.c.reason == "e-stop by other"
+    assert not r.action(ActionName.ENABLE).ok, "latched until reset"
+    assert r.action(ActionName.RESET).ok and r.c.state is State.DISABLED
+
+
 def test_only_the_holder_moves_the_robot():
     r = Rig().ready()
     r.c.master_alive("m2", True)

@@ -1,0 +1,158 @@
+"""The console's heartbeat, kept by a small process of its own.
+
+The slave stops the robot when it hears no heartbeat for its watchdog (100 ms). Sent from a thread
+of the GUI process, the heartbeat shared one GIL with Qt painting, JPEG decoding and plotting, and
+on a busy machine it fell silent past the watchdog while the console was working. So it has a
+process of its own, with its own zenoh session, at raised priority where the OS allows it.
+
+It beats only while the GUI thread is alive: every poll of the GUI thread writes the time into
+shared memory (`gui_alive`), and once that is older than `stall_ms` the keeper falls silent, so a
+frozen console still stops the robot. A console that exits or is killed closes the pipe to the
+keeper, and the keeper ends.
+
+Sequence numbers: the keeper's are odd, the GUI process's even, so both streams stay strictly
+increasing and every echo in the slave's telemetry names one command of this console.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import time
+from dataclasses import dataclass
+
+from console.priority import raise_priority
+
+log = logging.getLogger(__name__)
+
+_INTERVALS = 4096  # heartbeat intervals kept (over a minute at 50 Hz)
+_SENT = 256  # send times kept for matching echoes
+# Slots of the shared state array.
+_GUI_ALIVE, _BEATS, _STALLED, _PRIORITY, _STARTED = range(5)
+
+
+@dataclass(frozen=True)
+class HeartbeatSpec:
+    """What the keeper process needs (picklable: it crosses to the child)."""
+
+    connect: tuple[str, ...]  # the zenoh endpoints of the console's link
+    key: str  # the heartbeat's key, cmd/<master>/heartbeat
+    master: str
+    epoch: int
+    hz: float
+    validity_ms: float
+    stall_ms: float  # the GUI thread silent this long: no more heartbeats
+
+
+class Heartbeats:
+    """The GUI process's handle on its heartbeat keeper."""
+
+    def __init__(self, spec: HeartbeatSpec):
+        ctx = multiprocessing.get_context("spawn")  # the same on Linux, Windows and frozen
+        self._state = ctx.RawArray("d", 5)
+        self._intervals = ctx.RawArray("d", _INTERVALS)
+        self._sent_seq = ctx.RawArray("q", _SENT)
+        self._sent_t = ctx.RawArray("d", _SENT)
+        self._state[_GUI_ALIVE] = time.monotonic()
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_keep, name="console-heartbeat", daemon=True,
+                                 args=(spec, child, self._state, self._intervals, self._sent_seq, self._sent_t))
+        self._proc.start()
+        child.close()
+        self._read_beats = 0
+
+    def gui_alive(self) -> None:
+        """The GUI thread is alive now (call it from every poll)."""
+        self._state[_GUI_ALIVE] = time.monotonic()
+
+    @property
+    def started(self) -> bool:
+        """The keeper's session is open and it has sent its first heartbeat."""
+        return self._state[_STARTED] > 0
+
+    @property
+    def stalled(self) -> bool:
+        """The keeper fell silent because the GUI thread stopped polling."""
+        return self._state[_STALLED] > 0
+
+    @property
+    def priority(self) -> str:
+        return {1.0: "raised", 0.0: "normal"}.get(self._state[_PRIORITY], "unknown")
+
+    @property
+    def beats(self) -> int:
+        """Heartbeat intervals measured so far."""
+        return int(self._state[_BEATS])
+
+    def intervals_ms(self, last: int = _INTERVALS) -> list[float]:
+        """The most recent intervals between heartbeats sent (ms), oldest first."""
+        n = self.beats
+        k = min(n, last, _INTERVALS)
+        return [self._intervals[i % _INTERVALS] for i in range(n - k, n)]
+
+    def sent_at(self, seq: int) -> float | None:
+        """When heartbeat `seq` was sent (time.monotonic), if it is among the last ones."""
+        slot = (seq // 2) % _SENT
+        t = self._sent_t[slot]
+        return t if self._sent_seq[slot] == seq else None
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def close(self) -> None:
+        self._conn.close()  # the keeper sees EOF and ends
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=1.0)
+
+
+def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t) -> None:
+    """The keeper process: heartbeats at spec.hz while the GUI thread is alive, until the pipe closes."""
+    state[_PRIORITY] = 1.0 if raise_priority()[0] else 0.0
+    import gc
+
+    import zenoh
+
+    from console import protocol as p
+    from console.zenoh_config import session_config
+
+    session = zenoh.open(session_config(connect=list(spec.connect)))
+    pub = session.declare_publisher(spec.key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
+    gc.collect()
+    gc.freeze()  # what exists now is never collected: no collection pause in the loop
+    period = 1.0 / spec.hz
+    stall_s = spec.stall_ms * 1e-3
+    seq, n, last = -1, 0, None
+    next_t = time.monotonic()
+    try:
+        while True:
+            if conn.poll(max(0.0, next_t - time.monotonic())):
+                conn.recv()  # nothing is sent on this pipe: EOF, the console is gone
+            now = time.monotonic()
+            next_t += period
+            if now - next_t > 1.0:  # the process was suspended: resynchronise
+                next_t = now
+            stalled = now - state[_GUI_ALIVE] > stall_s
+            state[_STALLED] = 1.0 if stalled else 0.0
+            if stalled:
+                last = None
+                continue
+            seq += 2
+            msg = p.Heartbeat(v=p.PROTOCOL_VERSION, header=p.Header(
+                master=spec.master, epoch=spec.epoch, seq=seq, sent=time.time(), validity_ms=spec.validity_ms))
+            sent_t[(seq // 2) % _SENT] = now
+            sent_seq[(seq // 2) % _SENT] = seq
+            pub.put(p.encode(msg))
+            state[_STARTED] = 1.0
+            if last is not None:
+                intervals[n % _INTERVALS] = (now - last) * 1e3
+                n += 1
+                state[_BEATS] = n
+            last = now
+    except (EOFError, OSError, KeyboardInterrupt):
+        pass
+    finally:
+        pub.undeclare()
+        session.close()

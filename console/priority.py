@@ -1,0 +1,30 @@
+"""Raising a process above normal priority, for the processes that keep time for the robot's safety:
+the console (its GUI thread's polls keep the heartbeat going), its heartbeat keeper, and the simulated
+slave (which stands in for an embedded controller). Where the OS refuses, they run at normal priority."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+
+def raise_priority(nice: int = -10) -> tuple[bool, str]:
+    """Raise this process above normal priority where the OS lets us: (raised, what was done). On
+    Linux a nice value belongs to each thread: every thread that exists now is raised, and threads
+    started afterwards inherit it. Windows has one class for the process: above normal."""
+    if sys.platform == "win32":
+        import ctypes
+
+        ABOVE_NORMAL_PRIORITY_CLASS = 0x8000  # allowed to any user
+        kernel32 = ctypes.windll.kernel32
+        ctypes.windll.winmm.timeBeginPeriod(1)  # 1 ms timer resolution, or a 20 ms period jitters by 15 ms
+        if kernel32.SetPriorityClass(kernel32.GetCurrentProcess(), ABOVE_NORMAL_PRIORITY_CLASS):
+            return True, "above normal"
+        return False, "normal (SetPriorityClass failed)"
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+        for tid in threads:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        return True, f"nice {nice}"
+    except OSError:  # an unprivileged user (or a thread that just ended): at normal priority
+        return False, f"nice {os.getpriority(os.PRIO_PROCESS, 0)} (raising it needs CAP_SYS_NICE)"

@@ -369,6 +369,18 @@ class _Envelope(msgspec.Struct):
     v: int
 
 
+# Size and shape limits, checked before anything is decoded (the depth only where the slave decodes).
+# The largest legal command is 248 bytes (a MoveTo naming all five axes, a 64-character master id, 64-bit
+# epoch and seq); 16 times that leaves room for fields a newer console adds, and a megabyte "command"
+# costs the decoder a length check.
+MAX_COMMAND_BYTES = 4096
+# Telemetry and every other slave → console message: a camera frame (the simulator's 400 × 400 JPEG is
+# ~14 kB; a full-HD one stays well under 1 MB) is the largest by far.
+MAX_STATE_BYTES = 8 * 1024 * 1024
+# Arrays/maps inside each other. Legal messages nest 3 deep (TipState.shape, Status.faults); msgspec
+# recurses into every level, also of an unknown field it skips.
+MAX_NESTING = 32
+
 _envelope = msgspec.msgpack.Decoder(_Envelope)
 _decoders: dict[type, msgspec.msgpack.Decoder] = {}
 
@@ -378,19 +390,23 @@ def decode(kind: type, payload: bytes, limits: dict[str, AxisInfo] | None = None
 
     With `limits` (the slave's axis table) command values are range-checked as well.
     """
-    try:
-        version = _envelope.decode(payload).v
-    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-        raise ProtocolError(f"malformed {kind.__name__}: {exc}") from None
+    inbound = kind in _TO_SLAVE
+    cap = MAX_COMMAND_BYTES if inbound else MAX_STATE_BYTES
+    if len(payload) > cap:
+        raise ProtocolError(f"{kind.__name__} of {len(payload)} bytes exceeds the {cap}-byte limit")
+    # What the slave decodes is depth-checked without recursion, so hostile nesting never reaches
+    # msgspec whatever the recursion limit. What the console decodes comes from its robot, and scanning
+    # its telemetry would cost ~1% of a core (measured); there msgspec's own recursion guard (a
+    # RecursionError, caught below) is the backstop.
+    if inbound and _nests_deeper(payload, MAX_NESTING):
+        raise ProtocolError(f"{kind.__name__} nests arrays/maps more than {MAX_NESTING} deep")
+    version = _decode(_envelope, payload, kind).v
     if version != PROTOCOL_VERSION:
         raise ProtocolError(f"{kind.__name__} has unsupported version {version} (speaks {PROTOCOL_VERSION})")
     decoder = _decoders.get(kind)
     if decoder is None:
         decoder = _decoders[kind] = msgspec.msgpack.Decoder(kind)
-    try:
-        msg = decoder.decode(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-        raise ProtocolError(f"malformed {kind.__name__}: {exc}") from None
+    msg = _decode(decoder, payload, kind)
     header = getattr(msg, "header", None)
     if header is not None:
         _check_header(header, kind)
@@ -405,6 +421,79 @@ def decode(kind: type, payload: bytes, limits: dict[str, AxisInfo] | None = None
     elif isinstance(msg, EmTruth):
         _check_em_truth(msg)
     return msg
+
+
+def _decode(decoder: msgspec.msgpack.Decoder, payload: bytes, kind: type):
+    try:
+        return decoder.decode(payload)
+    except RecursionError:
+        raise ProtocolError(f"malformed {kind.__name__}: nested too deeply") from None
+    except Exception as exc:  # DecodeError, ValidationError, or whatever else hostile bytes provoke
+        raise ProtocolError(f"malformed {kind.__name__}: {exc}") from None
+
+
+def _msgpack_table() -> list[tuple[int, int, int] | None]:
+    """Per msgpack type byte: (0, bytes to skip, 0) for a scalar, (1, length bytes, extra bytes) for
+    str/bin/ext, (2, 0, items) for a fixarray/fixmap, (3, count bytes, items per count) for the
+    others; None for the unused 0xc1."""
+    t: list[tuple[int, int, int] | None] = [None] * 256
+    for b in range(256):
+        if b <= 0x7F or b >= 0xE0 or b in (0xC0, 0xC2, 0xC3):
+            t[b] = (0, 0, 0)
+        elif b <= 0x8F:
+            t[b] = (2, 0, 2 * (b & 0x0F))
+        elif b <= 0x9F:
+            t[b] = (2, 0, b & 0x0F)
+        elif b <= 0xBF:
+            t[b] = (0, b & 0x1F, 0)
+    for b, skip in {0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8, 0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8,
+                    0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17}.items():
+        t[b] = (0, skip, 0)
+    for b, (n, extra) in {0xC4: (1, 0), 0xC5: (2, 0), 0xC6: (4, 0), 0xC7: (1, 1), 0xC8: (2, 1), 0xC9: (4, 1),
+                          0xD9: (1, 0), 0xDA: (2, 0), 0xDB: (4, 0)}.items():
+        t[b] = (1, n, extra)
+    for b, (n, per) in {0xDC: (2, 1), 0xDD: (4, 1), 0xDE: (2, 2), 0xDF: (4, 2)}.items():
+        t[b] = (3, n, per)
+    return t
+
+
+_MSGPACK = _msgpack_table()
+
+
+def _nests_deeper(data: bytes, limit: int) -> bool:
+    """Whether msgpack `data` has arrays/maps more than `limit` deep: one pass, no recursion. Bytes
+    that are not msgpack stop the scan (False): the decoder rejects them."""
+    open_items: list[int] = []  # items still to come in each open array/map, innermost last
+    i, n = 0, len(data)
+    while i < n:
+        entry = _MSGPACK[data[i]]
+        if entry is None:
+            return False
+        form, a, b = entry
+        i += 1
+        if form == 1:  # length-prefixed: str, bin, ext
+            if i + a > n:
+                return False
+            i += a + b + int.from_bytes(data[i:i + a], "big")
+        elif form == 0:
+            i += a
+        if open_items:
+            open_items[-1] -= 1
+        if form >= 2:  # an array or a map opens
+            if len(open_items) >= limit:
+                return True
+            items = b
+            if form == 3:
+                if i + a > n:
+                    return False
+                items = b * int.from_bytes(data[i:i + a], "big")
+                i += a
+            if items:
+                open_items.append(items)
+                continue
+        while open_items and open_items[-1] == 0:
+            open_items.pop()
+    return False
 
 
 def decode_command(keys: Keys, key: str, payload: bytes, limits: dict[str, AxisInfo] | None = None):
@@ -506,6 +595,7 @@ def _check_em_truth(msg: EmTruth) -> None:
 
 
 _ACTION_NAMES = frozenset(a.value for a in ActionName)
+_TO_SLAVE = frozenset(COMMANDS.values()) | {Contact}  # what the slave decodes: size- and depth-capped
 
 
 def _axis(limits: dict[str, AxisInfo], axis: str) -> AxisInfo:

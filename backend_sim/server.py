@@ -57,13 +57,15 @@ class SimServer:
         self._contact: tuple[tuple[float, float, float], float] = ((0.0, 0.0, 0.0), -1.0)  # set by the loop
 
     # -- zenoh callbacks: decode and hand on, nothing else -------------------------------------
+    # Whatever the decoder raises is a rejection: a ProtocolError as designed, anything else a decoder
+    # bug that must not lose the message (uncounted, an action unanswered) in the zenoh thread.
     def _on_command(self, sample: zenoh.Sample) -> None:
         now = time.monotonic()
         key = str(sample.key_expr)
         try:
             _, msg = p.decode_command(self.keys, key, sample.payload.to_bytes(), self.limits)
-        except p.ProtocolError as exc:
-            self._events.append(("reject", now, key, str(exc)))
+        except Exception as exc:
+            self._events.append(("reject", now, key, _why(exc)))
             return
         self._events.append(("cmd", now, msg, None))
         self._wake.set()
@@ -71,20 +73,21 @@ class SimServer:
     def _on_contact(self, sample: zenoh.Sample) -> None:
         try:
             msg = p.decode(p.Contact, sample.payload.to_bytes())
-        except p.ProtocolError as exc:
-            self._events.append(("reject", time.monotonic(), self.keys.sim_contact, str(exc)))
+        except Exception as exc:
+            self._events.append(("reject", time.monotonic(), self.keys.sim_contact, _why(exc)))
             return
         self._events.append(("contact", time.monotonic(), (tuple(msg.force), msg.at), None))
 
     def _on_action_query(self, query: zenoh.Query) -> None:
         now = time.monotonic()
         key = str(query.key_expr)
-        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
             _, msg = p.decode_command(self.keys, key, payload, self.limits)
-        except p.ProtocolError as exc:
-            self._events.append(("reject", now, key, str(exc)))
-            self._events.append(("bad_query", now, query, str(exc)))
+        except Exception as exc:
+            reason = _why(exc)
+            self._events.append(("reject", now, key, reason))
+            self._events.append(("bad_query", now, query, reason))
             return
         self._events.append(("cmd", now, msg, query))
         self._wake.set()
@@ -276,6 +279,11 @@ class SimServer:
             if truth_pub is not None:
                 truth_pub.undeclare()
             log.info("simulated robot %r stopped", self.cfg.robot_id)
+
+
+def _why(exc: Exception) -> str:
+    """A rejection's reason: the ProtocolError's text, or what else the decoder raised."""
+    return str(exc) if isinstance(exc, p.ProtocolError) else f"decoder failed: {type(exc).__name__}: {exc}"
 
 
 def _tip_handler(cfg: SimConfig):

@@ -297,6 +297,10 @@ class Controller:
     def _action(self, now: float, master: str, action: ActionName) -> tuple[bool, str]:
         s = self.state
         if action is ActionName.TAKE_CONTROL:
+            # Control needs a live token: the holder's token vanishing is what stops the robot when its
+            # console dies, so a master without one could hold control that nothing takes back.
+            if master not in self._alive:
+                return False, f"no liveliness token from {master}: declare alive/master/{master} before taking control"
             if self.holder in ("", master) or self.holder not in self._alive:
                 if self.holder != master:
                     self.holder = master

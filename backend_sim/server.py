@@ -25,7 +25,7 @@ from backend_sim.controller import Controller
 from backend_sim.em_tracker import EmTracker
 from backend_sim.tip import TipModel
 from console import protocol as p
-from console.zenoh_config import session_config
+from console.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger("backend_sim.server")
 
@@ -397,19 +397,37 @@ def _watch_parent(server: SimServer) -> None:
     server.stop()
 
 
-def serve(cfg: SimConfig, exit_with_parent: bool = False) -> int:
+def _log_link(event) -> None:
+    """Who connected (a link passed mutual TLS, if on): the address, the peer's zenoh id."""
+    up = event.kind == zenoh.SampleKind.PUT
+    log.info("link %s: %s (zenoh id %s)", "up" if up else "down", event.link.dst, event.link.zid)
+
+
+def serve(cfg: SimConfig, exit_with_parent: bool = False, tls: TlsSettings | None = None) -> int:
+    """Run the simulated robot on `cfg.listen`; with `tls` (the robot's certificate and the pairing's
+    access control) as a mutually authenticated TLS listener."""
     server = SimServer(cfg)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())
     if exit_with_parent:
         threading.Thread(target=_watch_parent, args=(server,), daemon=True, name="parent-watch").start()
+    if tls is not None:
+        # A refused peer sees only a connect timeout; zenoh's TLS layer says why, here, on standard
+        # output ("invalid peer certificate: BadSignature", "peer sent no certificates"). RUST_LOG overrides.
+        zenoh.init_log_from_env_or("error,zenoh_link_tls=warn")
     try:
-        session = zenoh.open(session_config(listen=[cfg.listen]))
-    except zenoh.ZError as exc:
+        session = zenoh.open(session_config(listen=[cfg.listen], tls=tls))
+    except (zenoh.ZError, ValueError, OSError) as exc:
         log.error("cannot listen on %s: %s", cfg.listen, exc)
         return 2
+    listen_links = getattr(session.info, "declare_link_events_listener", None)  # zenoh >= 1.5 has it
+    links = listen_links(_log_link) if listen_links else None
+    if tls is not None:
+        log.info("mutual TLS on %s; access control from %s", cfg.listen, tls.access_control)
     try:
         server.run(session)
     finally:
+        if links is not None:
+            links.undeclare()
         session.close()
     return 0

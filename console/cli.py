@@ -7,6 +7,7 @@ and the simulator (`backend_sim.server`) are imported only inside the subcommand
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import multiprocessing
 import sys
@@ -73,17 +74,46 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
     gui_options(demo)
     demo.add_argument("--sim-config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
+    demo.add_argument("--tls", action="store_true",
+                      help="over mutual TLS on loopback, with certificates freshly paired in a temporary folder")
 
     connect = sub.add_parser("connect", help="the console against a slave at ENDPOINT")
-    connect.add_argument("endpoint", type=_endpoint, metavar="ENDPOINT", help="e.g. tcp/192.168.1.20:7447")
+    connect.add_argument("endpoint", type=_endpoint, metavar="ENDPOINT",
+                         help="tls/HOST:PORT for a paired robot (bronchoconsole pair), e.g. tls/192.168.1.20:7447")
     gui_options(connect)
+    connect.add_argument("--as", dest="identity", metavar="NAME",
+                         help="tls/: which paired console to be (default: the only operator paired)")
+    connect.add_argument("--insecure", action="store_true",
+                         help="allow plain tcp/ beyond loopback: anyone on the network can command the robot")
 
     sim = sub.add_parser("sim", help="the simulated slave robot alone")
-    sim.add_argument("--listen", type=_endpoint, metavar="ENDPOINT", help="default tcp/127.0.0.1:7447")
+    sim.add_argument("--listen", type=_endpoint, metavar="ENDPOINT",
+                     help="default tcp/127.0.0.1:7447; beyond loopback tls/HOST:PORT (after bronchoconsole pair init)")
     sim.add_argument("--robot-id", help="robot id (key prefix tbr/<id>/)")
     sim.add_argument("--config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
+    sim.add_argument("--tls-dir", type=Path, metavar="DIR",
+                     help="tls/: the robot's pairing files (default: this user's pairing of the robot id)")
+    sim.add_argument("--insecure", action="store_true",
+                     help="allow listening on plain tcp/ beyond loopback: anyone on the network can command the robot")
     sim.add_argument("--exit-with-parent", action="store_true",
                      help="exit when standard input closes (used by `demo` for its child simulator)")
+
+    pair = sub.add_parser("pair", help="pair a robot and its consoles: certificates for mutual TLS, the robot's access control")
+    pair_sub = pair.add_subparsers(dest="pair_command", metavar="ACTION", required=True)
+    p_init = pair_sub.add_parser("init", help="a new CA and the robot's certificate")
+    p_init.add_argument("--robot-host", action="append", required=True, metavar="HOST",
+                        help="an address or name consoles connect to (repeat for more; 127.0.0.1 and localhost are added)")
+    p_init.add_argument("--force", action="store_true",
+                        help="replace an existing pairing: a new CA, so the robot and every console must be paired again")
+    p_console = pair_sub.add_parser("console", help="a certificate for console NAME (its master id)")
+    p_console.add_argument("name", metavar="NAME")
+    p_console.add_argument("--observer", action="store_true", help="read-only: may watch the robot, never command it")
+    p_console.add_argument("--force", action="store_true", help="issue a new certificate for a paired NAME")
+    p_remove = pair_sub.add_parser("remove", help="drop console NAME from the robot's access control")
+    p_remove.add_argument("name", metavar="NAME")
+    p_show = pair_sub.add_parser("show", help="the pairing's files and consoles, and what to install on the robot")
+    for sp in (p_init, p_console, p_remove, p_show):
+        sp.add_argument("--robot-id", help="the robot paired (default: the console config's robot_id)")
 
     experiment = sub.add_parser("experiment", help="run one of the seed's studies or its tracking trial; CSV, PNG, Markdown")
     experiment.add_argument("study", choices=["energy", "force-map", "workspace", "tracking"],
@@ -201,6 +231,105 @@ def _replay(args: argparse.Namespace) -> int:
     return run_replay(args, link, settings)
 
 
+class _Refused(Exception):
+    """A request that must not run as given; the text says what to do (exit code 2)."""
+
+
+def _pairing(robot_id: str):
+    """The pairing of `robot_id` (console.pairing, and with it cryptography, imported only when needed)."""
+    from console.pairing import Pairing
+
+    return Pairing.of(robot_id)
+
+
+def _default_robot_id(args: argparse.Namespace) -> str:
+    import resources
+
+    return args.robot_id or resources.load_config("console.toml", getattr(args, "config", None))["robot_id"]
+
+
+def _pair(args: argparse.Namespace) -> int:
+    pairing = _pairing(_default_robot_id(args))
+    if args.pair_command == "init":
+        pairing.init(args.robot_host, force=args.force)
+        print(pairing.describe())
+    elif args.pair_command == "console":
+        role = "observer" if args.observer else "operator"
+        pairing.add_console(args.name, role, force=args.force)
+        print(f"console {args.name!r} paired with robot {pairing.robot_id!r} as {role}: "
+              f"{pairing.console_cert(args.name)} (key {pairing.console_key(args.name)}, 0600)")
+        print(f"Install the new {pairing.robot_acl} on the robot and restart it (zenoh reads it at start).")
+    elif args.pair_command == "remove":
+        pairing.remove_console(args.name)
+        print(f"console {args.name!r} removed; install the new {pairing.robot_acl} on the robot and restart it.")
+    else:
+        print(pairing.describe())
+        print(f"\nThe robot's zenoh config ({pairing.slave_config}):\n")
+        print(pairing.slave_config.read_text(encoding="utf-8"), end="")
+    return 0
+
+
+def _plain_beyond_loopback(endpoint: str, what: str, insecure: bool) -> None:
+    from console.zenoh_config import endpoint_host, link_security
+
+    if link_security(endpoint) == "insecure" and not insecure:
+        host = endpoint.split("/", 1)[1].rsplit(":", 1)[0]
+        named = endpoint_host(endpoint) not in ("0.0.0.0", "::")  # the robot's address goes into its certificate
+        raise _Refused(f"refusing to {what} {endpoint} unauthenticated: pair (bronchoconsole pair init --robot-host "
+                       f"{host if named else 'ROBOT_ADDRESS'}) and use tls/{endpoint.split('/', 1)[1]}, "
+                       "or add --insecure")
+
+
+def _sim_tls(args: argparse.Namespace, listen: str, robot_id: str):
+    """The simulator's TLS settings for a tls/ endpoint (None for plain); refuses plain beyond loopback."""
+    if not listen.startswith("tls/"):
+        if args.tls_dir is not None:
+            raise _Refused(f"--tls-dir needs a tls/ endpoint to listen on, not {listen}")
+        _plain_beyond_loopback(listen, "listen on", args.insecure)
+        return None
+    from console.pairing import installed_robot_tls
+
+    return installed_robot_tls(args.tls_dir or _pairing(robot_id).robot_dir, robot_id)
+
+
+def _console_tls(args: argparse.Namespace):
+    """`connect`: this console's pairing certificate for a tls/ endpoint (None for plain)."""
+    if not args.endpoint.startswith("tls/"):
+        if args.identity is not None:
+            raise _Refused("--as needs a tls/ endpoint (a paired robot)")
+        _plain_beyond_loopback(args.endpoint, "connect to", args.insecure)
+        return None
+    from console.zenoh_config import endpoint_host
+
+    pairing = _pairing(_default_robot_id(args))
+    tls = pairing.console_tls(pairing.identity(args.identity))
+    names = [*pairing.manifest()["hosts"], "127.0.0.1", "localhost"]
+    host = endpoint_host(args.endpoint)
+    try:
+        host = str(ipaddress.ip_address(host))
+    except ValueError:
+        host = host.lower()
+    if host not in names:  # TLS name verification compares the endpoint's host with these
+        raise _Refused(f"the certificate of robot {pairing.robot_id!r} names {', '.join(names)}, not {host}: "
+                       f"connect to one of those, or pair again (bronchoconsole pair init --force --robot-host {host})")
+    return tls
+
+
+def _demo_tls(args: argparse.Namespace) -> str:
+    """`demo --tls`: a throwaway pairing (robot on 127.0.0.1, one operator) in a temporary settings
+    folder that the child simulator inherits; returns the folder (removed at exit)."""
+    import os
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="bronchoconsole-demo-tls-")
+    os.environ["BRONCHOCONSOLE_CONFIG_DIR"] = folder
+    pairing = _pairing(args.robot_id or "demo")
+    pairing.init(["127.0.0.1"])
+    pairing.add_console("demo-operator")
+    args.tls_settings = pairing.console_tls("demo-operator")
+    return folder
+
+
 def main(argv: list[str] | None = None) -> int:
     multiprocessing.freeze_support()  # a frozen build starts the simulator's rod process through here
     parser = build_parser()
@@ -214,15 +343,24 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "out", None) is not None and args.command in ("demo", "connect", "replay") and not args.headless:
         parser.error("--out needs --headless")
     role = "sim" if args.command == "sim" else "console"
-    logs.setup(role, args.log_level)
+    if args.command != "pair":  # pairing prints what it did; it keeps no log
+        logs.setup(role, args.log_level)
+    demo_folder = None
     try:
+        if args.command == "pair":
+            return _pair(args)
         if args.command == "sim":
             from backend_sim.config import SimConfig
             from backend_sim.server import serve
 
             cfg = SimConfig.load(args.config, robot_id=args.robot_id, listen=args.listen)
-            return serve(cfg, exit_with_parent=args.exit_with_parent)
+            tls = _sim_tls(args, cfg.listen, cfg.robot_id)
+            return serve(cfg, exit_with_parent=args.exit_with_parent, tls=tls)
         if args.command in ("demo", "connect"):
+            if args.command == "connect":
+                args.tls_settings = _console_tls(args)
+            elif args.tls:
+                demo_folder = _demo_tls(args)
             from ui.app import run
 
             return run(args)
@@ -244,8 +382,22 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"bronchoconsole: config error: {exc}", file=sys.stderr)
         return 2
+    except _Refused as exc:
+        print(f"bronchoconsole: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # bad pairing input (console.pairing is imported only where pairing is used)
+        pairing = sys.modules.get("console.pairing")
+        if pairing is None or not isinstance(exc, pairing.PairingError):
+            raise
+        print(f"bronchoconsole: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
+    finally:
+        if demo_folder is not None:
+            import shutil
+
+            shutil.rmtree(demo_folder, ignore_errors=True)
     parser.error(f"unknown command {args.command}")
     return 2
 

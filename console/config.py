@@ -9,7 +9,7 @@ from pathlib import Path
 
 import resources
 from console.protocol import AXES, MAX_JOG_VALIDITY_MS, Keys
-from console.zenoh_config import check_endpoint
+from console.zenoh_config import TlsSettings, check_endpoint
 from resources import ConfigError
 
 
@@ -28,11 +28,28 @@ class ConsoleConfig:
     step: dict[str, float]
     window: dict
     navigation: dict
+    tls: TlsSettings | None = None  # mutual TLS (a tls/ endpoint): this console's pairing certificate
 
     @classmethod
-    def load(cls, override_file: str | Path | None = None, **overrides) -> "ConsoleConfig":
+    def load(cls, override_file: str | Path | None = None, tls: TlsSettings | None = None,
+             **overrides) -> "ConsoleConfig":
+        """`tls`: this console's certificate for a tls/ endpoint; its common name becomes master_id
+        (the robot's access control lets that name, and no other, command)."""
         raw = resources.load_config("console.toml", override_file)
         raw = resources.merge_strict(raw, {k: v for k, v in overrides.items() if v is not None})
+        if tls is not None:
+            from console.pairing import certificate_identity
+
+            try:
+                raw["master_id"], role = certificate_identity(tls.certificate)
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"console certificate {tls.certificate}: {exc}") from None
+            if role == "observer":  # the robot would not answer its take_control anyway
+                raw["take_control_on_connect"] = False
+            if not raw["connect"].startswith("tls/"):
+                raise ConfigError(f"a console certificate is for tls/ endpoints, not {raw['connect']}")
+        elif raw["connect"].startswith("tls/"):
+            raise ConfigError(f"{raw['connect']} needs this console's pairing certificate (bronchoconsole pair)")
         if not raw["master_id"]:
             raw["master_id"] = f"console-{socket.gethostname().split('.')[0]}-{os.getpid()}"
         try:
@@ -55,4 +72,4 @@ class ConsoleConfig:
         nav = raw["navigation"]
         if nav["airway"] and not Path(nav["airway"]).is_file():
             raise ConfigError(f"navigation.airway: no such file {nav['airway']!r}")
-        return cls(**raw)
+        return cls(**raw, tls=tls)

@@ -15,7 +15,7 @@ from typing import Callable
 
 import zenoh
 
-from console.zenoh_config import session_config
+from console.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger(__name__)
 
@@ -51,11 +51,12 @@ class Link(abc.ABC):
 
 class ZenohLink(Link):
     """A zenoh peer session that connects to the slave's endpoint (and any further endpoints,
-    e.g. a recorder or a benchmark's tap) and keeps reconnecting."""
+    e.g. a recorder or a benchmark's tap) and keeps reconnecting; with `tls` (this console's
+    certificate from the pairing) over mutually authenticated TLS to tls/ endpoints only."""
 
-    def __init__(self, connect: str, *more: str):
+    def __init__(self, connect: str, *more: str, tls: TlsSettings | None = None):
         self.endpoint = connect
-        self._session = zenoh.open(session_config(connect=[connect, *more]))
+        self._session = zenoh.open(session_config(connect=[connect, *more], tls=tls))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list = []
         self._lock = threading.Lock()

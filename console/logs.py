@@ -1,4 +1,4 @@
-"""Logging to stderr and to a per-user log folder; the per-user folder for recordings."""
+"""Logging to stderr and to a per-user log folder; the per-user folders for recordings and settings."""
 
 from __future__ import annotations
 
@@ -36,6 +36,20 @@ def user_recordings_dir() -> Path:
         return Path.home() / "Library" / "Application Support" / APP / "Recordings"
     data = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
     return Path(data) / APP.lower() / "recordings"
+
+
+def user_config_dir() -> Path:
+    """Per-user settings folder (pairing certificates and keys live here): BRONCHOCONSOLE_CONFIG_DIR,
+    else the platform's usual place."""
+    override = os.environ.get("BRONCHOCONSOLE_CONFIG_DIR")
+    if override:
+        return Path(override)
+    if sys.platform == "win32":
+        return Path(os.environ.get("APPDATA", Path.home() / "AppData" / "Roaming")) / APP
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Application Support" / APP
+    config = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(config) / APP.lower()
 
 
 def new_recording_path(now: float | None = None) -> Path:

@@ -35,6 +35,7 @@ from console.recorder import OperatorEvent, Recorder, topic_of
 from console.navigation import Navigation
 from console.registration import Registration, RegistrationError
 from console.video import VideoFeed
+from console.zenoh_config import link_security
 
 log = logging.getLogger(__name__)
 
@@ -266,6 +267,13 @@ class ConsoleModel:
     def connected(self) -> bool:
         return (self.slave_alive and self.info is not None
                 and self._clock() - self.last_telemetry < self.cfg.telemetry_stale_ms * 1e-3)
+
+    @property
+    def link_security(self) -> str:
+        """How the link to the robot is protected: "tls" (mutual TLS, this console's certificate),
+        "loopback" (plain, this machine only), "insecure" (plain beyond loopback: anyone on that
+        network can command the robot), "" for a replay (no link)."""
+        return "" if self.link.read_only else link_security(self.cfg.connect)
 
     @property
     def state(self) -> str:

@@ -158,15 +158,16 @@ def _replay_headless(window, model: ConsoleModel, link, out) -> int:
 
 def run(args: argparse.Namespace) -> int:
     sim = model = None
+    tls = getattr(args, "tls_settings", None)  # the CLI's: this console's pairing certificate, or None
     if args.command == "demo":
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        cfg = ConsoleConfig.load(args.config, robot_id=args.robot_id or "demo", connect=endpoint)
+        endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
+        cfg = ConsoleConfig.load(args.config, tls=tls, robot_id=args.robot_id or "demo", connect=endpoint)
         sim = start_simulator(endpoint, cfg.robot_id, args.sim_config, args.log_level)
     else:
-        cfg = ConsoleConfig.load(args.config, robot_id=args.robot_id, connect=args.endpoint)
+        cfg = ConsoleConfig.load(args.config, tls=tls, robot_id=args.robot_id, connect=args.endpoint)
     try:
         app = make_app(args.headless)
-        model = ConsoleModel(cfg, ZenohLink(cfg.connect))
+        model = ConsoleModel(cfg, ZenohLink(cfg.connect, tls=cfg.tls))
         app.aboutToQuit.connect(model.close)  # zenoh threads are non-daemon: always close
         model.start()
         if args.record is not None:

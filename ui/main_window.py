@@ -208,6 +208,11 @@ class MainWindow(QtWidgets.QMainWindow):
         row = QtWidgets.QHBoxLayout()
         row.setSpacing(10)
         self.link_label = QtWidgets.QLabel("", objectName="statusValue")
+        # How the link is protected (model.link_security): a red badge for plain tcp beyond loopback.
+        self.insecure_badge = QtWidgets.QLabel("INSECURE LINK", objectName="stateBadge")
+        restyle(self.insecure_badge, level="danger")
+        self.insecure_badge.hide()
+        self.security_label = QtWidgets.QLabel("", objectName="statusValue")
         self.state_badge = QtWidgets.QLabel("OFFLINE", objectName="stateBadge")
         self.control_label = QtWidgets.QLabel("", objectName="statusValue")
         self.latency_label = QtWidgets.QLabel("", objectName="statusValue")
@@ -218,6 +223,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.estop.setObjectName("estop")
         self.estop.held.connect(lambda: self.model.submit(c.RequestAction(ActionName.ESTOP)))
         row.addWidget(self.link_label, 0, QtCore.Qt.AlignVCenter)
+        row.addWidget(self.insecure_badge, 0, QtCore.Qt.AlignVCenter)
+        row.addWidget(self.security_label, 0, QtCore.Qt.AlignVCenter)
         row.addWidget(self.state_badge, 0, QtCore.Qt.AlignVCenter)
         row.addStretch(1)
         row.addWidget(self.control_label, 0, QtCore.Qt.AlignVCenter)
@@ -369,6 +376,14 @@ class MainWindow(QtWidgets.QMainWindow):
             why = "robot not seen" if not m.slave_alive else "no telemetry"
             self.link_label.setText(f"○ {m.cfg.robot_id} DISCONNECTED ({why})")
             restyle(self.link_label, level="danger")
+        security = m.link_security
+        self.insecure_badge.setVisible(security == "insecure")
+        set_tooltip(self.insecure_badge, f"{m.cfg.connect} is plain tcp beyond this machine: neither side is "
+                    "authenticated, so anyone on that network can command the robot. Pair them "
+                    "(bronchoconsole pair) and connect over tls/." if security == "insecure" else "")
+        self.security_label.setText(f"mTLS as {m.master_id}" if security == "tls" else "")
+        self.security_label.setVisible(security == "tls")
+        restyle(self.security_label, level="ok")
         self.state_badge.setText(state.replace("_", " "))
         restyle(self.state_badge, level=_STATE_LEVEL.get(state, "off"))
         self.reason.setText(m.status.reason.capitalize() if (m.status and m.connected)

@@ -36,9 +36,9 @@ DEFAULT_PORT = 7447
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")  # a console name: a master id, a file name, a CN
 _DNS = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
 _CA_DAYS, _LEAF_DAYS = 3650, 1825
-# Everything the robot itself sends; each console gets it (egress needs a policy too under "deny").
-_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+# What the robot declares to each console (egress needs a policy too under "deny").
+_DECLARATIONS = ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber", "liveliness_token",
+                 "liveliness_query"]
 
 
 class PairingError(ValueError):
@@ -173,11 +173,14 @@ def access_control(robot_id: str, consoles: dict[str, str]) -> dict:
     """zenoh access control for the robot's session, deny by default. Each paired console (by its
     certificate's common name) may subscribe to anything of this robot, query its info, watch
     liveliness and declare its OWN liveliness token; an operator may also put and query on its OWN
-    command keys, tbr/<robot>/cmd/<its name>/**, and nowhere else. The robot may send it anything."""
+    command keys, tbr/<robot>/cmd/<its name>/**, and nowhere else. The robot sends each console its
+    declarations, its telemetry (state/**, sim/**) and replies to its info and its own action queries."""
     prefix = Keys(robot_id).prefix
     rules = [
-        {"id": "robot-sends", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow",
+        {"id": "robot-declares", "messages": _DECLARATIONS, "flows": ["egress"], "permission": "allow",
          "key_exprs": [f"{prefix}/**"]},
+        {"id": "robot-publishes", "messages": ["put"], "flows": ["egress"], "permission": "allow",
+         "key_exprs": [f"{prefix}/state/**", f"{prefix}/sim/**"]},
         {"id": "read", "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
          "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
         {"id": "info", "messages": ["query"], "flows": ["ingress"], "permission": "allow",
@@ -188,7 +191,9 @@ def access_control(robot_id: str, consoles: dict[str, str]) -> dict:
         keys = Keys(robot_id)
         rules.append({"id": f"alive-{name}", "messages": ["liveliness_token"], "flows": ["ingress"],
                       "permission": "allow", "key_exprs": [keys.master_alive(name)]})
-        own = ["robot-sends", "read", "info", f"alive-{name}"]
+        rules.append({"id": f"replies-{name}", "messages": ["reply"], "flows": ["egress"], "permission": "allow",
+                      "key_exprs": [keys.info, keys.command("action", name)]})
+        own = ["robot-declares", "robot-publishes", "read", "info", f"alive-{name}", f"replies-{name}"]
         if role == "operator":
             rules.append({"id": f"commands-{name}", "messages": ["put", "query"], "flows": ["ingress"],
                           "permission": "allow", "key_exprs": [f"{prefix}/cmd/{name}/**"]})

@@ -3,6 +3,7 @@ names, the access control it generates, the TLS session config; the liveliness r
 
 import ipaddress
 import json
+import pickle
 import stat
 
 import pytest
@@ -106,6 +107,10 @@ def test_access_control_binds_each_operator_to_its_own_keys():
     rules = {r["id"]: r for r in acl["rules"]}
     puts = {rid: r["key_exprs"] for rid, r in rules.items() if "put" in r["messages"] and r["flows"] == ["ingress"]}
     assert puts == {"commands-alice": ["tbr/r7/cmd/alice/**"]}, "only operators put, each on its own keys"
+    sent = {rid: r["key_exprs"] for rid, r in rules.items() if {"put", "reply"} & set(r["messages"]) and r["flows"] == ["egress"]}
+    assert sent == {"robot-publishes": ["tbr/r7/state/**", "tbr/r7/sim/**"],
+                    "replies-alice": ["tbr/r7/info", "tbr/r7/cmd/alice/action"],
+                    "replies-bob": ["tbr/r7/info", "tbr/r7/cmd/bob/action"]}, "the robot relays nobody's commands"
     assert rules["alive-bob"]["key_exprs"] == ["tbr/r7/alive/master/bob"], "liveliness only under its own name"
     assert {s["id"]: s for s in acl["subjects"]} == {
         "console-alice": {"id": "console-alice", "cert_common_names": ["alice"]},
@@ -137,7 +142,9 @@ def test_identity_and_console_config(paired):
         paired.identity("dave")
     cfg = ConsoleConfig.load(tls=paired.console_tls("bob"), connect="tls/10.77.0.1:7447", master_id="someone-else")
     assert cfg.master_id == "bob" and not cfg.take_control_on_connect, "the certificate names the console"
-    assert ConsoleConfig.load(tls=paired.console_tls("carol"), connect="tls/10.77.0.1:7447").master_id == "carol"
+    carol = ConsoleConfig.load(tls=paired.console_tls("carol"), connect="tls/10.77.0.1:7447")
+    assert carol.master_id == "carol"
+    assert pickle.loads(pickle.dumps(carol)) == carol, "a child process (e.g. a heartbeat's) gets the same identity"
     with pytest.raises(ConfigError, match="needs this console's pairing certificate"):
         ConsoleConfig.load(connect="tls/10.77.0.1:7447")
 

@@ -213,3 +213,337 @@ max_accel = 600.0
 max_speed = 20.0
 max_accel = 120.0
 """
+
+
+# ---------------------------------------------------------------------------------------------
+# Two hosts on one machine: network namespaces joined by a veth pair (root only), and processes
+# driven inside them. The addresses exist only inside the namespaces the test makes.
+
+def netns_unavailable() -> str:
+    """Why this process cannot make network namespaces ("" if it can)."""
+    import os
+    import shutil
+
+    if shutil.which("ip") is None:
+        return "needs the ip command (iproute2) to make network namespaces"
+    if os.geteuid() != 0:
+        return "needs root to make network namespaces (ip netns add)"
+    return ""
+
+
+class TwoHosts:
+    """A robot host and a console host: namespaces `bcr<pid>` and `bcc<pid>`, veth robot 10.77.0.1/24
+    ↔ console 10.77.0.2/24, loopback up in both. `down()` removes both (the veth goes with them)."""
+
+    ROBOT_IP, CONSOLE_IP = "10.77.0.1", "10.77.0.2"
+
+    def __init__(self) -> None:
+        import os
+
+        tag = os.getpid()
+        self.robot, self.console = f"bcr{tag}", f"bcc{tag}"
+        self._veth = (f"bcr{tag}v", f"bcc{tag}v")
+
+    @staticmethod
+    def _ip(*args: str, check: bool = True) -> None:
+        subprocess.run(["ip", *args], check=check, timeout=10, capture_output=True)
+
+    def up(self) -> "TwoHosts":
+        self.down()  # a namespace left by a killed run of this pid
+        rv, cv = self._veth
+        try:
+            for ns in (self.robot, self.console):
+                self._ip("netns", "add", ns)
+            self._ip("link", "add", rv, "type", "veth", "peer", "name", cv)
+            for ns, dev, ip in ((self.robot, rv, self.ROBOT_IP), (self.console, cv, self.CONSOLE_IP)):
+                self._ip("link", "set", dev, "netns", ns)
+                self._ip("-n", ns, "addr", "add", f"{ip}/24", "dev", dev)
+                self._ip("-n", ns, "link", "set", dev, "up")
+                self._ip("-n", ns, "link", "set", "lo", "up")
+        except Exception:
+            self.down()
+            raise
+        return self
+
+    def down(self) -> None:
+        for ns in (self.robot, self.console):
+            self._ip("netns", "del", ns, check=False)
+        self._ip("link", "del", self._veth[0], check=False)  # only if it never left the root namespace
+
+    def command(self, host: str, *cmd: str) -> list[str]:
+        return ["ip", "netns", "exec", host, *cmd]
+
+
+class NetnsSim:
+    """`bronchoconsole sim` inside a namespace; its output (zenoh's TLS refusals included) in a file."""
+
+    def __init__(self, hosts: TwoHosts, robot_id: str, listen: str, tls_dir, log_path) -> None:
+        import sys
+
+        self.log_path = log_path
+        cmd = hosts.command(hosts.robot, sys.executable, "-m", "console.cli", "--log-level", "INFO", "sim",
+                            "--robot-id", robot_id, "--listen", listen, "--tls-dir", str(tls_dir),
+                            "--exit-with-parent")
+        self._log = open(log_path, "wb")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._log, stderr=subprocess.STDOUT)
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self) -> None:
+        stop_simulator(self.proc)
+        self._log.close()
+
+
+class Agent:
+    """A Python process on one of the hosts, driven by JSON lines (`agent_main` below): a console
+    (a real ConsoleModel on a real ZenohLink) or an attacker's raw zenoh sessions."""
+
+    def __init__(self, hosts: TwoHosts, host: str) -> None:
+        import queue
+        import sys
+
+        code = "from tests.helpers import agent_main; agent_main()"
+        self.proc = subprocess.Popen(hosts.command(host, sys.executable, "-c", code), stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+        self._lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [self._lines.put(line) for line in self.proc.stdout], daemon=True).start()
+
+    def call(self, op: str, timeout: float = 30.0, **args) -> dict:
+        import json
+        import queue
+
+        self.proc.stdin.write(json.dumps({"op": op, **args}) + "\n")
+        self.proc.stdin.flush()
+        try:
+            reply = json.loads(self._lines.get(timeout=timeout))
+        except queue.Empty:
+            raise AssertionError(f"agent gave no answer to {op} within {timeout} s") from None
+        if not reply.pop("ok"):
+            raise AssertionError(f"agent {op}: {reply['error']}")
+        return reply
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.call("close", timeout=10)
+            except (AssertionError, OSError, ValueError):
+                pass
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _tls_settings(tls: dict | None):
+    from console.zenoh_config import TlsSettings
+
+    return TlsSettings(**tls) if tls else None
+
+
+class _ConsoleAgent:
+    """The console side of an agent: a ConsoleModel polled continuously, as the GUI's timer does, and
+    what it saw of the robot between resets (echo masters, states, holders, refusals)."""
+
+    def __init__(self) -> None:
+        self.model: ConsoleModel | None = None
+        self.window = None
+        self.seen: dict[str, set] = {}
+        self._seen_lock = threading.Lock()  # filled on zenoh threads, read on the agent's
+
+    def open(self, endpoint: str, robot_id: str, tls: dict | None = None, **overrides) -> dict:
+        settings = _tls_settings(tls)
+        cfg = ConsoleConfig.load(tls=settings, robot_id=robot_id, connect=endpoint, **overrides)
+        self.model = ConsoleModel(cfg, ZenohLink(endpoint, tls=settings))
+        self.model.start()
+        self.reset()
+        self.model.link.subscribe(self.model.keys.joints, self._on_joints)
+        self.model.link.subscribe(self.model.keys.status, self._on_status)
+        return {"master_id": self.model.master_id, "link_security": self.model.link_security}
+
+    def reset(self) -> dict:
+        with self._seen_lock:
+            self.seen = {"echo_masters": set(), "states": set(), "holders": set(), "refusals": set()}
+        return {}
+
+    def _on_joints(self, key: str, payload: bytes) -> None:
+        echo = p.decode(p.JointState, payload).echo_master
+        with self._seen_lock:
+            self.seen["echo_masters"].add(echo)
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        st = p.decode(p.Status, payload)
+        with self._seen_lock:
+            self.seen["states"].add(st.state)
+            self.seen["holders"].add(st.holder)
+            if st.last_refusal is not None:
+                self.seen["refusals"].add(f"{st.last_refusal.master}: {st.last_refusal.reason}")
+
+    def poll(self) -> None:
+        if self.model is not None and self.window is None:  # with a window its timer polls
+            self.model.poll()
+
+    def snapshot(self) -> dict:
+        m = self.model
+        m.poll()
+        st = m.status
+        return {"connected": m.connected, "state": m.state, "reason": st.reason if st else "", "holder": m.holder,
+                "master_id": m.master_id,
+                "homed": bool(st and st.homed), "positions": {n: a.measured for n, a in m.axes.items()},
+                "rejected": dict(st.rejected) if st else {}, "link_security": m.link_security,
+                "seen": self._seen()}
+
+    def _seen(self) -> dict:
+        with self._seen_lock:
+            return {k: sorted(v) for k, v in self.seen.items()}
+
+    def ready(self) -> dict:
+        from console import commands as c
+
+        m = self.model
+        wait_for(m, lambda: m.has_control, 20, "control")
+        for attempt in range(3):  # a late heartbeat on a loaded machine may stop the robot: again
+            m.submit(c.RequestAction(p.ActionName.ENABLE))
+            wait_for(m, lambda: m.state == "READY", 5, "READY")
+            m.submit(c.RequestAction(p.ActionName.HOME))
+            wait_for(m, lambda: (m.status.homed and m.state == "READY") or m.state == "PROTECTIVE_STOP", 15, "homed")
+            if m.state == "READY":
+                return self.snapshot()
+        raise AssertionError(f"not homed after 3 attempts: {m.status.reason}")
+
+    def enable(self) -> dict:
+        from console import commands as c
+
+        self.model.submit(c.RequestAction(p.ActionName.ENABLE))
+        wait_for(self.model, lambda: self.model.state == "READY", 5, "READY")
+        return self.snapshot()
+
+    def hold(self, seconds: float) -> dict:
+        """Keep polling (heartbeats going) for `seconds`; what was seen meanwhile."""
+        self.reset()
+        run_for(self.model, seconds)
+        return self.snapshot()
+
+    def jog(self, axis: str, direction: int, seconds: float) -> dict:
+        from console import commands as c
+
+        m = self.model
+        start = m.axes[axis].measured
+        m.submit(c.JogPress(axis, direction))
+        run_for(m, seconds)
+        m.submit(c.JogRelease(axis, direction))
+        wait_for(m, lambda: m.state == "READY" and abs(m.axes[axis].velocity) < 1e-9, 3, "stopped")
+        return {"moved": m.axes[axis].measured - start, **self.snapshot()}
+
+    def show_window(self) -> dict:
+        """The real main window, offscreen: what its status strip says about the link."""
+        from ui.app import build_window, make_app
+        from ui.tour import pump
+
+        make_app(headless=True)
+        self.window = build_window(self.model)
+        self.window.show()
+        pump(400)
+        w = self.window
+        return {"insecure_badge": w.insecure_badge.isVisible(), "insecure_text": w.insecure_badge.text(),
+                "insecure_level": w.insecure_badge.property("level"), "security_text": w.security_label.text(),
+                "link_text": w.link_label.text()}
+
+    def close(self) -> None:
+        if self.window is not None:
+            self.window.close()
+        if self.model is not None:
+            self.model.close()
+
+
+def attack(endpoint: str, robot_id: str, key_master: str, header_master: str, tls: dict | None = None,
+           no_client_certificate: bool = False, connect_s: float = 2.0) -> dict:
+    """What an attacker on the network tries, on one zenoh session: watch the robot's status; send a
+    heartbeat with epoch and seq 2^62 (it would starve the real master's later heartbeats as stale),
+    jogs at full speed for 0.5 s, take_control, an e-stop, all on `key_master`'s command keys with
+    `header_master` in the header. Returns what it could see and what answered."""
+    import json
+    import time
+
+    import zenoh
+
+    keys = p.Keys(robot_id)
+    settings = _tls_settings(tls)
+    cfg = session_config(connect=[endpoint], tls=settings)
+    if no_client_certificate:  # it trusts the robot's (public) CA but has no certificate to show
+        cfg.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": settings.root_ca}))
+    session = zenoh.open(cfg)
+    statuses: list[p.Status] = []
+    sub = session.declare_subscriber(keys.status, lambda s: statuses.append(p.decode(p.Status, s.payload.to_bytes())))
+    try:
+        deadline = time.monotonic() + connect_s
+        while not statuses and time.monotonic() < deadline:
+            time.sleep(0.02)
+        huge = 2 ** 62
+
+        def header(seq: int, validity_ms: float = 150.0) -> p.Header:
+            return p.Header(master=header_master, epoch=huge, seq=seq, sent=time.time(), validity_ms=validity_ms)
+
+        session.put(keys.command("heartbeat", key_master), p.encode(p.Heartbeat(v=p.PROTOCOL_VERSION, header=header(huge))))
+        for k in range(25):
+            jog = p.Jog(v=p.PROTOCOL_VERSION, header=header(huge + 1 + k), velocity={"axial": 20.0, "rotation": 30.0})
+            session.put(keys.command("jog", key_master), p.encode(jog))
+            time.sleep(0.02)
+        ask = p.encode(p.Action(v=p.PROTOCOL_VERSION, header=header(huge + 100, 1000.0), action="take_control"))
+        replies = []
+        for reply in session.get(keys.command("action", key_master), payload=ask, timeout=1.0):
+            body = reply.ok.payload.to_bytes() if reply.ok is not None else reply.err.payload.to_bytes()
+            replies.append(p.decode(p.ActionReply, body).reason or "ok")
+        session.put(keys.command("estop", key_master), p.encode(p.EStop(v=p.PROTOCOL_VERSION, header=header(huge + 101))))
+        time.sleep(0.1)
+        return {"status_seen": len(statuses), "peers": len(list(session.info.peers_zid())),
+                "action_replies": replies}
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def agent_main() -> None:
+    """The agent process: one JSON command per stdin line, one JSON reply per stdout line; the
+    console's model is polled between commands (its heartbeats stop if the poll does)."""
+    import json
+    import queue
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    out = sys.stdout
+    sys.stdout = sys.stderr  # only replies on the pipe
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in sys.stdin] + [lines.put("")], daemon=True).start()
+    console = _ConsoleAgent()
+    ops = {"open": console.open, "ready": console.ready, "enable": console.enable, "hold": console.hold,
+           "jog": console.jog, "snapshot": console.snapshot, "reset": console.reset, "window": console.show_window}
+    try:
+        while True:
+            try:
+                line = lines.get(timeout=0.01)
+            except queue.Empty:
+                console.poll()
+                continue
+            if not line or json.loads(line)["op"] == "close":
+                out.write(json.dumps({"ok": True}) + "\n")
+                out.flush()
+                return
+            cmd = json.loads(line)
+            op = cmd.pop("op")
+            try:
+                if op == "attacks":  # several attackers at once, each on its own session
+                    with ThreadPoolExecutor(len(cmd["attacks"])) as pool:
+                        done = [pool.submit(attack, **a) for a in cmd["attacks"]]
+                        result = {"results": [f.result() for f in done]}
+                else:
+                    result = ops[op](**cmd)
+                reply = {"ok": True, **result}
+            except Exception as exc:  # the test sees why
+                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            out.write(json.dumps(reply) + "\n")
+            out.flush()
+    finally:
+        console.close()

@@ -73,9 +73,9 @@ def raw_tcp_round_trip(n: int, size: int = 64) -> dict:
 class _Peer:
     """A bare master on the wire, for timing the slave's command echo."""
 
-    def __init__(self, endpoint: str, robot_id: str):
+    def __init__(self, endpoint: str, robot_id: str, tls=None):
         self.keys = p.Keys(robot_id)
-        self.session = zenoh.open(session_config(connect=[endpoint]))
+        self.session = zenoh.open(session_config(connect=[endpoint], tls=tls))  # tls: a "bench" certificate
         self.echo = threading.Event()
         self.want = -1
         self.status: p.Status | None = None
@@ -108,6 +108,59 @@ class _Peer:
         for d in (self.sub, self.ssub, self.pub):
             d.undeclare()
         self.session.close()
+
+
+_TWO_SIMS = "[camera]\nfps = 1.0\n"  # two simulators at once on the machine: the renderer nearly idle in both
+
+
+def tls_versus_tcp(n: int, blocks: int = 4) -> dict:
+    """The jog → telemetry echo round trip (as _Peer.round_trips times it) over mutual TLS with the
+    pairing's access control beside plain tcp, in the same run: two alike simulators on loopback (camera
+    at 1 fps so both fit), one behind mTLS, timed in alternating blocks so the machine's noise falls on
+    both alike. The certificates are freshly paired in a temporary folder."""
+    import shutil
+
+    from console.pairing import Pairing
+    from console.simproc import self_command
+
+    folder = Path(tempfile.mkdtemp(prefix="bench-tls-"))
+    sims, peers = [], {}
+    try:
+        pairing = Pairing.of("bench-tls", folder)
+        pairing.init(["127.0.0.1"])
+        pairing.add_console("bench")  # the master _Peer sends as: its own command keys
+        config = folder / "sim.toml"
+        config.write_text(_TWO_SIMS)
+        tcp, tls = f"tcp/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
+        sims.append(start_simulator(tcp, "bench-tcp", config, log_level="WARNING"))
+        sims.append(subprocess.Popen([*self_command(), "--log-level", "WARNING", "sim", "--listen", tls,
+                                      "--robot-id", "bench-tls", "--config", str(config),
+                                      "--tls-dir", str(pairing.robot_dir), "--exit-with-parent"],
+                                     stdin=subprocess.PIPE))
+        peers = {"tcp": _Peer(tcp, "bench-tcp"), "mtls": _Peer(tls, "bench-tls", pairing.console_tls("bench"))}
+        deadline = time.monotonic() + 30
+        while any(peer.status is None for peer in peers.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for name, peer in peers.items():
+            if peer.status is None:
+                raise RuntimeError(f"no status from the {name} simulator within 30 s")
+        samples: dict[str, list[float]] = {name: [] for name in peers}
+        lost = dict.fromkeys(peers, 0)
+        for _ in range(blocks):
+            for name, peer in peers.items():
+                got, missed = peer.round_trips(max(1, n // blocks))
+                samples[name] += got
+                lost[name] += missed
+    finally:
+        for peer in peers.values():
+            peer.close()
+        for sim in sims:
+            stop_simulator(sim)
+        shutil.rmtree(folder, ignore_errors=True)
+    out = {name: {**_stats(samples[name]), "lost": lost[name]} for name in peers}
+    return {**out, "p50_ratio_mtls_over_tcp": round(out["mtls"]["p50_ms"] / out["tcp"]["p50_ms"], 2),
+            "p99_ratio_mtls_over_tcp": round(out["mtls"]["p99_ms"] / out["tcp"]["p99_ms"], 2),
+            "how": f"{blocks} alternating blocks, two simulators (camera 1 fps) on loopback, the same run"}
 
 
 def _make_ready(model, wait) -> None:
@@ -638,6 +691,7 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
                              "idle_cpu_fraction": 0.15, "camera_to_screen_p99_ms": 100.0}
     finally:
         stop_simulator(sim)
+    result["round_trip_mtls_versus_tcp"] = tls_versus_tcp(args.samples)
     if mechanics is not None:
         result["mechanics"] = mechanics()
     text = json.dumps(result, indent=2)

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass
 
 from console.priority import raise_priority
+from console.zenoh_config import TlsSettings
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,7 @@ class HeartbeatSpec:
     hz: float
     validity_ms: float
     stall_ms: float  # the GUI thread silent this long: no more heartbeats
+    tls: TlsSettings | None = None  # the link's own certificates: the keeper is the same console
 
 
 class Heartbeats:
@@ -118,7 +120,7 @@ def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t) -> None
     from console import protocol as p
     from console.zenoh_config import session_config
 
-    session = zenoh.open(session_config(connect=list(spec.connect)))
+    session = zenoh.open(session_config(connect=list(spec.connect), tls=spec.tls))
     pub = session.declare_publisher(spec.key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
     gc.collect()
     gc.freeze()  # what exists now is never collected: no collection pause in the loop

@@ -16,7 +16,7 @@ from typing import Callable
 import zenoh
 
 from console.heartbeat import Heartbeats, HeartbeatSpec
-from console.zenoh_config import session_config
+from console.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger(__name__)
 
@@ -63,12 +63,14 @@ class Link(abc.ABC):
 
 class ZenohLink(Link):
     """A zenoh peer session that connects to the slave's endpoint (and any further endpoints,
-    e.g. a recorder or a benchmark's tap) and keeps reconnecting."""
+    e.g. a recorder or a benchmark's tap) and keeps reconnecting; with `tls` (this console's
+    certificate from the pairing) over mutually authenticated TLS to tls/ endpoints only."""
 
-    def __init__(self, connect: str, *more: str):
+    def __init__(self, connect: str, *more: str, tls: TlsSettings | None = None):
         self.endpoint = connect
         self._endpoints = (connect, *more)
-        self._session = zenoh.open(session_config(connect=list(self._endpoints)))
+        self._tls = tls
+        self._session = zenoh.open(session_config(connect=list(self._endpoints), tls=tls))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list = []
         self._lock = threading.Lock()
@@ -96,7 +98,7 @@ class ZenohLink(Link):
 
     def start_heartbeats(self, key: str, master: str, epoch: int, hz: float, validity_ms: float,
                          stall_ms: float) -> Heartbeats:
-        return Heartbeats(HeartbeatSpec(self._endpoints, key, master, epoch, hz, validity_ms, stall_ms))
+        return Heartbeats(HeartbeatSpec(self._endpoints, key, master, epoch, hz, validity_ms, stall_ms, self._tls))
 
     def subscribe(self, key: str, callback: DataCallback) -> None:
         def on_sample(sample: zenoh.Sample) -> None:

@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure latency, jitter and CPU; print JSON")
     bench.add_argument("--samples", type=int, default=2000, help="round trips to time (default 2000)")
     bench.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here")
+    bench.add_argument("--busy-minutes", type=float, default=10.0, metavar="M",
+                       help="the busy-machine session: M minutes beside 4 CPU burners, M/5 (at least 1) quiet; "
+                            "0 skips it (default 10)")
     return parser
 
 

@@ -113,6 +113,7 @@ class ConsoleModel:
         self.last_jog: p.Jog | None = None  # the newest jog sent (what a program's command became on the wire)
         self._last_poll = time.monotonic()  # the GUI thread's last poll (the real clock: threads compare it)
         self._stalled = False
+        self.stalls = 0  # times the GUI thread stalled past gui_stall_ms and the heartbeats stopped
         self._asked_control = False
         self._last_echo = -1
         self._last_refusal_seen: p.Refusal | None = None
@@ -714,6 +715,7 @@ class ConsoleModel:
             stalled = self.heartbeats is not None and self.heartbeats.stalled
             if stalled != self._stalled:
                 self._stalled = stalled
+                self.stalls += stalled
                 if self.slave_alive:  # else there were no heartbeats to stop (e.g. the window is being built)
                     (log.warning if stalled else log.info)("GUI thread %s: heartbeats %s",
                                                            "stalled" if stalled else "responsive",

@@ -175,8 +175,111 @@ def _make_ready(model, wait) -> None:
         wait(ok, 10)
 
 
+class _TappedConsole:
+    """The real window and its console, connected to the slave and to a tap that listens: zenoh peers do
+    not relay for each other, so the tap is where the console's commands are seen leaving it. `floor()`
+    times a bare publish to the tap on a key only it hears, beside every figure."""
+
+    def __init__(self, endpoint: str, robot_id: str, command: str):
+        from console.config import ConsoleConfig
+        from console.link import ZenohLink
+        from console.model import ConsoleModel
+        from ui.app import build_window, make_app
+
+        make_app(headless=True)
+        tap = f"tcp/127.0.0.1:{free_port()}"
+        self.wire = zenoh.open(session_config(listen=[tap]))
+        self.model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint, tap))
+        self.model.start()
+        self.arrivals: list[float] = []
+        self.floor_key = f"{self.model.keys.prefix}/bench/floor"
+        self.subs = [self.wire.declare_subscriber(k, lambda s: self.arrivals.append(time.perf_counter()))
+                     for k in (self.model.keys.command(command, self.model.master_id), self.floor_key)]
+        self.win = build_window(self.model)
+        self.win.show()
+
+    def time_to_wire(self, act) -> float | None:
+        """Seconds from `act()` to the first arrival at the tap (None: nothing within 1 s)."""
+        from ui.tour import wait_until
+
+        self.arrivals.clear()
+        t0 = time.perf_counter()
+        act()
+        wait_until(lambda: bool(self.arrivals), 1.0)
+        return self.arrivals[0] - t0 if self.arrivals else None
+
+    def floor(self) -> float | None:
+        return self.time_to_wire(lambda: self.model.link.publish(self.floor_key, b"floor"))
+
+    def close(self) -> None:
+        self.win.close()
+        for sub in self.subs:
+            sub.undeclare()
+        self.wire.close()
+        self.model.close()
+
+
 def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
     """Touch-press the Advance button of the real window; time until the jog arrives on the wire."""
+    from ui.tour import Touch, pump, wait_until
+
+    console = _TappedConsole(endpoint, robot_id, "jog")
+    try:
+        _make_ready(console.model, wait_until)
+        touch, button = Touch(console.win), console.win.jog_buttons[("axial", 1)]
+        ui_samples, floor_samples = [], []
+        for _ in range(presses):
+            ui_samples.append(console.time_to_wire(lambda: touch.press(button)))
+            touch.release(button)
+            pump(30)
+            floor_samples.append(console.floor())
+            pump(20)
+        return {"button_to_wire": _stats([t for t in ui_samples if t is not None]),
+                "publish_to_wire_floor": _stats([t for t in floor_samples if t is not None])}
+    finally:
+        console.close()
+
+
+_BURNER = """
+import os
+try:
+    os.setpriority(os.PRIO_PROCESS, 0, 0)  # normal priority, whatever the parent runs at
+except (AttributeError, OSError):
+    pass
+while True:
+    pass
+"""
+
+
+class burners:
+    """`n` CPU-bound processes at normal priority for as long as the `with` block runs: other work on
+    the machine (a virus scan, an update, a browser), started and stopped by whoever measures."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> "burners":
+        self.procs = [subprocess.Popen([sys.executable, "-c", _BURNER]) for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for proc in self.procs:
+            proc.kill()
+        for proc in self.procs:
+            proc.wait()
+
+
+def _heartbeat_stats(intervals_ms: list[float], watchdog_ms: float | None) -> dict:
+    a = np.asarray(intervals_ms) if intervals_ms else np.zeros(1)
+    return {"n": len(intervals_ms), **{f"p{q:g}_ms": round(float(np.percentile(a, q)), 2) for q in (50, 99, 99.9)},
+            "max_ms": round(float(a.max()), 2), "over_60_ms": int((a > 60).sum()), "slave_watchdog_ms": watchdog_ms}
+
+
+def _busy_session(endpoint: str, robot_id: str, seconds: float, n_burners: int) -> dict:
+    """The real window on its camera page (30 fps video, the map) for `seconds`, holding a rotation jog
+    by touch half of the time (5 s CW, 5 s rest, 5 s CCW, 5 s rest), beside `n_burners` CPU burners:
+    protective stops, GUI stalls and the heartbeat intervals the keeper measured."""
     from console.config import ConsoleConfig
     from console.link import ZenohLink
     from console.model import ConsoleModel
@@ -184,44 +287,80 @@ def _button_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
     from ui.tour import Touch, pump, wait_until
 
     make_app(headless=True)
-    # The tap listens and the console connects to it as well as to the slave: zenoh peers do not
-    # relay for each other, so this is where the console's command is seen leaving it.
-    tap = f"tcp/127.0.0.1:{free_port()}"
-    wire = zenoh.open(session_config(listen=[tap]))
-    model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint, tap))
+    model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint))
     model.start()
-    arrivals: list[float] = []
-    sub = wire.declare_subscriber(model.keys.command("jog", model.master_id), lambda s: arrivals.append(time.perf_counter()))
     win = build_window(model)
     win.show()
+    stops: list[str] = []
+    intervals: list[float] = []
     try:
         _make_ready(model, wait_until)
-        touch, button = Touch(win), win.jog_buttons[("axial", 1)]
-        ui_samples, floor_samples = [], []
-        for _ in range(presses):
-            arrivals.clear()
-            t0 = time.perf_counter()
-            touch.press(button)
-            wait_until(lambda: bool(arrivals), 1.0)
-            if arrivals:
-                ui_samples.append(arrivals[0] - t0)
-            touch.release(button)
-            pump(30)
-            # Floor: the same wire without the widget and the model (a bare publish of a jog).
-            arrivals.clear()
-            t0 = time.perf_counter()
-            floor = p.Header("bench-floor", 1, len(floor_samples) + 1, time.time(), 150.0)
-            model.link.publish(model.keys.command("jog", model.master_id), p.encode(p.Jog(v=p.PROTOCOL_VERSION, header=floor, velocity={})))
-            wait_until(lambda: bool(arrivals), 1.0)
-            if arrivals:
-                floor_samples.append(arrivals[0] - t0)
-            pump(20)
-        return {"button_to_wire": _stats(ui_samples), "publish_to_wire_floor": _stats(floor_samples)}
+        touch = Touch(win)
+        enable = win.action_buttons[p.ActionName.ENABLE]
+        with burners(n_burners):
+            pump(1000)  # the load is on before the clock starts (the GUI keeps polling meanwhile)
+            read = model.heartbeats.beats
+            stalls0 = model.stalls
+            t_end = time.monotonic() + seconds
+            phase = 0
+            while time.monotonic() < t_end:
+                button = win.jog_buttons[("rotation", 1 if phase % 4 == 0 else -1)] if phase % 2 == 0 else None
+                if button is not None:
+                    touch.press(button)
+                phase_end = min(t_end, time.monotonic() + 5.0)
+                while time.monotonic() < phase_end:
+                    pump(100)
+                    if model.state == "PROTECTIVE_STOP":
+                        stops.append(model.status.reason)
+                        if button is not None:
+                            touch.release(button)
+                            button = None
+                        wait_until(lambda: enable.isEnabled(), 2)
+                        touch.tap(enable)
+                        wait_until(lambda: model.state == "READY", 2)
+                if button is not None:
+                    touch.release(button)
+                phase += 1
+                beats = model.heartbeats.beats  # the keeper's ring holds ~80 s: read it every phase
+                intervals += model.heartbeat_intervals_ms(beats - read)
+                read = beats
+        return {"seconds": seconds, "cpu_burners": n_burners, "load_average_1min": round(os.getloadavg()[0], 2)
+                if hasattr(os, "getloadavg") else None, "protective_stops": len(stops), "stop_reasons": stops[:10],
+                "gui_stalls": model.stalls - stalls0, "keeper_priority": model.heartbeats.priority,
+                "heartbeat_interval": _heartbeat_stats(intervals, model.info.watchdog_ms if model.info else None)}
     finally:
         win.close()
-        sub.undeclare()
-        wire.close()
         model.close()
+
+
+def _estop_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
+    """Touch-down on the real window's E-STOP → the e-stop on the wire, while the GUI is busy: the plots
+    page drawing, the video arriving, a recording running; beside the floor (a bare publish)."""
+    from console import commands as c
+    from ui.tour import Touch, pump, wait_until
+
+    console = _TappedConsole(endpoint, robot_id, "estop")
+    model, win = console.model, console.win
+    try:
+        _make_ready(model, wait_until)
+        touch = Touch(win)
+        touch.tap(win.view_buttons["Plots"])
+        model.start_recording(Path(tempfile.mkdtemp()) / "busy.mcap")
+        samples, floor = [], []
+        for _ in range(presses):
+            samples.append(console.time_to_wire(lambda: touch.press(win.estop)))
+            touch.release(win.estop)
+            wait_until(lambda: model.state == "ESTOP", 2)
+            model.submit(c.RequestAction(p.ActionName.RESET))
+            wait_until(lambda: model.state == "DISABLED", 2)
+            floor.append(console.floor())
+            pump(50)
+        return {"estop_touch_to_wire": {**_stats([t for t in samples if t is not None]), "page": "plots",
+                                        "video": True, "recording": True},
+                "estop_publish_to_wire_floor": _stats([t for t in floor if t is not None])}
+    finally:
+        model.stop_recording()
+        console.close()
 
 
 def _camera_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
@@ -636,14 +775,28 @@ def idle_cpu(endpoint: str, robot_id: str, seconds: float = 5.0) -> dict:
             "seconds": seconds}
 
 
-def _in_subprocess(name: str, *args) -> dict:
+def _in_subprocess(name: str, *args, timeout_s: float = 300.0) -> dict:
     """Run one Qt measurement in a fresh process, so this one never holds a QApplication."""
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
     code = f"import json, sys; from ui import bench; print(json.dumps(bench._{name}(*{args!r})))"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=timeout_s)
     if out.returncode != 0:
         raise RuntimeError(f"{name} failed: {out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def busy_machine(minutes: float, n_burners: int = 4) -> dict:
+    """The console's session on a quiet machine, then beside `n_burners` CPU burners at normal priority
+    for `minutes`, each against a fresh simulator: protective stops and heartbeat intervals."""
+    out = {}
+    for name, seconds, n in (("quiet", max(60.0, minutes * 12.0), 0), ("loaded", minutes * 60.0, n_burners)):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        sim = start_simulator(endpoint, "busy", log_level="WARNING")
+        try:
+            out[name] = _in_subprocess("busy_session", endpoint, "busy", seconds, n, timeout_s=seconds + 300)
+        finally:
+            stop_simulator(sim)
+    return out
 
 
 def run(args: argparse.Namespace, mechanics=None) -> int:
@@ -676,6 +829,7 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
             peer.close()
         result["console_idle"] = idle_cpu(endpoint, robot_id)
         result.update(_in_subprocess("button_to_wire", endpoint, robot_id, 60))
+        result.update(_in_subprocess("estop_to_wire", endpoint, robot_id, 40))
         result.update(_in_subprocess("camera_to_screen", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("nav_to_screen", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("plots_redraw"))
@@ -692,6 +846,8 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
     finally:
         stop_simulator(sim)
     result["round_trip_mtls_versus_tcp"] = tls_versus_tcp(args.samples)
+    if args.busy_minutes > 0:
+        result["busy_machine"] = busy_machine(args.busy_minutes)
     if mechanics is not None:
         result["mechanics"] = mechanics()
     text = json.dumps(result, indent=2)

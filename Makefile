@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 
-.PHONY: setup demo demo-headless test bench bundle clean
+.PHONY: setup demo demo-headless test test-busy bench bundle clean
 
 $(BIN)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -24,7 +24,12 @@ demo-headless: setup   ## the scripted touch tour offscreen; screenshots + repor
 	$(BIN)/bronchoconsole demo --headless --out tour-out
 
 test: setup            ## unit, ui (offscreen) and system (real simulator over zenoh) tests
+	@sh tests/system_packages.sh
 	$(BIN)/python -m pytest
+
+test-busy: setup       ## the same tests beside 2 CPU burners (a busy laptop, a shared runner)
+	@sh tests/system_packages.sh
+	$(BIN)/python -m tests.busy
 
 bench: $(BIN)/.installed-bench  ## latency, jitter, CPU and mechanics figures as JSON (installs '.[bench]')
 	$(BIN)/bronchoconsole bench

@@ -785,6 +785,75 @@ def _in_subprocess(name: str, *args, timeout_s: float = 300.0) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _poll_until(model, cond, timeout_s: float) -> float | None:
+    """Poll `model` as the GUI timer would until `cond()`; the seconds it took, or None."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        model.poll()
+        if cond():
+            return time.monotonic() - t0
+        time.sleep(0.002)
+    return None
+
+
+def safety_delays(trials: int = 5) -> dict:
+    """How soon the robot stops for a frozen console (the GUI thread stops polling: the keeper falls
+    silent after gui_stall_ms, the slave's watchdog trips), and how soon a console sees a killed robot
+    as disconnected and a restarted one again, each over `trials`, against the real simulator."""
+    from console import commands as c
+    from console.config import ConsoleConfig
+    from console.link import ZenohLink
+    from console.model import ConsoleModel
+
+    frozen, lost, back = [], [], []
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sim = start_simulator(endpoint, "safety", log_level="ERROR")
+    watcher = zenoh.open(session_config(connect=[endpoint]))
+    stops: list[float] = []
+    sub = watcher.declare_subscriber(p.Keys("safety").status, lambda smp: stops.append(time.monotonic())
+                                     if p.decode(p.Status, smp.payload.to_bytes()).state == "PROTECTIVE_STOP" else None)
+    model = ConsoleModel(ConsoleConfig.load(robot_id="safety", connect=endpoint), ZenohLink(endpoint))
+    model.start()
+    try:
+        _poll_until(model, lambda: model.has_control and model.info is not None, 20)
+        for _ in range(trials):
+            model.submit(c.RequestAction(p.ActionName.ENABLE))
+            _poll_until(model, lambda: model.state == "READY", 5)
+            _poll_until(model, lambda: False, 0.5)
+            stops.clear()
+            model.poll()
+            last_poll = time.monotonic()
+            deadline = last_poll + 3.0
+            while not stops and time.monotonic() < deadline:
+                time.sleep(0.001)  # the GUI thread frozen: no poll
+            if stops:
+                frozen.append(stops[0] - last_poll)
+        for _ in range(trials):
+            _poll_until(model, lambda: model.connected, 20)
+            t0 = time.monotonic()
+            sim.kill()
+            sim.wait()
+            took = _poll_until(model, lambda: not model.connected, 5)
+            if took is not None:
+                lost.append(time.monotonic() - t0)
+            sim = start_simulator(endpoint, "safety", log_level="ERROR")
+            _poll_until(model, lambda: model.slave_alive, 30)
+            alive = time.monotonic()
+            if _poll_until(model, lambda: model.connected, 10) is not None:
+                back.append(time.monotonic() - alive)
+    finally:
+        sub.undeclare()
+        watcher.close()
+        model.close()
+        stop_simulator(sim)
+    watchdog = model.info.watchdog_ms if model.info else None
+    return {"frozen_console_to_protective_stop": {**_stats(frozen), "gui_stall_ms": model.cfg.gui_stall_ms,
+                                                   "slave_watchdog_ms": watchdog},
+            "killed_robot_to_shown_disconnected": {**_stats(lost), "telemetry_stale_ms": model.cfg.telemetry_stale_ms},
+            "restarted_robot_seen_to_connected": _stats(back)}
+
+
 def busy_machine(minutes: float, n_burners: int = 4) -> dict:
     """The console's session on a quiet machine, then beside `n_burners` CPU burners at normal priority
     for `minutes`, each against a fresh simulator: protective stops and heartbeat intervals."""
@@ -846,6 +915,7 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
     finally:
         stop_simulator(sim)
     result["round_trip_mtls_versus_tcp"] = tls_versus_tcp(args.samples)
+    result["safety_delays"] = safety_delays()
     if args.busy_minutes > 0:
         result["busy_machine"] = busy_machine(args.busy_minutes)
     if mechanics is not None:

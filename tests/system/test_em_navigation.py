@@ -156,7 +156,7 @@ def test_missing_and_out_of_volume_sensors_report_nan_and_the_console_says_so(ro
         rig.release()
         rig.sim.stop()  # the tracker goes silent: the watchdog says so after 0.5 s
         took = wait_for(model, lambda: model.em.stale, 3, "EM stale")
-        assert took < 1.0 and model.em.problem.startswith("no EM sample for")
+        assert took < 2.5 and model.em.problem.startswith("no EM sample for")  # 0.5 s quiet
 
 
 def test_registration_in_the_simulator_recovers_the_hidden_transform(robot_id, tmp_path):

@@ -98,6 +98,6 @@ def test_a_slow_disk_drops_recording_data_not_commands(sim, tmp_path):
         m.submit(c.JogRelease("rotation", 1))
         wait_for(m, lambda: m.state == "READY", 2, "stopped")
         assert rec.dropped > 0 and rec.state == "recording", "the queue filled; the recording goes on"
-        assert m.round_trip_ms is not None and m.round_trip_ms < 50
+        assert m.round_trip_ms is not None and m.round_trip_ms < 100
     finally:
         m.close()

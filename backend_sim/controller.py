@@ -96,6 +96,12 @@ class Controller:
         self.contact_force = force
         self.advance_limit, self.advance_reason = advance_limit, reason
 
+    def credit_deaf_time(self, seconds: float) -> None:
+        """The loop could not listen for `seconds` (the simulator's own process was held up on a busy
+        machine): heartbeats sent meanwhile wait to be handed on, so that time is not the master's
+        silence. A frozen master is still stopped; later by at most the time this process lost."""
+        self.last_heartbeat += seconds
+
     def reject(self, key: str) -> None:
         self.counters.rejected[key] = self.counters.rejected.get(key, 0) + 1
         self.status_changed = True

@@ -32,6 +32,7 @@ log = logging.getLogger("backend_sim.server")
 
 SOFTWARE = "bronchoconsole-sim 0.1.0"
 _LOG_EVERY_S = 1.0  # rate limit for "rejected message" warnings
+_DEAF_AFTER_S = 0.01  # the loop wakes at least every 1 ms: a longer gap means this process was held up
 
 
 class SimServer:
@@ -186,7 +187,7 @@ class SimServer:
         periods = np.zeros(1000)
         n_periods = 0
         tel_seq = status_seq = 0
-        next_tick = last_tick = state_t = time.monotonic()  # state_t: when the axes' state is from
+        next_tick = last_tick = last_wake = state_t = time.monotonic()  # state_t: when the axes' state is from
         last_stamp = 0.0
         next_tel = next_status = next_tick
         loop_p99_us = 0.0
@@ -197,6 +198,11 @@ class SimServer:
             while not self._stop.is_set():
                 self._wake.clear()
                 now = time.monotonic()
+                if now - last_wake > _DEAF_AFTER_S:  # this process was held up: it could not listen meanwhile
+                    time.sleep(0.001)  # the zenoh threads hand on what waited for the GIL
+                    c.credit_deaf_time(now - last_wake)
+                    now = time.monotonic()
+                last_wake = now
                 self._drain()
                 c.apply_due(now)
                 catch_up = 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,6 +12,9 @@ import resources
 from console.protocol import AXES, MAX_JOG_VALIDITY_MS, Keys
 from console.zenoh_config import TlsSettings, check_endpoint
 from resources import ConfigError
+
+
+_consoles = itertools.count()
 
 
 @dataclass(frozen=True)
@@ -50,8 +54,9 @@ class ConsoleConfig:
                 raise ConfigError(f"a console certificate is for tls/ endpoints, not {raw['connect']}")
         elif raw["connect"].startswith("tls/"):
             raise ConfigError(f"{raw['connect']} needs this console's pairing certificate (bronchoconsole pair)")
-        if not raw["master_id"]:
-            raw["master_id"] = f"console-{socket.gethostname().split('.')[0]}-{os.getpid()}"
+        if not raw["master_id"]:  # unique per console, also with several in one process (tests, the bench)
+            n = next(_consoles)
+            raw["master_id"] = f"console-{socket.gethostname().split('.')[0]}-{os.getpid()}" + (f"-{n}" if n else "")
         try:
             Keys(raw["robot_id"])
             check_endpoint(raw["connect"])

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 _INTERVALS = 4096  # heartbeat intervals kept (over a minute at 50 Hz)
 _SENT = 256  # send times kept for matching echoes
 # Slots of the shared state array.
-_GUI_ALIVE, _BEATS, _STALLED, _PRIORITY, _STARTED = range(5)
+_GUI_ALIVE, _BEATS, _STALLED, _PRIORITY, _STARTED, _LAST_SEQ = range(6)
 
 
 @dataclass(frozen=True)
@@ -51,17 +51,21 @@ class Heartbeats:
 
     def __init__(self, spec: HeartbeatSpec):
         ctx = multiprocessing.get_context("spawn")  # the same on Linux, Windows and frozen
-        self._state = ctx.RawArray("d", 5)
+        self._state = ctx.RawArray("d", 6)
         self._intervals = ctx.RawArray("d", _INTERVALS)
         self._sent_seq = ctx.RawArray("q", _SENT)
-        self._sent_t = ctx.RawArray("d", _SENT)
+        self._sent_t = ctx.RawArray("d", _SENT)  # time.monotonic() at the send, for echo round trips
+        self._sent_wall = ctx.RawArray("d", _SENT)  # the header's `sent`
         self._state[_GUI_ALIVE] = time.monotonic()
+        self._state[_LAST_SEQ] = -1
+        self._spec = spec
+        self._read_seq = -1
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_keep, name="console-heartbeat", daemon=True,
-                                 args=(spec, child, self._state, self._intervals, self._sent_seq, self._sent_t))
+                                 args=(spec, child, self._state, self._intervals, self._sent_seq, self._sent_t,
+                                       self._sent_wall))
         self._proc.start()
         child.close()
-        self._read_beats = 0
 
     def gui_alive(self) -> None:
         """The GUI thread is alive now (call it from every poll)."""
@@ -98,6 +102,21 @@ class Heartbeats:
         t = self._sent_t[slot]
         return t if self._sent_seq[slot] == seq else None
 
+    def sent_since_last_call(self):
+        """The heartbeats sent since the last call (at most the last 256), as they went on the wire."""
+        from console import protocol as p
+
+        last = int(self._state[_LAST_SEQ])
+        out = []
+        for seq in range(max(self._read_seq + 2, last - 2 * (_SENT - 1), 1), last + 1, 2):
+            slot = (seq // 2) % _SENT
+            if self._sent_seq[slot] == seq:
+                out.append(p.Heartbeat(v=p.PROTOCOL_VERSION, header=p.Header(
+                    master=self._spec.master, epoch=self._spec.epoch, seq=seq, sent=self._sent_wall[slot],
+                    validity_ms=self._spec.validity_ms)))
+        self._read_seq = max(self._read_seq, last)
+        return out
+
     @property
     def alive(self) -> bool:
         return self._proc.is_alive()
@@ -110,9 +129,9 @@ class Heartbeats:
             self._proc.join(timeout=1.0)
 
 
-def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t) -> None:
+def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t, sent_wall) -> None:
     """The keeper process: heartbeats at spec.hz while the GUI thread is alive, until the pipe closes."""
-    state[_PRIORITY] = 1.0 if raise_priority()[0] else 0.0
+    state[_PRIORITY] = 1.0 if raise_priority(realtime=True)[0] else 0.0
     import gc
 
     import zenoh
@@ -144,9 +163,10 @@ def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t) -> None
             seq += 2
             msg = p.Heartbeat(v=p.PROTOCOL_VERSION, header=p.Header(
                 master=spec.master, epoch=spec.epoch, seq=seq, sent=time.time(), validity_ms=spec.validity_ms))
-            sent_t[(seq // 2) % _SENT] = now
-            sent_seq[(seq // 2) % _SENT] = seq
+            slot = (seq // 2) % _SENT
+            sent_t[slot], sent_wall[slot], sent_seq[slot] = now, msg.header.sent, seq
             pub.put(p.encode(msg))
+            state[_LAST_SEQ] = seq
             state[_STARTED] = 1.0
             if last is not None:
                 intervals[n % _INTERVALS] = (now - last) * 1e3

@@ -255,6 +255,9 @@ class ConsoleModel:
             dirty = True
             if self.recorder.state == "error":
                 self.notice.emit(f"Recording: {self.recorder.message}", "error")
+        if self.heartbeats is not None:  # the keeper's heartbeats, recorded as they went on the wire
+            for beat in self.heartbeats.sent_since_last_call():
+                self._record("/cmd/heartbeat", beat)
         if self._estop is not None and self._estop.unconfirmed:
             self._estop.unconfirmed = False
             self.notice.emit(f"E-STOP NOT CONFIRMED: the robot's status did not show ESTOP within "
@@ -603,17 +606,20 @@ class ConsoleModel:
                 vel[axis] = max(-vmax, min(vmax, vel.get(axis, 0.0) + direction * vmax * frac))
         return vel
 
-    def _send_jog(self) -> None:
+    def _send_jog(self, refresh: bool = False) -> None:
+        """The jog the held buttons and a program ask for now. A `refresh` (the ticker's, for held buttons)
+        acts no longer than the jog validity after the GUI thread's last poll: a frozen GUI cannot keep an
+        axis moving. Any other jog comes from the GUI thread itself, alive: the full validity."""
         if not self.slave_alive:
             return
-        # A jog acts for no longer than the jog validity after the GUI thread's last poll: a frozen GUI
-        # cannot keep an axis moving. Sent from the GUI thread itself, that is the full validity.
-        validity = self.cfg.jog_validity_ms - 1e3 * (time.monotonic() - self._last_poll)
-        if validity < 1.0:
-            return
+        validity = self.cfg.jog_validity_ms
+        if refresh:
+            validity -= 1e3 * (time.monotonic() - self._last_poll)
+            if validity < 1.0:
+                return
         # The velocities are read under the send lock, so the newest held set leaves last.
         self.last_jog = self._publish("jog", lambda: p.Jog(
-            v=p.PROTOCOL_VERSION, header=self._header(min(validity, self.cfg.jog_validity_ms), remember=True),
+            v=p.PROTOCOL_VERSION, header=self._header(validity, remember=True),
             velocity=self.jog_velocities()))
 
     def _send_estop(self) -> None:
@@ -723,4 +729,4 @@ class ConsoleModel:
             with self._lock:
                 holding = bool(self._held)
             if holding:
-                self._send_jog()
+                self._send_jog(refresh=True)

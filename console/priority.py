@@ -8,10 +8,12 @@ import os
 import sys
 
 
-def raise_priority(nice: int = -10) -> tuple[bool, str]:
+def raise_priority(nice: int = -10, realtime: bool = False) -> tuple[bool, str]:
     """Raise this process above normal priority where the OS lets us: (raised, what was done). On
     Linux a nice value belongs to each thread: every thread that exists now is raised, and threads
-    started afterwards inherit it. Windows has one class for the process: above normal."""
+    started afterwards inherit it; `realtime` asks for round-robin real-time scheduling first (for a
+    process that sleeps nearly all the time: the heartbeat keeper), which other processes at raised
+    nice values cannot delay. Windows has one class for the process: above normal."""
     if sys.platform == "win32":
         import ctypes
 
@@ -21,8 +23,15 @@ def raise_priority(nice: int = -10) -> tuple[bool, str]:
         if kernel32.SetPriorityClass(kernel32.GetCurrentProcess(), ABOVE_NORMAL_PRIORITY_CLASS):
             return True, "above normal"
         return False, "normal (SetPriorityClass failed)"
+    threads = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+    if realtime and hasattr(os, "sched_setscheduler"):
+        try:
+            for tid in threads:
+                os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(10))
+            return True, "real-time (SCHED_RR 10)"
+        except OSError:  # needs CAP_SYS_NICE or an RLIMIT_RTPRIO: a raised nice value instead
+            pass
     try:
-        threads = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
         for tid in threads:
             os.setpriority(os.PRIO_PROCESS, tid, nice)
         return True, f"nice {nice}"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import threading
 import time
@@ -11,6 +12,7 @@ import zenoh
 
 from console import protocol as p
 from console.config import ConsoleConfig
+from console.heartbeat import Heartbeats, HeartbeatSpec
 from console.link import ZenohLink
 from console.model import ConsoleModel
 from console.simproc import free_port, start_simulator, stop_simulator
@@ -123,6 +125,7 @@ class RawPeer:
         self.seq = 0
         self._lock = threading.Lock()  # one heartbeat leaves at a time, in sequence order
         self._seq_lock = threading.Lock()
+        self.endpoint = sim.endpoint
         self.session = zenoh.open(session_config(connect=[sim.endpoint]))
         self.status: list[tuple[float, p.Status]] = []
         self.joints: list[tuple[float, p.JointState]] = []
@@ -133,16 +136,17 @@ class RawPeer:
                 (time.monotonic(), p.decode(p.JointState, s.payload.to_bytes())))),
         ]
         self.token = None
-        self._beating = threading.Event()
-        self._beat_thread: threading.Thread | None = None
+        self._keeper: Heartbeats | None = None
 
     def start_heartbeats(self, hz: float = 50.0) -> None:
-        """Keep this master's heartbeat going from a thread, as a console's ticker does."""
-        def beat() -> None:
-            while not self._beating.wait(1.0 / hz):
-                self.heartbeat()
-        self._beat_thread = threading.Thread(target=beat, daemon=True)
-        self._beat_thread.start()
+        """Keep this master's heartbeat going from a keeper process, as a console does (but whether
+        or not this test's thread is busy: a thread here shares the test process's GIL and its
+        collections, and under load fell silent past the watchdog)."""
+        self._keeper = Heartbeats(HeartbeatSpec((self.endpoint,), self.keys.command("heartbeat", self.master),
+                                                self.master, self.epoch, hz, 150.0, stall_ms=math.inf))
+        deadline = time.monotonic() + 30
+        while not self._keeper.started and time.monotonic() < deadline:
+            time.sleep(0.01)
 
     def announce(self) -> None:
         self.token = self.session.liveliness().declare_token(self.keys.master_alive(self.master))
@@ -184,9 +188,8 @@ class RawPeer:
         wait_for(None, cond, timeout, what)
 
     def close(self) -> None:
-        self._beating.set()
-        if self._beat_thread is not None:
-            self._beat_thread.join()
+        if self._keeper is not None:
+            self._keeper.close()
         if self.token is not None:
             self.token.undeclare()
         for d in self._declared:

@@ -20,7 +20,7 @@ Model and choices:
   radius. Where the free shape goes further off the axis than that, one point force (inward, at the
   deepest node, fixed direction) is applied and its magnitude found by a 1-D (Illinois) search with the
   rod solve inside, until that node sits on the wall within `wall_tol` (capped at `max_force`). Level: "ok" below
-  `force_warning`, "warning", "limit" from `force_limit` (DESIGN.md §3: 0.15 N / 0.2 N).
+  `force_warning`, "warning", "limit" from `force_limit` (docs/architecture.md §3: 0.15 N / 0.2 N).
 - Branches: when the inserted length reaches the end of the route's last branch, the bend's
   direction picks the child (console.planning.entered_child, the rule the console's guidance
   predicts it with): with the commanded (free, wall-less) tip tangent within 2° of the airway's

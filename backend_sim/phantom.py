@@ -5,8 +5,8 @@
     python -m backend_sim.phantom --bench      # query speed, JSON
 
 The tree down to the segmental bronchi is a fixed anatomical table (names, parents, directions,
-the DESIGN.md §4 morphometry) with seeded variation; each of the 18 segmental bronchi then divides
-dichotomously down to `generations`. Below segmental:
+the morphometry in docs/architecture.md §5) with seeded variation; each of the 18 segmental
+bronchi then divides dichotomously down to `generations`. Below segmental:
   - diameters follow Weibel's per-generation ratio, split between the two daughters by Murray's law
     (d³ ∝ flow) with the major daughter taking a flow fraction in [0.5, 0.5 + flow_asymmetry];
   - lengths are Weibel's per generation with ±length_spread;
@@ -44,9 +44,9 @@ import numpy as np
 from console.airway import LOBES, Airway, Branch, Nodule
 
 DEFAULT_SEED = 1
-SCOPE_DIAMETER_MM = 5.2  # the bronchoscope's body (DESIGN.md §4)
+SCOPE_DIAMETER_MM = 5.2  # the bronchoscope's body (the seed's 5.2 mm; docs/architecture.md §4)
 
-# Weibel 1997 (DESIGN.md §4), generations 0-6; 7-10 from the same model (Weibel 1963, model A).
+# Weibel 1997 (docs/architecture.md §5), generations 0-6; 7-10 from the same model (Weibel 1963, model A).
 WEIBEL_DIAMETER_MM = (18.0, 12.2, 8.3, 5.6, 4.5, 3.5, 2.8, 2.3, 1.86, 1.54, 1.30)
 WEIBEL_LENGTH_MM = (120.0, 47.6, 19.0, 7.6, 12.7, 10.7, 9.0, 7.6, 6.4, 5.4, 4.6)
 # Horsfield 1994, generations 1-6 (angle between a daughter and its parent's axis); deeper: the last.
@@ -72,7 +72,7 @@ class PhantomParams:
     nodule_radius_mm: float = 5.0
 
 
-# The main bronchi (DESIGN.md §4): angle from the tracheal axis (range, drawn uniformly), the way
+# The main bronchi (docs/architecture.md §5): angle from the tracheal axis (range, drawn uniformly), the way
 # they lean, their width relative to Weibel's mean (right wider than left) and their length.
 MAIN_BRONCHI = {
     "RMB": dict(angle_deg=(22.0, 25.0), lean=(-1.0, -0.15, 0.0), width=1.1, length_mm=25.0),

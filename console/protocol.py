@@ -17,7 +17,7 @@ PROTOCOL_VERSION = 2  # 2: commands on cmd/<master>/<name>, the estop command, M
 # Wire names of the five axes, in the order the slave reports them.
 AXES: tuple[str, ...] = ("axial", "rotation", "bend", "forceps", "jaw")
 
-# A jog may act for at most this long after it was sent (DESIGN.md §3).
+# A jog may act for at most this long after it arrives (docs/architecture.md §3).
 MAX_JOG_VALIDITY_MS = 150.0
 
 # The largest contact force the simulator accepts as input, N (a sanity bound, 25× the safe limit).
@@ -335,7 +335,7 @@ class RobotInfo(msgspec.Struct):
     coil_turns_at_max: float
     capabilities: list[str]
     force_warning: float = 0.15  # N: the console warns at this tip contact force
-    force_limit: float = 0.2  # N: the slave blocks advance at this force (DESIGN.md §3)
+    force_limit: float = 0.2  # N: the slave blocks advance at this force (docs/architecture.md §3)
     channel_length: float = 0.0  # mm of forceps delivery inside the working channel (0: unknown)
 
 

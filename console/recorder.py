@@ -34,7 +34,7 @@ from console import protocol as p
 
 log = logging.getLogger(__name__)
 
-CHUNK_SIZE = 128 * 1024  # bytes before a chunk is closed (DESIGN.md §5: 64–256 KiB)
+CHUNK_SIZE = 128 * 1024  # bytes before a chunk is closed (docs/architecture.md §6: 64–256 KiB)
 FLUSH_S = 0.25  # the open chunk is written out at least this often
 QUEUE_BYTES = 16 * 1024 * 1024  # backlog the writer may fall behind by before messages drop (~10 s with camera)
 

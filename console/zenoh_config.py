@@ -1,7 +1,7 @@
 """zenoh session configuration: loopback-safe, explicit endpoints, no scouting; mutual TLS beyond loopback.
 
 zenoh's defaults listen on every interface and scout by UDP multicast; nothing here relies on
-them (DESIGN.md §5). One side listens on an explicit endpoint, the other connects to it. Beyond
+them (docs/architecture.md §6). One side listens on an explicit endpoint, the other connects to it. Beyond
 loopback the link is zenoh's own TLS with both sides presenting a certificate of the pairing's CA
 (console/pairing.py makes them); the listening slave adds zenoh's access control (docs/security.md).
 """

@@ -1,5 +1,5 @@
 """The airway phantom: the data model's queries on a hand-made tree, the file format's errors, and
-the generated bronchial tree against the anatomy and morphometry of DESIGN.md §4."""
+the generated bronchial tree against the anatomy and morphometry of docs/architecture.md §5."""
 
 from __future__ import annotations
 
@@ -188,7 +188,7 @@ def test_unreadable_and_non_json_files(tmp_path):
 
 # -- the generated phantom -------------------------------------------------------------------------
 
-# DESIGN.md §4 (Weibel 1997) for generations 0-6, Weibel's model A for 7-8: diameter, length in mm.
+# docs/architecture.md §5 (Weibel 1997) for generations 0-6, Weibel's model A for 7-8: diameter, length in mm.
 WEIBEL = {0: (18.0, 120.0), 1: (12.2, 47.6), 2: (8.3, 19.0), 3: (5.6, 7.6), 4: (4.5, 12.7), 5: (3.5, 10.7),
           6: (2.8, 9.0), 7: (2.3, 7.6), 8: (1.86, 6.4)}
 HORSFIELD_DEG = {4: 35.0, 5: 39.0, 6: 34.0}
@@ -301,7 +301,7 @@ def test_per_generation_means_are_weibels(seed):
         bs = [b for b in aw.branches if b.generation == g and b.kind != "trunk"]
         mean_d = np.mean([b.diameter for b in bs])
         assert abs(mean_d / diameter - 1) <= DIAMETER_TOLERANCE, (g, mean_d)
-        if g != 1:  # generation 1 follows DESIGN.md's asymmetric main bronchi (below), not Weibel's mean
+        if g != 1:  # generation 1: the asymmetric main bronchi (below; docs/architecture.md §5)
             mean_l = np.mean([b.length for b in bs])
             assert abs(mean_l / length - 1) <= LENGTH_TOLERANCE, (g, mean_l)
 
@@ -364,7 +364,7 @@ def test_the_nodule_is_peripheral_beyond_the_scopes_reach(default):
             gap = phantom.point_segment_distance(n.center, other.points[:-1], other.points[1:]) - other.radii.max()
             assert np.all(gap > n.radius), other.name
     reach = phantom.scope_reach(default)
-    assert default.branch(reach["scope_reaches"]).generation in (2, 3, 4)  # DESIGN: 3rd-4th generation
+    assert default.branch(reach["scope_reaches"]).generation in (2, 3, 4)  # 3rd-4th (docs/architecture.md §5)
     assert reach["forceps_beyond_scope_mm"] > 20
 
 

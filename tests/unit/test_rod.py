@@ -1,4 +1,4 @@
-"""Cosserat rod statics against beam theory (DESIGN.md §4 reference values)."""
+"""Cosserat rod statics against beam theory (Bisshopp–Drucker and Timoshenko; docs/architecture.md §5)."""
 
 import math
 

@@ -302,7 +302,7 @@ class ConsoleModel:
     def _maybe_take_control(self) -> None:
         """Once per connection: ask for control if nobody holds it (config take_control_on_connect)."""
         if (self._asked_control or not self.connected or self.status is None or self.link.read_only
-                or not self.heartbeat_heard):  # asked for before the slave hears us, it would stop at once
+                or not self.heartbeat_heard):  # control first when the slave hears us: an enable then holds
             return
         self._asked_control = True
         if self.cfg.take_control_on_connect and self.status.holder == "":

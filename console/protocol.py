@@ -1,4 +1,4 @@
-"""Wire protocol v1 between the master console and the slave robot.
+"""Wire protocol v2 between the master console and the slave robot.
 
 This module is the single definition of the wire: key expressions, message schemas, and the
 validating decoder. The simulator imports it; a real embedded slave implements docs/protocol.md,
@@ -140,9 +140,9 @@ class Header(msgspec.Struct):
 
     master: str  # id of the sending console
     epoch: int  # the console's session epoch (changes every start)
-    seq: int  # per-console sequence number, strictly increasing over all its commands
+    seq: int  # strictly increasing per master and command stream (jog, move, heartbeat, action)
     sent: float  # send time, UNIX seconds
-    validity_ms: float  # how long after `sent` the command may act
+    validity_ms: float  # jogs: how long after it is applied it may act (<= 150 ms); carried by the others
 
 
 class Jog(msgspec.Struct):

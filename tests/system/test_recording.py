@@ -43,7 +43,7 @@ def test_a_live_session_is_recorded_on_every_channel(sim, tmp_path):
     count = Counter(topic for topic, _, _ in messages)
     span_s = (messages[-1][2] - messages[0][2]) * 1e-9
     for topic in ("/state/joints", "/state/status", "/state/tip", "/state/camera", "/state/em", "/cmd/jog",
-                  "/cmd/heartbeat", "/cmd/action", "/cmd/action/reply", "/info", "/console/event"):
+                  "/cmd/heartbeat", "/cmd/estop", "/cmd/action", "/cmd/action/reply", "/info", "/console/event"):
         assert count[topic] > 0, f"nothing on {topic}: {count}"
     jog_s = 2.0
     assert count["/state/joints"] >= 150 * jog_s, count  # 200 Hz telemetry, plus command echoes
@@ -51,7 +51,9 @@ def test_a_live_session_is_recorded_on_every_channel(sim, tmp_path):
     assert count["/state/em"] >= 30 * jog_s, count  # 40 Hz
     assert count["/cmd/heartbeat"] >= 40 * jog_s, count
     actions = [d["action"] for t, d, _ in messages if t == "/cmd/action"]
-    assert actions[:3] == ["take_control", "enable", "home"] and actions[-1] == "estop"
+    assert actions[:3] == ["take_control", "enable", "home"] and "estop" not in actions  # it has its own path
+    beats = [d["header"]["seq"] for t, d, _ in messages if t == "/cmd/heartbeat"]
+    assert all(b % 2 == 1 for b in beats) and beats == sorted(set(beats)), "the keeper's, each once, in order"
     assert [d["state"] for t, d, _ in messages if t == "/state/status"][-1] == "ESTOP"
     commands = [d["name"] for t, d, _ in messages if t == "/console/event" and d["kind"] == "command"]
     assert commands == ["RequestAction", "RequestAction", "JogPress", "JogRelease", "RequestAction",

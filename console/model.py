@@ -38,7 +38,7 @@ from console.link import Link
 from console.recorder import OperatorEvent, Recorder, topic_of
 from console.navigation import Navigation
 from console.priority import raise_priority
-from console.registration import Registration, RegistrationError
+from console.registration import Registration
 from console.video import VideoFeed
 from console.zenoh_config import link_security
 
@@ -48,8 +48,6 @@ _MOTION_STATES = (p.State.READY.value, p.State.MOVING.value)
 _STOP_STATES = (p.State.PROTECTIVE_STOP.value, p.State.FAULT.value, p.State.ESTOP.value)
 _LATENCY_WINDOW = 100
 CONSOLE_NICE = -5  # above the machine's other work, below the heartbeat keeper and the robot (-10)
-LANDMARK_WINDOW_S = 0.5  # a landmark is the EM tip position averaged over this long
-LANDMARK_MAX_SPREAD_MM = 1.5  # the tip moved more than this (RMS) meanwhile: not held still, refused
 
 
 @dataclass(frozen=True)
@@ -459,50 +457,20 @@ class ConsoleModel:
         self._record_event("target", "set", plan.summary())
         self._update_navigation()
 
-    # -- registration ----------------------------------------------------------------------------
     def _register(self, cmd) -> None:
         """Landmark, refine or reset. What was done is an operator event; what could not be, a notice."""
-        reg = self.registration
-        detail: dict = {}
-        try:
-            if isinstance(cmd, c.ResetRegistration):
-                reg.reset()
-            elif isinstance(cmd, c.RecordLandmark):
-                detail = self._record_landmark(reg, cmd.name)
-                if detail is None:
-                    return
-                if len(reg.recorded) >= 3:
-                    reg.solve()
-            else:
-                _, trail = self.em.trail()
-                detail = {"trail_samples": len(trail)}
-                reg.refine(trail)
-        except RegistrationError as exc:  # the landmark, if any, is recorded: say why there is no solution
-            self.notice.emit(f"registration: {exc}", "warning")
-            if not detail:
-                return
-        log.info("registration %s (FRE %s mm, residual %s mm)", reg.state, reg.fre_mm, reg.residual_mm)
-        self._record_event("registration", reg.state, {**detail, **reg.summary()})
-
-    def _record_landmark(self, reg: Registration, name: str) -> dict | None:
-        """The EM tip position, averaged over LANDMARK_WINDOW_S, recorded as landmark `name`; None
-        (and a notice) when there is none to take or the tip was moving."""
-        if name not in reg.landmarks:
-            self.notice.emit(f"registration: no landmark {name!r} (landmarks: {', '.join(reg.landmarks)})", "warning")
-            return None
-        title = reg.landmarks[name].title
-        try:
-            point, spread, n = self.em.average(LANDMARK_WINDOW_S)
-        except ValueError as exc:
-            self.notice.emit(f"{title} not recorded: {exc}", "warning")
-            return None
-        if spread > LANDMARK_MAX_SPREAD_MM:
-            self.notice.emit(f"{title} not recorded: hold the scope still (the tip moved {spread:.1f} mm RMS)",
-                             "warning")
-            return None
-        reg.record(name, point)
-        return {"landmark": name, "tracker_point": np.round(point, 3).tolist(), "spread_mm": round(spread, 3),
-                "samples": n}
+        if isinstance(cmd, c.ResetRegistration):
+            problem, detail = self.navigation.reset_registration()
+        elif isinstance(cmd, c.RecordLandmark):
+            problem, detail = self.navigation.record_landmark(cmd.name)
+        else:
+            problem, detail = self.navigation.refine_registration()
+        if problem:
+            self.notice.emit(problem, "warning")
+        if detail is not None:
+            reg = self.registration
+            log.info("registration %s (FRE %s mm, residual %s mm)", reg.state, reg.fre_mm, reg.residual_mm)
+            self._record_event("registration", reg.state, {**detail, **reg.summary()})
 
     def _jog_press(self, axis: str, direction: int) -> None:
         if axis not in p.AXES or direction not in (-1, 1):

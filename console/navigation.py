@@ -20,11 +20,13 @@ import numpy as np
 from console.em import EmTrack
 from console.guidance import Guidance, Guide
 from console.planning import Plan, snap
-from console.registration import Registration
+from console.registration import Registration, RegistrationError
 
 log = logging.getLogger(__name__)
 
 TRAIL_DRAWN_S = 20.0  # the map draws this much of the recent trail
+LANDMARK_WINDOW_S = 0.5  # a landmark is the EM tip position averaged over this long
+LANDMARK_MAX_SPREAD_MM = 1.5  # the tip moved more than this (RMS) meanwhile: not held still, refused
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,6 +74,43 @@ class Navigation:
         point under it."""
         s = snap(self.airway, projection, (a, b))
         return self.retarget(s.point)
+
+    # -- registration: each returns (why it could not be done or "", what was done or None) --------
+    def reset_registration(self) -> tuple[str, dict | None]:
+        self.registration.reset()
+        return "", {}
+
+    def record_landmark(self, name: str) -> tuple[str, dict | None]:
+        """The EM tip position, averaged over LANDMARK_WINDOW_S, recorded as landmark `name`; solved
+        once three are recorded."""
+        reg = self.registration
+        if name not in reg.landmarks:
+            return f"registration: no landmark {name!r} (landmarks: {', '.join(reg.landmarks)})", None
+        title = reg.landmarks[name].title
+        try:
+            point, spread, n = self.em.average(LANDMARK_WINDOW_S)
+        except ValueError as exc:
+            return f"{title} not recorded: {exc}", None
+        if spread > LANDMARK_MAX_SPREAD_MM:
+            return f"{title} not recorded: hold the scope still (the tip moved {spread:.1f} mm RMS)", None
+        reg.record(name, point)
+        detail = {"landmark": name, "tracker_point": np.round(point, 3).tolist(), "spread_mm": round(spread, 3),
+                  "samples": n}
+        if len(reg.recorded) >= 3:
+            try:
+                reg.solve()
+            except RegistrationError as exc:  # the landmark is recorded: say why there is no solution
+                return f"registration: {exc}", detail
+        return "", detail
+
+    def refine_registration(self) -> tuple[str, dict | None]:
+        _, trail = self.em.trail()
+        detail = {"trail_samples": len(trail)}
+        try:
+            self.registration.refine(trail)
+        except RegistrationError as exc:  # recorded as tried, with the registration as it stays
+            return f"registration: {exc}", detail
+        return "", detail
 
     def update(self, forceps_protrusion_mm: float = 0.0, bend_deg: float | None = None) -> NavFrame:
         t0 = time.perf_counter()

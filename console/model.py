@@ -42,6 +42,7 @@ _MOTION_STATES = (p.State.READY.value, p.State.MOVING.value)
 _LATENCY_WINDOW = 100
 LANDMARK_WINDOW_S = 0.5  # a landmark is the EM tip position averaged over this long
 LANDMARK_MAX_SPREAD_MM = 1.5  # the tip moved more than this (RMS) meanwhile: not held still, refused
+CLOSE_SAVE_S = 5.0  # at exit, close() waits at most this long for a recording to finish saving
 
 
 @dataclass(frozen=True)
@@ -135,6 +136,10 @@ class ConsoleModel:
         self.link.close()
         self.video.close()
         self.stop_recording()
+        rec = self.recorder  # the window is closing: here the file may be waited for, bounded
+        if rec is not None and not rec.wait(CLOSE_SAVE_S):
+            log.warning("recording %s still saving after %g s; left unfinished (bronchoconsole recover "
+                        "makes it whole)", rec.path, CLOSE_SAVE_S)
 
     # -- link callbacks (link threads): decode, timestamp and hand on -----------------------------
     def _hand_on(self, tag: str, kind: type, what: str, key: str = ""):
@@ -225,6 +230,9 @@ class ConsoleModel:
             dirty = True
             if self.recorder.state == "error":
                 self.notice.emit(f"Recording: {self.recorder.message}", "error")
+            elif self.recorder.state == "stopped":  # the file is complete: say where, and what it holds
+                rec = self.recorder
+                self.notice.emit(f"Recording saved: {rec.path} ({rec.written} messages)", "info")
         self._maybe_take_control()
         if (self._held or self._program) and not self.permission("jog"):
             with self._lock:
@@ -299,8 +307,9 @@ class ConsoleModel:
         """May the operator do `what` now? `what` is "jog", "move", "record" or an ActionName value."""
         if self.link.read_only:
             return Permission(False, self.link.read_only)
-        if what == "record":
-            return Permission(True)
+        if what == "record":  # one file at a time: the last one is finished before another starts
+            return Permission(not self.saving, f"saving {self.recorder.path.name}, wait until it is complete"
+                              if self.saving else "")
         if what == p.ActionName.ESTOP.value:
             return Permission(True)  # always offered; delivery is reported if the link is down
         if not self.connected:
@@ -570,11 +579,19 @@ class ConsoleModel:
     def recording(self) -> bool:
         return self.recorder is not None and self.recorder.state == "recording"
 
+    @property
+    def saving(self) -> bool:
+        """The last recording was stopped and its writer is still finishing the file."""
+        return self.recorder is not None and self.recorder.state == "saving"
+
     def start_recording(self, path: str | Path | None = None, **options) -> Recorder:
         """Record the session to `path` (default: a new file named by date and time in the per-user
-        recordings folder); `options` go to the Recorder. A recording already running goes on."""
+        recordings folder); `options` go to the Recorder. A recording already running goes on; while
+        the last one is still saving a new one is refused (RuntimeError, the permission's reason)."""
         if self.recording:
             return self.recorder
+        if self.saving:
+            raise RuntimeError(self.permission("record").reason)
         path = Path(path) if path else logs.new_recording_path()
         self.recorder = Recorder(path, self.session_metadata(), **options)
         self._recorder_state = ""
@@ -585,15 +602,19 @@ class ConsoleModel:
         self._record_event("recording", "start", {"path": str(path)})
         return self.recorder
 
-    def stop_recording(self, wait_s: float = 5.0) -> None:
-        """Stop recording; wait up to `wait_s` for the file to be complete (0: it completes in the
-        background, `recorder.state` turns "stopped"; a GUI thread must not wait for a long file's index)."""
+    def stop_recording(self, wait_s: float = 0.0) -> None:
+        """Stop recording. Returns at once: the writer finishes the file in the background (`saving`,
+        then `recorder.state` "stopped" and a notice with the file and its message count). `wait_s` > 0
+        waits up to that long for the complete file: only off the GUI thread, which must not wait for the
+        remaining queue and a long file's index (its heartbeats would stop)."""
         rec = self.recorder
         if rec is not None and rec.state == "recording":
             self._record_event("recording", "stop")
-            rec.close(wait_s)
-            log.info("recording %s: %d messages, %d dropped, %d bytes%s", rec.path, rec.written, rec.dropped,
-                     rec.bytes_written, "" if rec.state != "recording" else " so far, finishing")
+            rec.stop()
+            log.info("recording %s stopped: %d messages so far, %d dropped; saving", rec.path, rec.written,
+                     rec.dropped)
+        if rec is not None and wait_s > 0:
+            rec.wait(wait_s)
 
     def session_metadata(self) -> dict:
         """The recording's "session" metadata record: software, where it ran, configuration, phantom."""

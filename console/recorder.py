@@ -5,9 +5,11 @@ it only appends to a queue bounded by bytes and never blocks; when the queue is 
 is dropped and counted. One writer thread encodes each message as JSON (its schema: JSON Schema
 generated from the msgspec Struct, the one definition in console/protocol.py), writes MCAP chunks
 of ~128 KiB and flushes at least every 250 ms, so a killed console loses at most the last flush
-interval; `recover()` turns such a file into a valid indexed one. A write error (disk full,
-read-only, no permission) stops the recording with a message for the operator; the robot is
-unaffected.
+interval; `recover()` turns such a file into a valid indexed one. `stop()` returns at once: the
+writer finishes the file (what is still queued, the last chunk, the index and the summary) in the
+background, so no caller (the GUI thread above all) waits for a long file's index; `wait()` is for
+whoever must have the complete file (the console's exit). A write error (disk full, read-only, no
+permission) stops the recording with a message for the operator; the robot is unaffected.
 
 Channels open in Foxglove: JSON messages with JSON Schema; the camera as `foxglove.CompressedImage`.
 """
@@ -201,8 +203,9 @@ class _Item:
 
 
 class Recorder:
-    """One recording: `record()` from any thread, `close()` once. States: "recording", "stopped",
-    "error" (then `message` says why)."""
+    """One recording: `record()` from any thread, `stop()` once (or `close()`: stop and wait). States:
+    "recording"; "saving" after `stop()` while the writer finishes the file; "stopped" once the file is
+    complete and closed; "error" (then `message` says why), from either of the first two."""
 
     def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None, *,
                  queue_bytes: int = QUEUE_BYTES, chunk_size: int = CHUNK_SIZE, flush_s: float = FLUSH_S,
@@ -260,57 +263,86 @@ class Recorder:
         end = self._stopped_at if self._stopped_at is not None else time.monotonic()
         return end - self.started
 
-    def close(self, timeout: float = 5.0) -> None:
-        """Write what is queued, the index and the summary; then the file is a complete MCAP."""
+    @property
+    def done(self) -> bool:
+        """The writer has finished: the file is complete ("stopped") or the recording failed ("error")."""
+        return self.state in ("stopped", "error")
+
+    def stop(self) -> None:
+        """Take no more messages; the writer thread writes what is queued, the index and the summary
+        (state "saving" meanwhile, then "stopped"). Returns at once: it never waits for the writer."""
         with self._lock:
+            if self.state == "recording" and not self._closing:
+                self.state = "saving"
+                self._stopped_at = time.monotonic()
             self._closing = True
             self._wake.notify()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait up to `timeout` s for the writer to finish; True if it has (see `state`). Not on a GUI
+        thread: a long recording's remaining queue and index take a while."""
         self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def close(self, timeout: float = 5.0) -> None:
+        """`stop()`, then wait up to `timeout` s for the file to be complete."""
+        self.stop()
+        self.wait(timeout)
 
     # -- writer thread ----------------------------------------------------------------------------
     def _run(self) -> None:
-        stream = writer = None
-        channels: dict[str, int] = {}
+        stream = None
+        state, message = "stopped", ""
         try:
             stream = self._opener(self.path)
-            writer = Writer(stream, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
-            writer.start(profile="", library=f"bronchoconsole {_version()}")
-            last_flush = time.monotonic()
-            while True:
-                with self._lock:
-                    while not self._queue and not self._closing:
-                        left = self._flush_s - (time.monotonic() - last_flush)
-                        if left <= 0:
-                            break
-                        self._wake.wait(left)
-                    batch = list(self._queue)
-                    self._queue.clear()
-                    self._queued_bytes = 0
-                    closing = self._closing
-                for item in batch:
-                    self._write(writer, channels, item)
-                if closing:
-                    writer.finish()
-                    stream.flush()
-                    break
-                if time.monotonic() - last_flush >= self._flush_s:
-                    writer.flush()  # closes the open chunk: a kill now loses nothing before here
-                    last_flush = time.monotonic()
-                    self.bytes_written = stream.tell()
-            self.bytes_written = stream.tell()
-            self._finish("stopped", "")
+            self._write_file(stream)
         except OSError as exc:
             log.error("recording %s: %s", self.path, exc)
-            self._finish("error", _explain(exc))
+            state, message = "error", _explain(exc)
         except Exception as exc:  # a bug here must stop the recording, never the console
             log.exception("recording %s failed", self.path)
-            self._finish("error", f"recording failed ({exc}) — recording stopped, robot unaffected")
+            state, message = "error", f"recording failed ({exc}) — recording stopped, robot unaffected"
         finally:
             if stream is not None:
                 try:
                     stream.close()
-                except OSError:
-                    pass  # the error that brought us here is already reported
+                except OSError as exc:  # a buffered file's last write can fail here
+                    if state == "stopped":
+                        log.error("recording %s: %s", self.path, exc)
+                        state, message = "error", _explain(exc)
+            # "stopped" only once the file is closed: whoever sees it may open the file at once
+            self._finish(state, message)
+        if state == "stopped":
+            log.info("recording saved: %s, %d messages (%d dropped), %.1f MB", self.path, self.written,
+                     self.dropped, self.bytes_written / 1e6)
+
+    def _write_file(self, stream: BinaryIO) -> None:
+        channels: dict[str, int] = {}
+        writer = Writer(stream, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"bronchoconsole {_version()}")
+        last_flush = time.monotonic()
+        while True:
+            with self._lock:
+                while not self._queue and not self._closing:
+                    left = self._flush_s - (time.monotonic() - last_flush)
+                    if left <= 0:
+                        break
+                    self._wake.wait(left)
+                batch = list(self._queue)
+                self._queue.clear()
+                self._queued_bytes = 0
+                closing = self._closing
+            for item in batch:
+                self._write(writer, channels, item)
+            if closing:
+                writer.finish()
+                stream.flush()
+                break
+            if time.monotonic() - last_flush >= self._flush_s:
+                writer.flush()  # closes the open chunk: a kill now loses nothing before here
+                last_flush = time.monotonic()
+                self.bytes_written = stream.tell()
+        self.bytes_written = stream.tell()
 
     def _write(self, writer: Writer, channels: dict[str, int], item: _Item) -> None:
         if not item.topic:
@@ -336,7 +368,8 @@ class Recorder:
     def _finish(self, state: str, message: str) -> None:
         with self._lock:
             self.state, self.message = state, message
-            self._stopped_at = time.monotonic()
+            if self._stopped_at is None:
+                self._stopped_at = time.monotonic()
             self._queue.clear()
             self._queued_bytes = 0
 

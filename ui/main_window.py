@@ -256,7 +256,8 @@ class MainWindow(QtWidgets.QMainWindow):
         return row
 
     def _build_record_button(self) -> QtWidgets.QPushButton:
-        """Record the session: "● REC 00:12  1.2 MB" while it runs, the dropped count if the disk lags."""
+        """Record the session: "● REC 00:12  1.2 MB" while it runs, the dropped count if the disk lags;
+        "● SAVING…" (disabled) after a stop until the file is complete."""
         self.record_button = QtWidgets.QPushButton("● Record", objectName="record", checkable=True)
         self.record_button.setFocusPolicy(QtCore.Qt.NoFocus)
         self.record_button.clicked.connect(lambda on: self.model.submit(c.SetRecording(on)))
@@ -419,15 +420,19 @@ class MainWindow(QtWidgets.QMainWindow):
             if rec.dropped:  # the disk is not keeping up: recording data goes, control does not wait
                 text += f"  {rec.dropped} dropped"
                 level = "warn"
+        elif self.model.saving:  # disabled until the writer has finished the file
+            text, tip = "● SAVING…", f"Saving {rec.path} (the rest of the queue, the index)"
         elif rec is not None and rec.state == "error":
             text, level, tip = "● REC FAILED", "danger", f"{rec.message} ({rec.path})"
         else:
             text = "● Record"
+            if rec is not None and rec.state == "stopped":
+                tip += f" — last: {rec.path} ({rec.written} messages)"
         if b.text() != text:
             b.setText(text)
         record = self.model.permission("record")
         b.setEnabled(bool(record))
-        set_tooltip(b, tip if record else f"record: {record.reason}")
+        set_tooltip(b, tip if record or self.model.saving else f"record: {record.reason}")
         if b.isChecked() != self.model.recording:
             b.setChecked(self.model.recording)
         restyle(b, level=level)

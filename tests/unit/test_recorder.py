@@ -1,4 +1,5 @@
-"""Recording to MCAP: round trip, schemas, a killed writer recovered, failing and slow disks."""
+"""Recording to MCAP: round trip, schemas, a killed writer recovered, failing and slow disks, stopping
+without waiting for the writer."""
 
 import errno
 import json
@@ -20,7 +21,7 @@ from console import protocol as p
 from console.cli import main
 from console.recorder import (CHANNELS, CompressedImage, OperatorEvent, Recorder, compressed_image,
                               export_csv, json_schema, stream)
-from tests.recording_helpers import full_disk, slow_disk
+from tests.recording_helpers import FailingFile, full_disk, slow_disk
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -226,3 +227,43 @@ def test_default_recording_path_is_per_user_and_named_by_date(tmp_path, monkeypa
     assert first == tmp_path / "recordings" / "20250304-050607.mcap"
     Recorder(first).close()
     assert logs.new_recording_path(when).name == "20250304-050607-2.mcap"
+
+
+def test_stop_returns_at_once_and_the_writer_finishes_the_file_in_the_background(tmp_path):
+    # Each write to this disk takes 0.1 s, and finishing a file takes at least four (the data end, the
+    # summary, the footer, the magic): whatever stop() does, the file cannot be complete when it returns.
+    rec = Recorder(tmp_path / "bg.mcap", {"software": "test"}, opener=slow_disk(0.1))
+    sent = [sample("/state/joints", i) for i in range(200)]
+    assert all(rec.record("/state/joints", msg) for msg in sent)
+    t0 = time.monotonic()
+    rec.stop()
+    returned_s = time.monotonic() - t0
+    assert rec.state == "saving" and not rec.done
+    assert returned_s < 0.3, f"stop() took {returned_s:.2f} s: it waited for the writer"
+    assert not rec.record("/state/joints", sent[0]) and rec.dropped == 0, "nothing is taken after stop()"
+    elapsed = rec.elapsed_s
+    assert not rec.wait(0.01)
+    assert rec.wait(60) and rec.done
+    assert (rec.state, rec.written) == ("stopped", len(sent))
+    assert rec.elapsed_s == elapsed, "the recording's length ends at stop()"
+    with open(rec.path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == len(sent)
+        seqs = [json.loads(m.data)["seq"] for _, _, m in reader.iter_messages(log_time_order=False)]
+    assert seqs == list(range(len(sent)))
+
+
+def test_a_disk_that_fills_while_saving_ends_in_an_error_not_stopped(tmp_path):
+    def record(path, opener):  # the same bytes each time: a fixed clock, chunks closed by size only
+        rec = Recorder(path, {"software": "test"}, opener=opener, clock=lambda: 1_700_000_000_000_000_000,
+                       flush_s=1000.0)
+        for i in range(100):
+            assert rec.record("/state/camera", sample("/state/camera", i % 8), 2000)
+        rec.stop()
+        assert rec.wait(60)
+        return rec
+
+    whole = record(tmp_path / "whole.mcap", slow_disk(0.0)).path.stat().st_size
+    # 100 bytes short of the whole file: the disk fills while the summary is written, after stop()
+    rec = record(tmp_path / "late.mcap", lambda path: FailingFile(path, whole - 100, delay_s=0.05))
+    assert rec.written == 100 and rec.state == "error" and rec.message == "disk full — recording stopped, robot unaffected"

@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 
-.PHONY: setup demo demo-headless test bench bundle clean
+.PHONY: setup demo demo-headless test lowest bench bundle clean
 
 $(BIN)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,17 @@ demo-headless: setup   ## the scripted touch tour offscreen; screenshots + repor
 
 test: setup            ## unit, ui (offscreen) and system (real simulator over zenoh) tests
 	$(BIN)/python -m pytest
+
+# The lowest versions pyproject.toml allows (each direct dependency at its floor, what they pull in
+# at its newest), in a scratch venv outside the repo; the unit tests against them. Not part of `test`.
+LOWEST ?= /tmp/bronchoconsole-lowest
+lowest:                ## unit tests on the lowest allowed versions (scratch venv in $(LOWEST); PYTHON=python3.11 for the lowest Python)
+	rm -rf $(LOWEST)
+	$(PYTHON) -m venv $(LOWEST)
+	$(LOWEST)/bin/python -m pip install --quiet uv
+	$(LOWEST)/bin/uv pip install --python $(LOWEST)/bin/python --resolution lowest-direct -e '.[test]'
+	$(LOWEST)/bin/uv pip list --python $(LOWEST)/bin/python
+	$(LOWEST)/bin/python -m pytest tests/unit
 
 bench: $(BIN)/.installed-bench  ## latency, jitter, CPU and mechanics figures as JSON (installs '.[bench]')
 	$(BIN)/bronchoconsole bench

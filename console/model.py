@@ -5,8 +5,9 @@ drains it, updates state and emits `changed`. The heartbeat comes from a keeper 
 (console.heartbeat) that beats only while `poll()` keeps running; a ticker thread refreshes held jogs,
 each valid for no longer than the jog validity after the GUI thread's last poll. So a frozen console
 goes silent, its jogs expire, and the slave's watchdog stops the robot. The e-stop has a path of its
-own (console.estop). While a recording runs, every message in and out and every operator command is
-handed to its recorder where it passes (a queue append that never blocks).
+own (console.estop). Registration and targeting live in console.navigation, the session's recording
+in console.session_recording: this class routes the operator's commands to them and hands every
+message in and out to the recording where it passes (a queue append that never blocks).
 """
 
 from __future__ import annotations
@@ -21,10 +22,8 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
 
-import msgspec
-import numpy as np
 
-from console import __version__, logs
+from console import __version__
 from console import commands as c
 from console import protocol as p
 from console.airway import Airway
@@ -35,7 +34,8 @@ from console.events import Signal
 from console.heartbeat import Heartbeats
 from console.history import JointHistory
 from console.link import Link
-from console.recorder import OperatorEvent, Recorder, topic_of
+from console.recorder import Recorder, topic_of
+from console.session_recording import SessionRecording
 from console.navigation import Navigation
 from console.priority import raise_priority
 from console.registration import Registration
@@ -97,9 +97,8 @@ class ConsoleModel:
 
         self.changed = Signal()  # emitted by poll() when anything shown may have changed
         self.notice = Signal()  # (text, level) for the operator: refusals, errors
+        self.rec = SessionRecording(self.session_metadata)
         self.notice.connect(lambda text, level: self._record_event("notice", level, text=text))
-        self.recorder: Recorder | None = None  # the recording in progress, or the last one
-        self._recorder_state = ""
 
         self._inbox: deque = deque()
         self._lock = threading.Lock()  # _sent and _held are shared with the ticker thread
@@ -233,8 +232,7 @@ class ConsoleModel:
                 self.info = item
                 self.limits = {a.name: a for a in item.axes}
                 log.info("robot %s: %s", item.robot_id, item.software)
-                if self.recording:
-                    self.recorder.add_metadata("robot", msgspec.to_builtins(item))
+                self.rec.robot_info(item)
             elif kind == "reply":
                 if not item.ok:
                     self.notice.emit(f"{item.action} refused: {item.reason}", "warning")
@@ -253,14 +251,10 @@ class ConsoleModel:
             dirty = True
             log.info("link to robot %s", "up" if self.connected else "down")
             self._record_event("link", "up" if self.connected else "down", {"robot_id": self.cfg.robot_id})
-        if self.recorder is not None and self.recorder.state != self._recorder_state:
-            self._recorder_state = self.recorder.state
-            dirty = True
-            if self.recorder.state == "error":
-                self.notice.emit(f"Recording: {self.recorder.message}", "error")
-            elif self.recorder.state == "stopped":  # the file is complete: say where, and what it holds
-                rec = self.recorder
-                self.notice.emit(f"Recording saved: {rec.path} ({rec.written} messages)", "info")
+        changed, said = self.rec.state_change()
+        dirty |= changed
+        if said is not None:
+            self.notice.emit(*said)
         if self.heartbeats is not None:  # the keeper's heartbeats, recorded as they went on the wire
             for beat in self.heartbeats.sent_since_last_call():
                 self._record("/cmd/heartbeat", beat)
@@ -360,8 +354,7 @@ class ConsoleModel:
         if self.link.read_only:
             return Permission(False, self.link.read_only)
         if what == "record":  # one file at a time: the last one is finished before another starts
-            return Permission(not self.saving, f"saving {self.recorder.path.name}, wait until it is complete"
-                              if self.saving else "")
+            return Permission(not self.saving, self.rec.busy_reason)
         if what == p.ActionName.ESTOP.value:
             return Permission(True)  # always offered; delivery is reported if the link is down
         if not self.connected:
@@ -625,47 +618,24 @@ class ConsoleModel:
                           self._hand_on("reply", p.ActionReply, action.value, "/cmd/action/reply"))
         self._record("/cmd/action", msg, len(payload))
 
-    # -- recording -------------------------------------------------------------------------------
+    # -- recording (console.session_recording) ---------------------------------------------------
+    @property
+    def recorder(self) -> Recorder | None:
+        return self.rec.recorder
+
     @property
     def recording(self) -> bool:
-        return self.recorder is not None and self.recorder.state == "recording"
+        return self.rec.recording
 
     @property
     def saving(self) -> bool:
-        """The last recording was stopped and its writer is still finishing the file."""
-        return self.recorder is not None and self.recorder.state == "saving"
+        return self.rec.saving
 
     def start_recording(self, path: str | Path | None = None, **options) -> Recorder:
-        """Record the session to `path` (default: a new file named by date and time in the per-user
-        recordings folder); `options` go to the Recorder. A recording already running goes on; while
-        the last one is still saving a new one is refused (RuntimeError, the permission's reason)."""
-        if self.recording:
-            return self.recorder
-        if self.saving:
-            raise RuntimeError(self.permission("record").reason)
-        path = Path(path) if path else logs.new_recording_path()
-        self.recorder = Recorder(path, self.session_metadata(), **options)
-        self._recorder_state = ""
-        if self.info is not None:
-            self.recorder.add_metadata("robot", msgspec.to_builtins(self.info))
-            self.recorder.record("/info", self.info)
-        log.info("recording to %s", path)
-        self._record_event("recording", "start", {"path": str(path)})
-        return self.recorder
+        return self.rec.start(path, self.info, **options)
 
     def stop_recording(self, wait_s: float = 0.0) -> None:
-        """Stop recording. Returns at once: the writer finishes the file in the background (`saving`,
-        then `recorder.state` "stopped" and a notice with the file and its message count). `wait_s` > 0
-        waits up to that long for the complete file: only off the GUI thread, which must not wait for the
-        remaining queue and a long file's index (its heartbeats would stop)."""
-        rec = self.recorder
-        if rec is not None and rec.state == "recording":
-            self._record_event("recording", "stop")
-            rec.stop()
-            log.info("recording %s stopped: %d messages so far, %d dropped; saving", rec.path, rec.written,
-                     rec.dropped)
-        if rec is not None and wait_s > 0:
-            rec.wait(wait_s)
+        self.rec.stop(wait_s)
 
     def session_metadata(self) -> dict:
         """The recording's "session" metadata record: software, where it ran, configuration, phantom."""
@@ -687,12 +657,10 @@ class ConsoleModel:
         }
 
     def _record(self, topic: str, msg, size: int = 256) -> None:
-        rec = self.recorder
-        if rec is not None:
-            rec.record(topic, msg, size)
+        self.rec.record(topic, msg, size)
 
     def _record_event(self, kind: str, name: str, args: dict | None = None, text: str = "") -> None:
-        self._record("/console/event", OperatorEvent(kind, name, args or {}, text))
+        self.rec.event(kind, name, args, text)
 
     def heartbeat_intervals_ms(self, last: int = 3000) -> list[float]:
         """The intervals between the heartbeats sent (ms), the last minute by default; the slave stops

@@ -11,6 +11,7 @@ os.environ.setdefault("XDG_CACHE_HOME", os.path.join(_tmp, "cache"))
 os.environ.setdefault("BRONCHOCONSOLE_LOG_DIR", os.path.join(_tmp, "logs"))
 os.environ.setdefault("BRONCHOCONSOLE_DATA_DIR", os.path.join(_tmp, "data"))
 
+import gc  # noqa: E402
 import itertools  # noqa: E402
 
 import pytest  # noqa: E402
@@ -24,6 +25,17 @@ if os.environ.get("CI"):
     settings.load_profile("ci")
 
 _robot_ids = itertools.count()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _frozen_heap():
+    """This process stands in for the console's GUI thread (its polls keep the heartbeat going). As the
+    console freezes its heap once its window is built, each test module starts with what exists frozen
+    out of the collector's reach: a full collection of pytest's, hypothesis' and earlier tests' objects
+    (unfrozen) held this process up past the heartbeat's stall limit on a busy machine."""
+    gc.collect()
+    gc.freeze()
+    yield
 
 
 @pytest.fixture

@@ -642,7 +642,7 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
                     ph["messages"] += rec.written - written0
                 model.submit(c.JogRelease("rotation", direction))
                 if rec:
-                    model.stop_recording()
+                    model.stop_recording(wait_s=60)  # the size of the complete file (stopping no longer waits)
                     ph["bytes"] += rec.path.stat().st_size
                     ph["dropped"] += rec.dropped
     finally:

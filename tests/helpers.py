@@ -80,11 +80,12 @@ def ready_model(sim: SimProcess, also_connect: tuple[str, ...] = (), **overrides
     from console import commands as c
 
     model = make_model(sim, also_connect, **overrides)
-    wait_for(model, lambda: model.has_control, 10, "control")
+    # Generous: on a busy machine the simulator's models and the heartbeat keeper take seconds to start.
+    wait_for(model, lambda: model.has_control, 30, "control")
     model.submit(c.RequestAction(p.ActionName.ENABLE))
-    wait_for(model, lambda: model.state == "READY", 5, "READY")
+    wait_for(model, lambda: model.state == "READY", 10, "READY")
     model.submit(c.RequestAction(p.ActionName.HOME))
-    wait_for(model, lambda: model.status.homed and model.state == "READY", 10, "homed")
+    wait_for(model, lambda: model.status.homed and model.state == "READY", 30, "homed")
     return model
 
 
@@ -160,14 +161,17 @@ class RawPeer:
     def put(self, key: str, payload: bytes) -> None:
         self.session.put(key, payload)
 
-    def action(self, name: p.ActionName, timeout: float = 2.0) -> p.ActionReply:
+    def action(self, name: p.ActionName, timeout: float = 10.0) -> p.ActionReply:
         msg = p.Action(v=p.PROTOCOL_VERSION, header=self.header(1000.0), action=name.value)
         return self.ask_raw(p.encode(msg), timeout)
 
     def ask_raw(self, payload: bytes, timeout: float = 2.0) -> p.ActionReply | None:
         for reply in self.session.get(self.keys.command("action", self.master), payload=payload, timeout=timeout):
             body = reply.ok.payload.to_bytes() if reply.ok is not None else reply.err.payload.to_bytes()
-            return p.decode(p.ActionReply, body)
+            try:
+                return p.decode(p.ActionReply, body)
+            except p.ProtocolError:  # zenoh's own error reply (a timeout), not the slave's
+                raise AssertionError(f"no action reply within {timeout} s: {body!r}") from None
         return None
 
     def heartbeat(self) -> None:

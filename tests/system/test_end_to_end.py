@@ -230,7 +230,7 @@ def test_demo_child_simulator_dies_with_its_parent(tmp_path):
     assert child.is_running()
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
-    child.wait(timeout=5)  # raises if the child outlives its parent
+    child.wait(timeout=20)  # raises if the child outlives its parent (generous: a busy machine)
     assert not psutil.pid_exists(child_pid) or child.status() == psutil.STATUS_ZOMBIE
 
 

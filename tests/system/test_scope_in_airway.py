@@ -33,6 +33,7 @@ def test_bend_chooses_the_main_bronchus_and_a_narrow_airway_stops_the_scope(sim)
     peer = RawPeer(sim, master="driver")
     try:
         peer.announce()
+        peer.wait(lambda: peer.latest_status() is not None, 60, "the simulator's loop running")  # busy: slow start
         peer.start_heartbeats()
         for action in (p.ActionName.TAKE_CONTROL, p.ActionName.ENABLE, p.ActionName.HOME):
             assert peer.action(action).ok

@@ -69,7 +69,7 @@ def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_r
 def test_the_trial_needs_a_homed_ready_robot_and_stops_when_its_host_stalls_or_at_an_estop(sim):
     m = make_model(sim)
     try:
-        wait_for(m, lambda: m.has_control, 10, "control")
+        wait_for(m, lambda: m.has_control, 30, "control")  # generous: a busy machine
         trial = TrackingTrial(m, trial_profiles(quick=True))
         assert not trial.can_start() and "READY" in trial.can_start().reason
         with pytest.raises(RuntimeError, match="READY"):

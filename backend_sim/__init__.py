@@ -1,1 +1,1 @@
-"""The simulated slave robot. It talks to the console only over the wire (console.protocol)."""
+"""The simulated slave robot. It talks to the console only over the wire (console.wire.protocol)."""

@@ -1,5 +1,5 @@
 """The bronchoscope's camera: the endoluminal view rendered from the true tip pose by ray casting the
-airway phantom (console.airway). numpy + OpenCV only, Qt-free.
+airway phantom (console.nav.airway). numpy + OpenCV only, Qt-free.
 
 Geometry. The lumen near the camera is the union of the branches' tapered tubes (a cone clipped to
 its segment's slab) and one sphere at every division (the phantom's rounded joints). A ray leaves
@@ -7,7 +7,7 @@ the camera inside that union; the wall it sees is where it leaves the union for 
 interval in one shape ends without another shape's interval covering that point. A ray that leaves
 through an open tube end (the lumen goes on beyond the modelled depth) sees darkness.
 
-Camera frame and lens: console.lens, the one definition the console's overlays share (x right in
+Camera frame and lens: console.nav.lens, the one definition the console's overlays share (x right in
 the image, y down, z the view direction; the generalized fisheye r ∝ tan(kθ)/k, k = 1 − distortion,
 default the equidistant f-θ lens of wide-angle endoscopes). The field of view spans the inscribed
 image circle, and the corners outside it are black, as on a bronchoscope monitor. Per-pixel ray
@@ -29,8 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from console.airway import Airway
-from console.lens import Lens, camera_frame, check_position, to_camera
+from console.nav.airway import Airway
+from console.nav.lens import Lens, camera_frame, check_position, to_camera
 
 TEXEL_MM = 0.1  # mucosa texture resolution on the wall
 TEXTURE_SIZE = 512  # texels per side; the texture tiles every 51.2 mm
@@ -78,7 +78,7 @@ class Camera:
         self._texture = _mucosa_texture(seed)
         self._prepare_branches()
 
-    # -- lens (console.lens: the one definition the console's overlays use too) -----------------
+    # -- lens (console.nav.lens: the one definition the console's overlays use too) -----------------
 
     def _lens_rays(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Unit ray directions (camera frame) of the n×n internal pixels inside the image circle, and
@@ -387,7 +387,7 @@ class Camera:
 
 def _pose(position, direction, up) -> tuple[np.ndarray, np.ndarray]:
     """Camera origin and the camera→world rotation whose columns are the image's right, down and
-    the view direction (console.lens.camera_frame)."""
+    the view direction (console.nav.lens.camera_frame)."""
     return check_position(position), camera_frame(direction, up)
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import resources
-from console.protocol import AXES, AxisInfo
+from console.wire.protocol import AXES, AxisInfo
 from resources import ConfigError
 
 

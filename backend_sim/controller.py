@@ -3,7 +3,7 @@
 Pure logic with an explicit clock (`now`, monotonic seconds), so tests can drive it in simulated
 time. The server feeds it decoded commands and liveliness events and publishes its snapshots.
 
-States (console.protocol.State):
+States (console.wire.protocol.State):
     DISABLED --enable--> READY --home--> HOMING --(axes at home)--> READY <-> MOVING
     READY/MOVING/HOMING --heartbeat silence or holder lost--> PROTECTIVE_STOP (latched; enable clears)
     any --estop--> ESTOP (controlled stop, then drives off; latched; reset -> DISABLED)
@@ -19,7 +19,7 @@ from typing import Callable
 
 from backend_sim.axes import Axis
 from backend_sim.config import SimConfig
-from console.protocol import (
+from console.wire.protocol import (
     AXES, PROTOCOL_VERSION, Action, ActionName, ActionReply, AxisState, EStop, Fault, Heartbeat, Jog,
     JointState, MoveTo, Refusal, State, Status,
 )

@@ -2,7 +2,7 @@
 reference sensor fixed on the patient, sampled at 40 Hz, reported in the tracker's own frame.
 
 Model and choices:
-- The tracker's frame is the field generator's. The airway frame (console.airway) sits in it by a
+- The tracker's frame is the field generator's. The airway frame (console.nav.airway) sits in it by a
   rigid transform p_tracker = R p_airway + T that the console does not know: given in `[em]`
   (rotation_deg, translation) or drawn from `seed` (any rotation; the chest near the volume's centre).
 - The tip sensor's pose is the tip model's (backend_sim.lumen through server._tip_handler): position,
@@ -25,8 +25,8 @@ import math
 import numpy as np
 
 from backend_sim.config import EmConfig
-from console import protocol as p
-from console.kinematics import matrix_from_quaternion, quaternion_from_matrix, rotation_from_vector
+from console.wire import protocol as p
+from console.nav.kinematics import matrix_from_quaternion, quaternion_from_matrix, rotation_from_vector
 
 # The middle of the region the scope works in (airway frame, mm: around the main carina); a seeded
 # transform puts it near the measurement volume's centre.

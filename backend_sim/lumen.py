@@ -3,7 +3,7 @@ it is stopped, the wall contact on its bending section, and the forceps beyond i
 (Qt-free, no zenoh); the simulator calls `ScopeInLumen.update` at ~50 Hz.
 
 Model and choices:
-- Frame: the airway frame of console.airway (mm; +x patient left, +y anterior, +z caudal). The robot's
+- Frame: the airway frame of console.nav.airway (mm; +x patient left, +y anterior, +z caudal). The robot's
   axial axis enters along the trachea (+z) at the origin: the scope's inserted length is
   axial − `entry_offset` (default 100 mm of mouth and tube before the top of the trachea).
 - The route is a list of branches from the trachea. The insertion tube follows the lumen: the scope
@@ -22,7 +22,7 @@ Model and choices:
   rod solve inside, until that node sits on the wall within `wall_tol` (capped at `max_force`). Level: "ok" below
   `force_warning`, "warning", "limit" from `force_limit` (docs/architecture.md §3: 0.15 N / 0.2 N).
 - Branches: when the inserted length reaches the end of the route's last branch, the bend's
-  direction picks the child (console.planning.entered_child, the rule the console's guidance
+  direction picks the child (console.nav.planning.entered_child, the rule the console's guidance
   predicts it with): with the commanded (free, wall-less) tip tangent within 2° of the airway's
   axis, the straightest child; else the child whose way in lies closest in azimuth about the axis to
   the tip's deflection. The bend's size does not matter beyond that, so a gentle one (4°) does it at
@@ -36,7 +36,7 @@ Model and choices:
   and continues along the route ahead of it, then, at each division, into the planned path (`plan`,
   e.g. the nodule's airway) when the route lies on it, else into the child closest to the tip's
   heading; it does not enter airways narrower than `forceps_diameter`, and stops at an airway's end
-  (console.planning.forceps_branches: the rule the console's guidance predicts them with).
+  (console.nav.planning.forceps_branches: the rule the console's guidance predicts them with).
   `touches_nodule` when its tip is inside the nodule.
 
 Limits: one contact point, so beyond ~90° of bend in a segmental airway the section's middle goes
@@ -55,8 +55,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.rod import Loads, RodParams, RodState, solve
-from console.airway import Airway
-from console.planning import entered_child, forceps_branches
+from console.nav.airway import Airway
+from console.nav.planning import entered_child, forceps_branches
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
 

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from console.airway import LOBES, Airway, Branch, Nodule
+from console.nav.airway import LOBES, Airway, Branch, Nodule
 
 DEFAULT_SEED = 1
 SCOPE_DIAMETER_MM = 5.2  # the bronchoscope's body (the seed's 5.2 mm; docs/architecture.md §4)

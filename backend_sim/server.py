@@ -24,9 +24,9 @@ from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
 from backend_sim.em_tracker import EmTracker
 from backend_sim.tip import TipModel
-from console import protocol as p
-from console.priority import raise_priority
-from console.zenoh_config import TlsSettings, session_config
+from console.wire import protocol as p
+from console.wire.priority import raise_priority
+from console.wire.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger("backend_sim.server")
 
@@ -312,7 +312,7 @@ def _tip_handler(cfg: SimConfig):
         return free
 
     from backend_sim.lumen import ScopeInLumen
-    from console.airway import Airway
+    from console.nav.airway import Airway
 
     lumen = ScopeInLumen.from_config(Airway.load(), cfg.rod, channel_length=cfg.lumen.channel_length,
                                      entry_offset=cfg.lumen.entry_offset,
@@ -331,7 +331,7 @@ def _tip_handler(cfg: SimConfig):
 
 def _camera_handler(cfg):
     from backend_sim.camera import Camera, encode_jpeg
-    from console.airway import Airway
+    from console.nav.airway import Airway
 
     camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg)
     last: dict = {}  # pose → JPEG of the previous frame: a still scope costs no render

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from console import __version__, logs
-from console.zenoh_config import check_endpoint
+from console.wire.zenoh_config import check_endpoint
 from resources import ConfigError
 
 log = logging.getLogger("bronchoconsole")
@@ -35,7 +35,7 @@ def _existing_file(text: str) -> Path:
 
 
 def _speed(text: str) -> float:
-    from console.replay import MAX_SPEED, MIN_SPEED
+    from console.recording.replay import MAX_SPEED, MIN_SPEED
 
     try:
         speed = float(text)
@@ -181,7 +181,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    from console.recorder import recover
+    from console.recording.recorder import recover
 
     if not args.file.is_file():
         print(f"bronchoconsole: no such recording {str(args.file)!r}", file=sys.stderr)
@@ -198,7 +198,7 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from console.recorder import export_csv
+    from console.recording.recorder import export_csv
 
     try:
         rows = export_csv(args.file, args.channel, args.csv)
@@ -210,7 +210,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from console.replay import RecordingError, open_replay
+    from console.recording.replay import RecordingError, open_replay
 
     if not args.file.is_file():
         print(f"bronchoconsole: no such recording {str(args.file)!r}", file=sys.stderr)
@@ -239,8 +239,8 @@ class _Refused(Exception):
 
 
 def _pairing(robot_id: str):
-    """The pairing of `robot_id` (console.pairing, and with it cryptography, imported only when needed)."""
-    from console.pairing import Pairing
+    """The pairing of `robot_id` (console.wire.pairing, and with it cryptography, imported only when needed)."""
+    from console.wire.pairing import Pairing
 
     return Pairing.of(robot_id)
 
@@ -273,7 +273,7 @@ def _pair(args: argparse.Namespace) -> int:
 
 
 def _plain_beyond_loopback(endpoint: str, what: str, insecure: bool) -> None:
-    from console.zenoh_config import endpoint_host, link_security
+    from console.wire.zenoh_config import endpoint_host, link_security
 
     if link_security(endpoint) == "insecure" and not insecure:
         host = endpoint.split("/", 1)[1].rsplit(":", 1)[0]
@@ -290,7 +290,7 @@ def _sim_tls(args: argparse.Namespace, listen: str, robot_id: str):
             raise _Refused(f"--tls-dir needs a tls/ endpoint to listen on, not {listen}")
         _plain_beyond_loopback(listen, "listen on", args.insecure)
         return None
-    from console.pairing import installed_robot_tls
+    from console.wire.pairing import installed_robot_tls
 
     return installed_robot_tls(args.tls_dir or _pairing(robot_id).robot_dir, robot_id)
 
@@ -302,7 +302,7 @@ def _console_tls(args: argparse.Namespace):
             raise _Refused("--as needs a tls/ endpoint (a paired robot)")
         _plain_beyond_loopback(args.endpoint, "connect to", args.insecure)
         return None
-    from console.zenoh_config import endpoint_host
+    from console.wire.zenoh_config import endpoint_host
 
     pairing = _pairing(_default_robot_id(args))
     tls = pairing.console_tls(pairing.identity(args.identity))
@@ -388,8 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     except _Refused as exc:
         print(f"bronchoconsole: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:  # bad pairing input (console.pairing is imported only where pairing is used)
-        pairing = sys.modules.get("console.pairing")
+    except Exception as exc:  # bad pairing input (console.wire.pairing is imported only where pairing is used)
+        pairing = sys.modules.get("console.wire.pairing")
         if pairing is None or not isinstance(exc, pairing.PairingError):
             raise
         print(f"bronchoconsole: {exc}", file=sys.stderr)

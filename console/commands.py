@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from console.protocol import ActionName
+from console.wire.protocol import ActionName
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ class SetRecording:
 
 @dataclass(frozen=True)
 class RecordLandmark:
-    """The scope's tip is on this registration landmark (a console.registration.LANDMARKS name): take
+    """The scope's tip is on this registration landmark (a console.nav.registration.LANDMARKS name): take
     the EM tip position, averaged over the last half second, and solve once 3 are recorded."""
 
     name: str

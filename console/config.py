@@ -9,8 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import resources
-from console.protocol import AXES, MAX_JOG_VALIDITY_MS, Keys
-from console.zenoh_config import TlsSettings, check_endpoint
+from console.wire.protocol import AXES, MAX_JOG_VALIDITY_MS, Keys
+from console.wire.zenoh_config import TlsSettings, check_endpoint
 from resources import ConfigError
 
 
@@ -42,7 +42,7 @@ class ConsoleConfig:
         raw = resources.load_config("console.toml", override_file)
         raw = resources.merge_strict(raw, {k: v for k, v in overrides.items() if v is not None})
         if tls is not None:
-            from console.pairing import certificate_identity
+            from console.wire.pairing import certificate_identity
 
             try:
                 raw["master_id"], role = certificate_identity(tls.certificate)

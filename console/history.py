@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from console import protocol as p
+from console.wire import protocol as p
 
 
 WINDOW_S = 30.0  # what the plots show

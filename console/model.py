@@ -2,11 +2,11 @@
 
 Thread model: link callbacks decode and append to `_inbox`; `poll()` runs on the GUI thread,
 drains it, updates state and emits `changed`. The heartbeat comes from a keeper process of its own
-(console.heartbeat) that beats only while `poll()` keeps running; a ticker thread refreshes held jogs,
+(console.wire.heartbeat) that beats only while `poll()` keeps running; a ticker thread refreshes held jogs,
 each valid for no longer than the jog validity after the GUI thread's last poll. So a frozen console
 goes silent, its jogs expire, and the slave's watchdog stops the robot. The e-stop has a path of its
-own (console.estop). Registration and targeting live in console.navigation, the session's recording
-in console.session_recording: this class routes the operator's commands to them and hands every
+own (console.wire.estop). Registration and targeting live in console.nav.navigation, the session's recording
+in console.recording.session: this class routes the operator's commands to them and hands every
 message in and out to the recording where it passes (a queue append that never blocks).
 """
 
@@ -25,22 +25,22 @@ from pathlib import Path
 
 from console import __version__
 from console import commands as c
-from console import protocol as p
-from console.airway import Airway
+from console.wire import protocol as p
+from console.nav.airway import Airway
 from console.config import ConsoleConfig
-from console.em import EmTrack
-from console.estop import EStopPath
+from console.nav.em import EmTrack
+from console.wire.estop import EStopPath
 from console.events import Signal
-from console.heartbeat import Heartbeats
+from console.wire.heartbeat import Heartbeats
 from console.history import JointHistory
-from console.link import Link
-from console.recorder import Recorder, topic_of
-from console.session_recording import SessionRecording
-from console.navigation import Navigation
-from console.priority import raise_priority
-from console.registration import Registration
+from console.wire.link import Link
+from console.recording.recorder import Recorder, topic_of
+from console.recording.session import SessionRecording
+from console.nav.navigation import Navigation
+from console.wire.priority import raise_priority
+from console.nav.registration import Registration
 from console.video import VideoFeed
-from console.zenoh_config import link_security
+from console.wire.zenoh_config import link_security
 
 log = logging.getLogger(__name__)
 
@@ -618,7 +618,7 @@ class ConsoleModel:
                           self._hand_on("reply", p.ActionReply, action.value, "/cmd/action/reply"))
         self._record("/cmd/action", msg, len(payload))
 
-    # -- recording (console.session_recording) ---------------------------------------------------
+    # -- recording (console.recording.session) ---------------------------------------------------
     @property
     def recorder(self) -> Recorder | None:
         return self.rec.recorder

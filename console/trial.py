@@ -38,7 +38,7 @@ import numpy as np
 
 from console import commands as c
 from console import logs
-from console import protocol as p
+from console.wire import protocol as p
 from console.model import Permission
 from console.report import Figure, Result, Series, Table
 
@@ -625,7 +625,7 @@ def load_recording(path: str | Path) -> RecordedTrial:
     analysed again as it was live."""
     import msgspec
 
-    from console.recorder import Contents, stream
+    from console.recording.recorder import Contents, stream
 
     path = Path(path)
     contents = Contents()
@@ -692,7 +692,7 @@ def run_headless(out: Path, quick: bool = False, sim_config: Path | None = None,
     """Start the bundled simulator, take control, enable, home, run the trial recorded to
     `out/tracking.mcap`; return the finished trial (done, or stopped with its reason)."""
     from console.config import ConsoleConfig
-    from console.link import ZenohLink
+    from console.wire.link import ZenohLink
     from console.model import ConsoleModel
     from console.simproc import free_port, start_simulator, stop_simulator
 

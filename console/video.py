@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from console import protocol as p
+from console.wire import protocol as p
 
 STALE_MS = 200.0  # the newest frame older than this: the operator is warned (issue 4)
 

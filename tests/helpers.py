@@ -10,13 +10,13 @@ from typing import Callable
 
 import zenoh
 
-from console import protocol as p
+from console.wire import protocol as p
 from console.config import ConsoleConfig
-from console.heartbeat import Heartbeats, HeartbeatSpec
-from console.link import ZenohLink
+from console.wire.heartbeat import Heartbeats, HeartbeatSpec
+from console.wire.link import ZenohLink
 from console.model import ConsoleModel
 from console.simproc import free_port, start_simulator, stop_simulator
-from console.zenoh_config import session_config
+from console.wire.zenoh_config import session_config
 
 
 class SimProcess:
@@ -347,7 +347,7 @@ class Agent:
 
 
 def _tls_settings(tls: dict | None):
-    from console.zenoh_config import TlsSettings
+    from console.wire.zenoh_config import TlsSettings
 
     return TlsSettings(**tls) if tls else None
 

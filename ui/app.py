@@ -9,7 +9,7 @@ import os
 import sys
 
 from console.config import ConsoleConfig
-from console.link import ZenohLink
+from console.wire.link import ZenohLink
 from console.model import ConsoleModel
 from console.simproc import free_port, start_simulator, stop_simulator
 

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from console import protocol as p
+from console.wire import protocol as p
 from console.simproc import free_port, start_simulator, stop_simulator
-from console.zenoh_config import session_config
+from console.wire.zenoh_config import session_config
 
 _ECHO_SERVER = """
 import socket, sys
@@ -120,7 +120,7 @@ def tls_versus_tcp(n: int, blocks: int = 4) -> dict:
     both alike. The certificates are freshly paired in a temporary folder."""
     import shutil
 
-    from console.pairing import Pairing
+    from console.wire.pairing import Pairing
     from console.simproc import self_command
 
     folder = Path(tempfile.mkdtemp(prefix="bench-tls-"))
@@ -182,7 +182,7 @@ class _TappedConsole:
 
     def __init__(self, endpoint: str, robot_id: str, command: str):
         from console.config import ConsoleConfig
-        from console.link import ZenohLink
+        from console.wire.link import ZenohLink
         from console.model import ConsoleModel
         from ui.app import build_window, make_app
 
@@ -281,7 +281,7 @@ def _busy_session(endpoint: str, robot_id: str, seconds: float, n_burners: int) 
     by touch half of the time (5 s CW, 5 s rest, 5 s CCW, 5 s rest), beside `n_burners` CPU burners:
     protective stops, GUI stalls and the heartbeat intervals the keeper measured."""
     from console.config import ConsoleConfig
-    from console.link import ZenohLink
+    from console.wire.link import ZenohLink
     from console.model import ConsoleModel
     from ui.app import build_window, make_app
     from ui.tour import Touch, pump, wait_until
@@ -366,7 +366,7 @@ def _estop_to_wire(endpoint: str, robot_id: str, presses: int) -> dict:
 def _camera_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
     """The real window showing the simulator's 30 fps video: capture → painted, decode and paint cost."""
     from console.config import ConsoleConfig
-    from console.link import ZenohLink
+    from console.wire.link import ZenohLink
     from console.model import ConsoleModel
     from ui.app import build_window, make_app
     from ui.tour import pump, wait_until
@@ -407,10 +407,10 @@ def _nav_to_screen(endpoint: str, robot_id: str, seconds: float) -> dict:
     import zenoh
 
     from console.config import ConsoleConfig
-    from console.kinematics import matrix_from_quaternion
-    from console.link import ZenohLink
+    from console.nav.kinematics import matrix_from_quaternion
+    from console.wire.link import ZenohLink
     from console.model import ConsoleModel
-    from console.zenoh_config import session_config
+    from console.wire.zenoh_config import session_config
     from ui.app import build_window, make_app
     from ui.nav_map import NavMap
     from ui.tour import pump, wait_until
@@ -516,7 +516,7 @@ def synthetic_recording(path, seconds: float, start: float = 1.7e9, image_side: 
     session's, so log times are `start` + t. Returns the messages written."""
     import cv2
 
-    from console.recorder import OperatorEvent, Recorder
+    from console.recording.recorder import OperatorEvent, Recorder
 
     rng = np.random.default_rng(1)
     y, x = np.mgrid[0:image_side, 0:image_side] * (400 / image_side)
@@ -593,7 +593,7 @@ def _recording_cost(endpoint: str, robot_id: str, seconds: float = 5.0, cycles: 
 
     from console import commands as c
     from console.config import ConsoleConfig
-    from console.link import ZenohLink
+    from console.wire.link import ZenohLink
     from console.model import ConsoleModel
 
     model = ConsoleModel(ConsoleConfig.load(robot_id=robot_id, connect=endpoint), ZenohLink(endpoint))
@@ -691,7 +691,7 @@ def _replay_figures(minutes: float = 10.0, seeks: int = 20) -> dict:
 
     from console.config import ConsoleConfig
     from console.model import ConsoleModel
-    from console.replay import open_replay
+    from console.recording.replay import open_replay
 
     start = 1.7e9
     with tempfile.TemporaryDirectory() as folder:
@@ -746,7 +746,7 @@ _IDLE_CONSOLE = """
 import sys, time, resource
 from PySide6 import QtCore
 from console.config import ConsoleConfig
-from console.link import ZenohLink
+from console.wire.link import ZenohLink
 from console.model import ConsoleModel
 from ui.app import build_window, make_app
 ep, rid, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
@@ -802,7 +802,7 @@ def safety_delays(trials: int = 5) -> dict:
     as disconnected and a restarted one again, each over `trials`, against the real simulator."""
     from console import commands as c
     from console.config import ConsoleConfig
-    from console.link import ZenohLink
+    from console.wire.link import ZenohLink
     from console.model import ConsoleModel
 
     frozen, lost, back = [], [], []
@@ -905,8 +905,8 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
         result.update(_in_subprocess("recording_cost", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("recorder_capacity"))
         result.update(_in_subprocess("replay_figures"))
-        from console.guidance import guidance_bench
-        from console.registration import registration_bench
+        from console.nav.guidance import guidance_bench
+        from console.nav.registration import registration_bench
 
         result["registration_solve"] = registration_bench()
         result["guidance"] = guidance_bench()

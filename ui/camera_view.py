@@ -159,7 +159,7 @@ class CameraView(QtWidgets.QWidget):
             self._text(qp, box.left() + 8, box.bottom() - 82, "forceps at the nodule", "#3fb950", 14, True)
 
     def _guidance(self, qp, box, m: ConsoleModel) -> None:
-        """From the registered EM pose (console.guidance): the way to go and the target when in view.
+        """From the registered EM pose (console.nav.guidance): the way to go and the target when in view.
         Normalised image coordinates: (0, 0) the centre, 1 the image circle's rim, y down."""
         g = m.navigation.frame.guidance
         if g is None:

@@ -12,7 +12,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from console import commands as c
 from console.model import ConsoleModel
-from console.protocol import AXES, ActionName
+from console.wire.protocol import AXES, ActionName
 from ui.camera_view import CameraView
 from ui.nav_panel import NavigationControls, NavPanel
 from ui.plots_view import PlotsView

@@ -11,7 +11,7 @@ import os
 import numpy as np
 from PySide6 import QtWidgets
 
-from console.airway import Airway
+from console.nav.airway import Airway
 from ui.nav_map import COLORS, HEADING_MM
 
 _FLIP = np.array([1.0, 1.0, -1.0])  # caudal down on screen

@@ -1,7 +1,7 @@
 """The EM navigation map: the airway tree in two orthogonal projections (coronal and sagittal) with the
 planned path, the target, the registered tip with its heading and its recent trail.
 
-Drawing only: what to draw comes from console.navigation. The tree is drawn once per projection as one
+Drawing only: what to draw comes from console.nav.navigation. The tree is drawn once per projection as one
 line item per width class (cached as a pixmap by Qt); a repaint moves only the tip, trail and labels.
 Radiological conventions: the coronal view looks at the patient from the front (the patient's right on
 the screen's left), the sagittal view from the patient's left (anterior on the screen's left); caudal down.
@@ -16,7 +16,7 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
-from console.airway import Airway
+from console.nav.airway import Airway
 from ui.plots_view import BACKGROUND
 
 COLORS = {
@@ -85,7 +85,7 @@ class _Projection:
 
 class NavMap(pg.GraphicsLayoutWidget):
     """Coronal and sagittal views, side by side or one above the other. `picked` carries a tap on a view:
-    (projection name, the airway coordinate shown across, z), in mm; console.planning.snap takes it."""
+    (projection name, the airway coordinate shown across, z), in mm; console.nav.planning.snap takes it."""
 
     picked = QtCore.Signal(str, float, float)
 

@@ -1,6 +1,6 @@
 """The navigation views: the map column (registration and tracker state, the map, where the tip is and
 how far the target) and the NAVIGATION section beside the jog pad (the next landmark to record, the
-registration buttons, the guidance instruction). Thin views over console.navigation.
+registration buttons, the guidance instruction). Thin views over console.nav.navigation.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from console import guidance as gd
+from console.nav import guidance as gd
 from ui.tour import Tour, pump, wait_until
 
 BRAKE_MM = {"normal": 0.6, "fine": 0.1}  # about how far a released axial jog runs on at that speed
@@ -38,7 +38,7 @@ class Navigate(Tour):
     def recover(self) -> None:
         """After a protective stop (e.g. a heartbeat gap on a loaded machine) tap Enable, as the operator
         would; each one is reported."""
-        from console.protocol import ActionName
+        from console.wire.protocol import ActionName
 
         if self.model.state != "PROTECTIVE_STOP":
             return
@@ -199,7 +199,7 @@ class Navigate(Tour):
             f"to {self.pos('jaw'):.1f} mm; forceps → target {g.forceps_to_target_mm:.1f} mm" if g else "no guidance")
 
     def run(self) -> bool:
-        from console.protocol import ActionName
+        from console.wire.protocol import ActionName
 
         self.step("connect", lambda: (wait_until(lambda: self.model.has_control and self.model.em.tip_ok, 15.0),
                                       f"connected, EM {self.model.em.rate_hz:.0f} Hz"))

@@ -15,7 +15,7 @@ import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
 from console.model import ConsoleModel
-from console.protocol import AXES
+from console.wire.protocol import AXES
 from ui.widgets import chip, chip_group
 
 BACKGROUND = "#161b22"  # the panels' colour in resources/dark.qss

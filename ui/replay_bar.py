@@ -1,6 +1,6 @@
 """The replay's transport bar: play/pause, a seek slider with the time, speed buttons.
 
-A view of a `ReplayLink` (console/replay.py): it shows the clock and hands the operator's touches
+A view of a `ReplayLink` (console/recording/replay.py): it shows the clock and hands the operator's touches
 to the link's play / pause / seek / set_speed. Shown in the ROBOT panel's place when the console
 replays a recording.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from PySide6 import QtCore, QtWidgets
 
-from console.replay import SPEEDS, ReplayLink
+from console.recording.replay import SPEEDS, ReplayLink
 
 _SLIDER_STEPS_PER_S = 10  # the slider's resolution: 0.1 s
 

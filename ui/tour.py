@@ -17,9 +17,9 @@ from typing import Callable
 from PySide6 import QtCore, QtWidgets
 from PySide6.QtTest import QTest
 
-from console.airway import Airway
+from console.nav.airway import Airway
 from console.model import ConsoleModel
-from console.protocol import ActionName
+from console.wire.protocol import ActionName
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 advancement over 6 s and 12 s, the "egg" envelope and the density along z against its Gaussian.
 
 Frame: the seed's T05 base frame, z along the scope, z = 0 at the base of the bending section at the
-start of the advance. The tip is `console.kinematics.tip_position(L0, alpha, beta, l0)` (vectorized).
+start of the advance. The tip is `console.nav.kinematics.tip_position(L0, alpha, beta, l0)` (vectorized).
 
 Choices (also stated in the summary):
 - Axial window. The full 600 mm stroke only stretches the cloud into a long tube; the seed's egg is the
@@ -28,7 +28,7 @@ import numpy as np
 
 from backend_sim.config import SimConfig
 from console.report import Figure, Result, Series, Table
-from console.kinematics import BETA_AT_MAX_RADIUS, RHO_MAX, inverse_position, tip_position
+from console.nav.kinematics import BETA_AT_MAX_RADIUS, RHO_MAX, inverse_position, tip_position
 
 ADVANCE_SPEED = 5.0  # mm/s, steady insertion during the helical advancement
 DURATIONS = (6.0, 12.0)  # s, the seed's two runs
@@ -506,7 +506,7 @@ def _summary(strokes, n, windows, envelope_rows, fit_rows, fits, sigma, hstats, 
         "",
         "## Choices",
         "",
-        f"- Tip from the seed's T05 (`console.kinematics.tip_position`), l0 = {strokes.l0:g} mm; z from the base "
+        f"- Tip from the seed's T05 (`console.nav.kinematics.tip_position`), l0 = {strokes.l0:g} mm; z from the base "
         "of the bending section at the start of the advance.",
         f"- Axial window = what the helical advancement covers at {ADVANCE_SPEED:g} mm/s: "
         + ", ".join(f"{d:g} s → {w:g} mm" for d, w in zip(DURATIONS, windows))

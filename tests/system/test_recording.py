@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from console import commands as c
-from console import protocol as p
+from console.wire import protocol as p
 from tests.helpers import make_model, ready_model, run_for, wait_for
 from tests.recording_helpers import full_disk, slow_disk
 

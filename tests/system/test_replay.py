@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 
 from console import commands as c
-from console.replay import NO_ROBOT
+from console.recording.replay import NO_ROBOT
 from tests.helpers import ready_model, run_for, wait_for
 from tests.unit.test_replay import last_at, replay_model
 

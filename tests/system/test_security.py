@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from console.pairing import Pairing
+from console.wire.pairing import Pairing
 from tests.helpers import Agent, NetnsSim, TwoHosts, netns_unavailable
 
 pytestmark = [pytest.mark.system,

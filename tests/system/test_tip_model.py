@@ -9,9 +9,9 @@ import zenoh
 from backend_sim.config import SimConfig
 from backend_sim.tip import TipModel
 from console import commands as c
-from console import kinematics
-from console import protocol as p
-from console.zenoh_config import session_config
+from console.nav import kinematics
+from console.wire import protocol as p
+from console.wire.zenoh_config import session_config
 from tests.helpers import RawPeer, SimProcess, ready_model, run_for, wait_for
 
 pytestmark = pytest.mark.system

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from console import commands as c
-from console import protocol as p
+from console.wire import protocol as p
 from console.trial import TrackingTrial, drive, load_recording, report, trial_profiles
 from tests.helpers import make_model, ready_model, wait_for
 

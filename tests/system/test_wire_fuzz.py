@@ -9,7 +9,7 @@ import pytest
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
-from console import protocol as p
+from console.wire import protocol as p
 from tests.helpers import RawPeer, SimProcess, positions
 
 pytestmark = pytest.mark.system

@@ -18,7 +18,7 @@ def test_camera_frames_are_painted_change_as_the_scope_advances_and_go_stale_whe
     assert grab.width() >= 360
     # Advancing the scope moves the camera down the trachea
     from console import commands as c
-    from console.protocol import ActionName
+    from console.wire.protocol import ActionName
 
     model.submit(c.RequestAction(ActionName.ENABLE))
     assert wait_until(lambda: model.state == "READY", 5)

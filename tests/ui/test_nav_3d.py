@@ -12,8 +12,8 @@ import sys
 import numpy as np
 from PySide6 import QtWidgets
 app = QtWidgets.QApplication([])
-from console.airway import Airway
-from console.planning import plan
+from console.nav.airway import Airway
+from console.nav.planning import plan
 from ui import nav_3d
 assert nav_3d.available(), "OpenGL should be available on this display"
 airway = Airway.load()

@@ -7,7 +7,7 @@ import pytest
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from console import commands as c
-from console.protocol import ActionName
+from console.wire.protocol import ActionName
 from ui.tour import Touch, pump, wait_until
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from console import commands as c
-from console import protocol as p
+from console.wire import protocol as p
 from tests.helpers import make_model
 from tests.ui.conftest import shown_window
 from ui.tour import Touch, pump, wait_until

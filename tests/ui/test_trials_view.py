@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from console.protocol import ActionName
+from console.wire.protocol import ActionName
 from ui.tour import Touch, wait_until
 
 

@@ -9,7 +9,7 @@ import sys
 from PySide6 import QtCore
 from PySide6.QtTest import QTest
 
-from console.protocol import ActionName
+from console.wire.protocol import ActionName
 from tests.helpers import FAST_DRIVES
 from ui.tour import Touch, pump, wait_until
 
@@ -159,7 +159,7 @@ def test_headless_tour_passes(tmp_path):
 
 
 def test_record_button_records_and_stops(window, tmp_path):
-    from console.recorder import Contents, stream
+    from console.recording.recorder import Contents, stream
 
     touch = Touch(window)
     m = window.model

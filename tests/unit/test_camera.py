@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from backend_sim.camera import CONE, SPHERE, OUTSIDE, Camera, _pose, encode_jpeg, view_along
-from console.airway import Airway, Nodule
+from console.nav.airway import Airway, Nodule
 
 ANTERIOR = np.array([0.0, 1.0, 0.0])
 DOWN = np.array([0.0, 0.0, 1.0])

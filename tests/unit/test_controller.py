@@ -6,8 +6,8 @@ from hypothesis import strategies as st
 
 from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
-from console import protocol as p
-from console.protocol import ActionName, State
+from console.wire import protocol as p
+from console.wire.protocol import ActionName, State
 
 CFG = SimConfig.load()
 DT = 1.0 / CFG.loop_hz

@@ -3,7 +3,7 @@
 import threading
 import time
 
-from console.estop import EStopPath
+from console.wire.estop import EStopPath
 
 
 def test_the_first_copy_leaves_on_the_callers_thread_and_repeats_stop_at_confirmation():

@@ -1,4 +1,4 @@
-"""Localisation and guidance (console.guidance) on the committed phantom, with real tip poses from the
+"""Localisation and guidance (console.nav.guidance) on the committed phantom, with real tip poses from the
 simulator's scope in the lumen (backend_sim.lumen) and real frames from its camera (backend_sim.camera)."""
 
 import math
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from backend_sim.camera import Camera
-from console.airway import Airway, Nodule
-from console.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, ENTER_BEND_DEG, RETRACT, STEER, STOP_TOL_MM, WITHDRAW,
+from console.nav.airway import Airway, Nodule
+from console.nav.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, ENTER_BEND_DEG, RETRACT, STEER, STOP_TOL_MM, WITHDRAW,
                               Guide, guide, locate, opening)
-from console.lens import Lens, image_angle
-from console.planning import plan
+from console.nav.lens import Lens, image_angle
+from console.nav.planning import plan
 from tests.unit.test_lumen import ENTRY, scope
 from tests.unit.test_planning import airway, angle_deg, least_aim_tilt, nodule_plan  # noqa: F401 (fixtures)
 

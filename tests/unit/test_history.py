@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from console import protocol as p
+from console.wire import protocol as p
 from console.history import JointHistory
 
 

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from console import kinematics as k
+from console.nav import kinematics as k
 
 L0_RANGE, L_BEND = (0.0, 600.0), 50.0
 BEND = (math.radians(-130), math.radians(160))

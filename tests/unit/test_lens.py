@@ -1,4 +1,4 @@
-"""console.lens: the camera's projection, and that the renderer uses exactly it."""
+"""console.nav.lens: the camera's projection, and that the renderer uses exactly it."""
 
 import math
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from backend_sim.camera import Camera
-from console.airway import Airway
-from console.lens import Lens, camera_frame, image_angle, to_camera
+from console.nav.airway import Airway
+from console.nav.lens import Lens, camera_frame, image_angle, to_camera
 
 
 @pytest.mark.parametrize("distortion", [0.0, 0.5, 1.0])

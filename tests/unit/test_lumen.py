@@ -7,7 +7,7 @@ import pytest
 
 from backend_sim.config import SimConfig
 from backend_sim.lumen import LumenState, ScopeInLumen
-from console.airway import Airway
+from console.nav.airway import Airway
 
 ENTRY = 100.0  # axial at the top of the trachea (the model's default)
 

@@ -13,7 +13,7 @@ import pytest
 import resources
 from backend_sim import phantom
 from backend_sim.phantom import PhantomParams, segment_distance
-from console.airway import LOBES, Airway, AirwayFileError
+from console.nav.airway import LOBES, Airway, AirwayFileError
 
 # -- the model on a tree small enough to check by hand ---------------------------------------------
 #

@@ -1,12 +1,12 @@
-"""Path planning on the committed phantom (console.planning), against the simulator's lumen model."""
+"""Path planning on the committed phantom (console.nav.planning), against the simulator's lumen model."""
 
 import math
 
 import numpy as np
 import pytest
 
-from console.airway import Airway
-from console.planning import PROJECTIONS, STRAIGHT_TIP_DEG, entered_child, forceps_branches, plan, snap, way_in_across
+from console.nav.airway import Airway
+from console.nav.planning import PROJECTIONS, STRAIGHT_TIP_DEG, entered_child, forceps_branches, plan, snap, way_in_across
 from tests.unit.test_lumen import ENTRY, drive_to, scope
 
 NODULE_ROUTE = ("trachea", "RMB", "RUL", "RB2", "RB2a", "RB2a.2", "RB2a.2.2", "RB2a.2.2.1")

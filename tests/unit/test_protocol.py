@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from backend_sim.config import SimConfig
-from console import protocol as p
+from console.wire import protocol as p
 
 LIMITS = {name: a.info() for name, a in SimConfig.load().axes.items()}
 

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from console.airway import Airway
-from console.kinematics import rotation_from_vector
-from console.registration import LANDMARKS, Registration, RegistrationError, decimate, kabsch
+from console.nav.airway import Airway
+from console.nav.kinematics import rotation_from_vector
+from console.nav.registration import LANDMARKS, Registration, RegistrationError, decimate, kabsch
 from tests.helpers import LANDMARK_AIM, landmark_procedure
 
 

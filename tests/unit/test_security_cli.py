@@ -3,7 +3,7 @@
 import pytest
 
 from console.cli import main
-from console.pairing import Pairing
+from console.wire.pairing import Pairing
 
 
 @pytest.fixture(autouse=True)

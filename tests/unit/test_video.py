@@ -5,7 +5,7 @@ import time
 import cv2
 import numpy as np
 
-from console import protocol as p
+from console.wire import protocol as p
 from console.video import VideoFeed
 
 

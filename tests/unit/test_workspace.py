@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from backend_sim.studies import workspace as ws
-from console import kinematics as k
+from console.nav import kinematics as k
 
 STROKES = ws.Strokes.from_config()
 L0_BEND = STROKES.l0
 
 
 def seed_tip(L0, a, b, l0):
-    """The seed's printed X_T, Y_T, Z_T, written out independently of console.kinematics; near b = 0
+    """The seed's printed X_T, Y_T, Z_T, written out independently of console.nav.kinematics; near b = 0
     (where 1 - cos b cancels in floating point) its Taylor series."""
     if abs(b) < 1e-4:
         radius, axial = l0 * (b / 2 - b**3 / 24), l0 * (1 - b * b / 6)

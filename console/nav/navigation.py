@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from console.em import EmTrack
-from console.guidance import Guidance, Guide
-from console.planning import Plan, snap
-from console.registration import Registration, RegistrationError
+from console.nav.em import EmTrack
+from console.nav.guidance import Guidance, Guide
+from console.nav.planning import Plan, snap
+from console.nav.registration import Registration, RegistrationError
 
 log = logging.getLogger(__name__)
 

@@ -28,8 +28,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from console import logs
-from console.protocol import Keys
-from console.zenoh_config import TlsSettings
+from console.wire.protocol import Keys
+from console.wire.zenoh_config import TlsSettings
 
 ROLES = ("operator", "observer")
 DEFAULT_PORT = 7447

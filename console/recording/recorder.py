@@ -3,7 +3,7 @@
 `Recorder.record()` is called wherever messages pass (link threads, the ticker, the GUI thread):
 it only appends to a queue bounded by bytes and never blocks; when the queue is full the message
 is dropped and counted. One writer thread encodes each message as JSON (its schema: JSON Schema
-generated from the msgspec Struct, the one definition in console/protocol.py), writes MCAP chunks
+generated from the msgspec Struct, the one definition in console/wire/protocol.py), writes MCAP chunks
 of ~128 KiB and flushes at least every 250 ms, so a killed console loses at most the last flush
 interval; `recover()` turns such a file into a valid indexed one. `stop()` returns at once: the
 writer finishes the file (what is still queued, the last chunk, the index and the summary) in the
@@ -32,7 +32,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from console import protocol as p
+from console.wire import protocol as p
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +67,7 @@ class OperatorEvent(msgspec.Struct):
 
 # Every channel of a recording: its topic and the Struct its messages are. A state topic is its wire
 # key under tbr/<robot_id>; a command topic is /cmd/<name> (this console's own commands: the master id
-# in their key is the recording's master id). New sensors slot into console.protocol's tables.
+# in their key is the recording's master id). New sensors slot into console.wire.protocol's tables.
 CHANNELS: dict[str, type] = {
     **{f"/cmd/{name}": kind for name, kind in p.COMMANDS.items()},
     "/cmd/action/reply": p.ActionReply,

@@ -15,8 +15,8 @@ from typing import Callable
 
 import zenoh
 
-from console.heartbeat import Heartbeats, HeartbeatSpec
-from console.zenoh_config import TlsSettings, session_config
+from console.wire.heartbeat import Heartbeats, HeartbeatSpec
+from console.wire.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ class Link(abc.ABC):
     @abc.abstractmethod
     def start_heartbeats(self, key: str, master: str, epoch: int, hz: float, validity_ms: float,
                          stall_ms: float) -> Heartbeats | None:
-        """Heartbeats on `key` from a keeper process of their own (console.heartbeat), or None when
+        """Heartbeats on `key` from a keeper process of their own (console.wire.heartbeat), or None when
         this link sends nothing."""
 
     @abc.abstractmethod

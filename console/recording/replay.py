@@ -7,7 +7,7 @@ cache) while playing. `ReplayClock` is the recording's time: play, pause, seek, 
 `ReplayLink` is a `Link` whose one thread delivers each recorded message, decoded from its JSON
 back into the wire's Struct and encoded as on the wire, to the subscriptions whose key it was
 recorded from, when the clock reaches it, so the model, views and plots are those of a live
-session. Which Struct a topic holds is the recorder's channel table (`console.recorder.CHANNELS`):
+session. Which Struct a topic holds is the recorder's channel table (`console.recording.recorder.CHANNELS`):
 a channel added there plays here. The slave is reported alive while the recording is open, robot
 info is answered from the recording, and nothing is ever sent: publishing and requests are refused
 (`read_only` says why, the model's `permission()` repeats it).
@@ -35,11 +35,11 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from console import protocol as p
-from console.em import TRAIL_S
+from console.wire import protocol as p
+from console.nav.em import TRAIL_S
 from console.history import WINDOW_S
-from console.link import AliveCallback, DataCallback, Link, ReplyCallback
-from console.recorder import CHANNELS, from_json, from_metadata, to_wire
+from console.wire.link import AliveCallback, DataCallback, Link, ReplyCallback
+from console.recording.recorder import CHANNELS, from_json, from_metadata, to_wire
 
 log = logging.getLogger(__name__)
 

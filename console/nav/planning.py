@@ -1,5 +1,5 @@
 """Path planning on the airway tree: from the trachea to the airway nearest a target, where the
-scope must stop and how the forceps go on from there. Qt-free, numpy only; console.airway's frame
+scope must stop and how the forceps go on from there. Qt-free, numpy only; console.nav.airway's frame
 and units (mm; +x patient left, +y anterior, +z caudal).
 
     p = plan(airway)                         # to the phantom's nodule
@@ -33,7 +33,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from console.airway import Airway
+from console.nav.airway import Airway
 
 PROJECTIONS = {"coronal": (0, 2), "sagittal": (1, 2), "axial": (0, 1)}  # the airway axes each map view shows
 

@@ -2,20 +2,20 @@
 and what the operator should do next to reach the planned target. Qt-free, numpy only; ~0.4 ms a
 call, meant to run on every EM sample.
 
-    g = Guide(airway)                                    # plans to the nodule (console.planning)
+    g = Guide(airway)                                    # plans to the nodule (console.nav.planning)
     r = g.update(position, direction, up, forceps_protrusion_mm=0.0, bend_deg=measured_bend)
     r.instruction                                        # "Rotate CCW 91°, then bend up to 4° and advance into RUL"
     r.arrow_deg, r.target_xy                             # for the camera overlay
     g.retarget(point)                                    # a new target (e.g. snapped from the map)
 
-Inputs are in the airway frame (mm; console.airway): the tip `position`, its view `direction` and
+Inputs are in the airway frame (mm; console.nav.airway): the tip `position`, its view `direction` and
 `up` (the image's top: the bending section's +bend side), as the registered EM sensor gives them.
 `bend_deg` is the bend axis's measured value; without it the bend is estimated from the pose (less
 than the drive's when the section presses on the wall).
 
 The operator's controls and how the advice uses them (console buttons):
 - Advance / Retract: the scope along the airway. The insertion tube follows the lumen by itself; at
-  a division the bend's direction picks the airway (console.planning.entered_child, the simulator's
+  a division the bend's direction picks the airway (console.nav.planning.entered_child, the simulator's
   rule): straight on with the tip straight, else the airway whose way in the bend points to.
 - Rotate CW / CCW: the rotation axis + / −. The whole scope rolls, and with it the camera: a positive
   rotation turns the image content clockwise, and turns the bending plane with the scope.
@@ -27,10 +27,10 @@ move), advance, and straighten once inside; for the straightest airway, straight
 in the image toward where to go (`arrow_deg`, 0 = up, + clockwise).
 
 The forceps leave the tip along its heading and at every division take the airway most in line with
-it (console.planning.forceps_branches, the simulator's rule too): at the scope's stop the advice aims
+it (console.nav.planning.forceps_branches, the simulator's rule too): at the scope's stop the advice aims
 the tip until the forceps' predicted way is the planned one, then says how far to deliver them.
 
-Image coordinates are console.lens's: normalised, x right, y down, (0, 0) the centre, 1 the image
+Image coordinates are console.nav.lens's: normalised, x right, y down, (0, 0) the centre, 1 the image
 circle's rim. Distances are in mm to the target's surface (negative inside).
 """
 
@@ -42,9 +42,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from console.airway import Airway
-from console.lens import Lens, camera_frame, check_position
-from console.planning import STRAIGHT_TIP_DEG, Plan, entered_child, forceps_branches, plan as make_plan, way_in_across
+from console.nav.airway import Airway
+from console.nav.lens import Lens, camera_frame, check_position
+from console.nav.planning import STRAIGHT_TIP_DEG, Plan, entered_child, forceps_branches, plan as make_plan, way_in_across
 
 # Actions
 ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT = (
@@ -351,7 +351,7 @@ class _Ctx:
             return self._answer(tb, s, True, None, "scope", ADVANCE, text, child.id, to_div, route=route,
                                 bend_to=0.0 if straighten else None)
 
-        # At the division the bend's direction picks the child (console.planning.entered_child): a gentle
+        # At the division the bend's direction picks the child (console.nav.planning.entered_child): a gentle
         # bend toward its azimuth, or a straight tip for the straightest child. The tip's heading as it
         # gets there: the present bend, about the parent's end direction.
         a = bs[tb].end_direction
@@ -507,7 +507,7 @@ def opening(airway: Airway, branch: int) -> np.ndarray:
 
 def _enters(airway: Airway, parent: int, child: int, heading: np.ndarray) -> bool:
     """Whether a tip along `heading` at the end of `parent` enters `child` by the scope's rule
-    (console.planning.entered_child, backend_sim/lumen.py) with room to spare: also with its
+    (console.nav.planning.entered_child, backend_sim/lumen.py) with room to spare: also with its
     deflection ENTER_MARGIN_DEG less or more, and its azimuth ENTER_AZIMUTH_MARGIN_DEG either way."""
     a = airway.branches[parent].end_direction
     across = heading - (heading @ a) * a
@@ -543,10 +543,10 @@ def guidance_bench(samples: int = 2000, seed: int = 5) -> dict:
     """Milliseconds per call on the default phantom: `plan` to the nodule, `snap` of a map pick, and
     `Guide.update` per EM sample along the planned route (the pose on the centerline looking along it,
     with 0.5 mm / 0.3° of tracker-like noise), against the baseline of one `Airway.nearest` per sample.
-    Prints nothing; returns the figures (python -m console.guidance prints them as JSON)."""
+    Prints nothing; returns the figures (python -m console.nav.guidance prints them as JSON)."""
     import time
 
-    from console.planning import snap
+    from console.nav.planning import snap
 
     airway = Airway.load()
     rng = np.random.default_rng(seed)

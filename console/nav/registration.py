@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from console.airway import Airway
-from console.kinematics import rotation_from_vector
+from console.nav.airway import Airway
+from console.nav.kinematics import rotation_from_vector
 
 STATES = ("none", "landmark", "refined")
 SCOPE_DIAMETER_MM = 5.2  # the tip never enters a narrower airway: the trail is matched to wider ones only

@@ -2,7 +2,7 @@
 watchdog and the recent trail of the tip sensor. Qt-free; fed from ConsoleModel.poll() on the GUI
 thread, like the tip and the status.
 
-Positions stay in the tracker's frame (mm) here; console.registration maps them to the airway.
+Positions stay in the tracker's frame (mm) here; console.nav.registration maps them to the airway.
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from console import protocol as p
-from console.kinematics import matrix_from_quaternion
+from console.wire import protocol as p
+from console.nav.kinematics import matrix_from_quaternion
 
 STALE_S = 0.5  # no sample for longer than this → stale (issue 5)
 TRAIL_S = 60.0  # the trail keeps this much history

@@ -3,7 +3,7 @@
 zenoh's defaults listen on every interface and scout by UDP multicast; nothing here relies on
 them (docs/architecture.md §6). One side listens on an explicit endpoint, the other connects to it. Beyond
 loopback the link is zenoh's own TLS with both sides presenting a certificate of the pairing's CA
-(console/pairing.py makes them); the listening slave adds zenoh's access control (docs/security.md).
+(console/wire/pairing.py makes them); the listening slave adds zenoh's access control (docs/security.md).
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ import multiprocessing
 import time
 from dataclasses import dataclass
 
-from console.priority import raise_priority
-from console.zenoh_config import TlsSettings
+from console.wire.priority import raise_priority
+from console.wire.zenoh_config import TlsSettings
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ class Heartbeats:
 
     def sent_since_last_call(self):
         """The heartbeats sent since the last call (at most the last 256), as they went on the wire."""
-        from console import protocol as p
+        from console.wire import protocol as p
 
         last = int(self._state[_LAST_SEQ])
         out = []
@@ -136,8 +136,8 @@ def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t, sent_wa
 
     import zenoh
 
-    from console import protocol as p
-    from console.zenoh_config import session_config
+    from console.wire import protocol as p
+    from console.wire.zenoh_config import session_config
 
     session = zenoh.open(session_config(connect=list(spec.connect), tls=spec.tls))
     pub = session.declare_publisher(spec.key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)

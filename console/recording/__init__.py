@@ -1,0 +1,1 @@
+"""Session recordings: the MCAP recorder, the console's recording of a session, and replay."""

@@ -25,7 +25,7 @@ from backend_sim.controller import Controller
 from backend_sim.em_tracker import EmTracker
 from backend_sim.tip import TipModel
 from console.wire import protocol as p
-from console.wire.priority import raise_priority
+from console.wire.priority import lower_priority, raise_priority
 from console.wire.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger("backend_sim.server")
@@ -352,6 +352,10 @@ def _worker_process(conn, make_handler, cfg) -> None:
     GIL for milliseconds, which on a thread stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms
     (measured)."""
     handle = make_handler(cfg)
+    # Started at the loop's priority (imports, phantom, texture: at nice 10 beside a busy machine's
+    # normal processes that took 10 s instead of 1.5 s); now 10 below it, so that the 1 kHz loop wins
+    # the CPU over the models (POSIX; nice 0 when the loop runs at nice -10).
+    lower_priority(10)
     conn.send("ready")
     while True:
         try:
@@ -374,8 +378,6 @@ class _Worker:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_worker_process, args=(child, make_handler, cfg), daemon=True, name=name)
         self._proc.start()
-        if hasattr(os, "setpriority"):  # the 1 kHz control loop wins the CPU over the models (POSIX)
-            os.setpriority(os.PRIO_PROCESS, self._proc.pid, 10)
         child.close()
         self.idle = True
 
@@ -422,7 +424,7 @@ def serve(cfg: SimConfig, exit_with_parent: bool = False, tls: TlsSettings | Non
     """Run the simulated robot on `cfg.listen`; with `tls` (the robot's certificate and the pairing's
     access control) as a mutually authenticated TLS listener."""
     # Before any thread exists (they inherit it): the robot's loop and watchdog keep their time on a busy
-    # machine, as an embedded controller would; its model workers drop to nice 10 below it.
+    # machine, as an embedded controller would; its model workers drop 10 below it once started.
     raised, how = raise_priority()
     (log.info if raised else log.warning)("simulator priority: %s", how)
     server = SimServer(cfg)

@@ -23,7 +23,7 @@ def raise_priority(nice: int = -10, realtime: bool = False) -> tuple[bool, str]:
         if kernel32.SetPriorityClass(kernel32.GetCurrentProcess(), ABOVE_NORMAL_PRIORITY_CLASS):
             return True, "above normal"
         return False, "normal (SetPriorityClass failed)"
-    threads = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+    threads = _threads()
     if realtime and hasattr(os, "sched_setscheduler"):
         try:
             for tid in threads:
@@ -32,8 +32,24 @@ def raise_priority(nice: int = -10, realtime: bool = False) -> tuple[bool, str]:
         except OSError:  # needs CAP_SYS_NICE or an RLIMIT_RTPRIO: a raised nice value instead
             pass
     try:
-        for tid in threads:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        _set_nice(threads, nice)
         return True, f"nice {nice}"
     except OSError:  # an unprivileged user (or a thread that just ended): at normal priority
         return False, f"nice {os.getpriority(os.PRIO_PROCESS, 0)} (raising it needs CAP_SYS_NICE)"
+
+
+def lower_priority(steps: int) -> None:
+    """Lower every thread of this process `steps` nice values below the calling thread (POSIX; anyone
+    may). On Windows a child process keeps the normal class, already below its above-normal parent."""
+    if hasattr(os, "setpriority"):
+        _set_nice(_threads(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + steps))
+
+
+def _threads() -> list[int]:
+    """This process's threads on Linux (a nice value is each thread's own); elsewhere the caller."""
+    return [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+
+
+def _set_nice(threads: list[int], nice: int) -> None:
+    for tid in threads:
+        os.setpriority(os.PRIO_PROCESS, tid, nice)

@@ -250,3 +250,26 @@ def test_telemetry_keeps_its_rate_after_a_burst_of_commands(sim):
         assert status_hz >= 8, f"status at {status_hz} Hz (configured 10)"
     finally:
         peer.close()
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="thread nice values are read from Linux's /proc")
+def test_the_simulators_models_run_ten_below_its_loop_once_started(sim):
+    # They start at the loop's priority (at nice 10 beside a busy machine's processes the start took
+    # 10 s instead of 1.5 s), then every thread of theirs drops 10 below the loop.
+    peer = RawPeer(sim, "nice")
+    try:
+        peer.wait(lambda: peer.latest_status() is not None, 30, "status")  # the models are ready
+        loop = psutil.Process(sim.proc.pid)
+        workers = [w for w in loop.children() if "spawn_main" in " ".join(w.cmdline())]
+        assert len(workers) == 2, "the tip model and the camera renderer"
+
+        def nice_of_threads(proc: psutil.Process) -> set[int]:
+            return {psutil.Process(t.id).nice() for t in proc.threads()}
+
+        loop_nice = nice_of_threads(loop)
+        assert len(loop_nice) == 1, loop_nice
+        (expected,) = {min(19, n + 10) for n in loop_nice}
+        for w in workers:
+            assert nice_of_threads(w) == {expected}, w.cmdline()
+    finally:
+        peer.close()

@@ -47,7 +47,7 @@ def test_a_live_session_is_recorded_on_every_channel(sim, tmp_path):
         assert count[topic] > 0, f"nothing on {topic}: {count}"
     jog_s = 2.0
     assert count["/state/joints"] >= 150 * jog_s, count  # 200 Hz telemetry, plus command echoes
-    assert count["/state/camera"] >= 2 * jog_s, count  # 30 fps quiet; the renderer runs below all else (nice 10)
+    assert count["/state/camera"] >= 2 * jog_s, count  # 30 fps quiet; the renderer runs 10 below the loop
     assert count["/state/em"] >= 30 * jog_s, count  # 40 Hz
     assert count["/cmd/heartbeat"] >= 40 * jog_s, count
     actions = [d["action"] for t, d, _ in messages if t == "/cmd/action"]

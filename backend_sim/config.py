@@ -46,6 +46,10 @@ class RodConfig:
     force_limit: float  # N: advance is blocked at this contact force
 
 
+# What a robot description file may hold: its axes, bending section, camera and working channel.
+ROBOT_SECTIONS = ("axes", "rod", "camera", "lumen")
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """The bronchoscope camera (backend_sim.camera), rendered from the tip pose in its own process."""
@@ -54,6 +58,7 @@ class CameraConfig:
     height: int
     fps: float
     fov_deg: float
+    distortion: float  # 1 = equidistant fisheye ... 0 = pinhole-like (console.nav.lens)
     jpeg_quality: int
 
 
@@ -137,8 +142,20 @@ class SimConfig:
     em: EmConfig
 
     @classmethod
-    def load(cls, override_file: str | Path | None = None, **overrides) -> "SimConfig":
-        raw = resources.load_config("sim.toml", override_file)
+    def load(cls, override_file: str | Path | None = None, robot_file: str | Path | None = None,
+             **overrides) -> "SimConfig":
+        """resources/sim.toml, then a robot description (`robot_file`: the sections ROBOT_SECTIONS name,
+        e.g. resources/robots/thin-scope.toml), then the override file, then `overrides`."""
+        raw = resources.load_config("sim.toml", None)
+        if robot_file is not None:
+            robot = resources.load_toml(robot_file)
+            if set(robot) - set(ROBOT_SECTIONS):
+                bad = sorted(set(robot) - set(ROBOT_SECTIONS))[0]
+                raise ConfigError(f"{robot_file}: {bad!r} does not describe the robot "
+                                  f"(a robot file holds {', '.join(ROBOT_SECTIONS)}; the rest goes in --config)")
+            raw = resources.merge_strict(raw, robot, "")
+        if override_file is not None:
+            raw = resources.merge_strict(raw, resources.load_toml(override_file), "")
         raw = resources.merge_strict(raw, {k: v for k, v in overrides.items() if v is not None})
         axes = {}
         for name in AXES:
@@ -166,6 +183,8 @@ class SimConfig:
         for key in ("width", "height", "fps", "fov_deg"):
             if getattr(camera, key) <= 0:
                 raise ConfigError(f"camera.{key} must be > 0")
+        if not 0 <= camera.distortion <= 1:
+            raise ConfigError("camera.distortion must be in [0, 1]")
         if not 1 <= camera.jpeg_quality <= 100:
             raise ConfigError("camera.jpeg_quality must be in 1..100")
         raw["camera"] = camera

@@ -47,7 +47,9 @@ class SimServer:
             coil_turns_at_max=cfg.coil_turns_at_max,
             capabilities=["jog", "move", "home", "estop", "tip", "camera"] + (["em"] if cfg.em.enabled else []),
             force_warning=cfg.rod.force_warning, force_limit=cfg.rod.force_limit,
-            channel_length=cfg.lumen.channel_length,
+            channel_length=cfg.lumen.channel_length, scope_diameter=cfg.rod.diameter,
+            forceps_diameter=cfg.lumen.forceps_diameter, bending_length=cfg.rod.length,
+            lens=p.LensInfo(fov_deg=cfg.camera.fov_deg, distortion=cfg.camera.distortion),
         )
         self._info_bytes = p.encode(self.info)
         self._events: deque = deque()  # (kind, arrival, payload...) from zenoh threads
@@ -333,7 +335,7 @@ def _camera_handler(cfg):
     from backend_sim.camera import Camera, encode_jpeg
     from console.nav.airway import Airway
 
-    camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg)
+    camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg, cfg.distortion)
     last: dict = {}  # pose → JPEG of the previous frame: a still scope costs no render
 
     def frame(position, direction, up, protrusion_mm, jaw_mm):

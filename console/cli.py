@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
     gui_options(demo)
     demo.add_argument("--sim-config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
+    demo.add_argument("--robot", type=_existing_file, metavar="FILE",
+                      help="simulate another robot (TOML: its axes, scope, camera; e.g. resources/robots/thin-scope.toml)")
     demo.add_argument("--tls", action="store_true",
                       help="over mutual TLS on loopback, with certificates freshly paired in a temporary folder")
 
@@ -91,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="default tcp/127.0.0.1:7447; beyond loopback tls/HOST:PORT (after bronchoconsole pair init)")
     sim.add_argument("--robot-id", help="robot id (key prefix tbr/<id>/)")
     sim.add_argument("--config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
+    sim.add_argument("--robot", type=_existing_file, metavar="FILE",
+                     help="another robot (TOML: its axes, scope, camera; e.g. resources/robots/thin-scope.toml)")
     sim.add_argument("--tls-dir", type=Path, metavar="DIR",
                      help="tls/: the robot's pairing files (default: this user's pairing of the robot id)")
     sim.add_argument("--insecure", action="store_true",
@@ -356,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
             from backend_sim.config import SimConfig
             from backend_sim.server import serve
 
-            cfg = SimConfig.load(args.config, robot_id=args.robot_id, listen=args.listen)
+            cfg = SimConfig.load(args.config, args.robot, robot_id=args.robot_id, listen=args.listen)
             tls = _sim_tls(args, cfg.listen, cfg.robot_id)
             return serve(cfg, exit_with_parent=args.exit_with_parent, tls=tls)
         if args.command in ("demo", "connect"):

@@ -40,6 +40,7 @@ from console.nav.navigation import Navigation
 from console.wire.priority import raise_priority
 from console.nav.registration import Registration
 from console.video import VideoFeed
+from console.wire.robot import Robot
 from console.wire.zenoh_config import link_security
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,7 @@ class ConsoleModel:
         # What we know of the robot (GUI thread only).
         self.slave_alive = False
         self.info: p.RobotInfo | None = None
+        self.robot: Robot | None = None  # the info with the documented defaults for what it omits
         self.limits: dict[str, p.AxisInfo] = {}
         self.joints: p.JointState | None = None
         self.history = JointHistory()  # the last 30 s of joint telemetry, for the plots
@@ -227,11 +229,14 @@ class ConsoleModel:
                                       self._hand_on("info", p.RobotInfo, "robot info", self.keys.info))
                 else:  # what the robot said no longer holds: a restarted one starts afresh
                     log.warning("robot %s disappeared", self.cfg.robot_id)
-                    self.status = self.info = None
+                    self.status = self.info = self.robot = None
             elif kind == "info":
-                self.info = item
-                self.limits = {a.name: a for a in item.axes}
+                self.info, self.robot = item, Robot.from_info(item)
+                self.limits = self.robot.axes
+                self.navigation.use_robot(self.robot)
                 log.info("robot %s: %s", item.robot_id, item.software)
+                if self.robot.note:
+                    self.notice.emit(self.robot.note, "warning")
                 self.rec.robot_info(item)
             elif kind == "reply":
                 if not item.ok:
@@ -328,11 +333,11 @@ class ConsoleModel:
     @property
     def force_level(self) -> str:
         """"ok", "warning" or "limit" for the tip contact force, by the slave's thresholds."""
-        if self.tip is None or self.info is None:
+        if self.tip is None or self.robot is None:
             return "ok"
-        if self.tip.force >= self.info.force_limit:
+        if self.tip.force >= self.robot.force_limit:
             return "limit"
-        return "warning" if self.tip.force >= self.info.force_warning else "ok"
+        return "warning" if self.tip.force >= self.robot.force_warning else "ok"
 
     @property
     def holder(self) -> str:
@@ -444,8 +449,8 @@ class ConsoleModel:
         self._navigation_due = False
         bend = self.axes["bend"].measured if "bend" in self.axes else None
         protrusion = 0.0
-        if "forceps" in self.axes and self.info is not None and self.info.channel_length > 0:
-            protrusion = max(0.0, self.axes["forceps"].measured - self.info.channel_length)
+        if "forceps" in self.axes and self.robot is not None and self.robot.channel_length > 0:
+            protrusion = max(0.0, self.axes["forceps"].measured - self.robot.channel_length)
         self.navigation.update(protrusion, bend)
 
     def _pick_target(self, cmd: c.PickTarget) -> None:

@@ -22,15 +22,15 @@ from console.wire.zenoh_config import session_config
 class SimProcess:
     """`bronchoconsole sim` as a child process on a free 127.0.0.1 port."""
 
-    def __init__(self, robot_id: str, port: int | None = None, config=None):
+    def __init__(self, robot_id: str, port: int | None = None, config=None, robot=None):
         self.robot_id = robot_id
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.config = config
+        self.config, self.robot = config, robot
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> None:
-        self.proc = start_simulator(self.endpoint, self.robot_id, self.config, log_level="WARNING")
+        self.proc = start_simulator(self.endpoint, self.robot_id, self.config, log_level="WARNING", robot=self.robot)
 
     def kill(self) -> None:
         self.proc.kill()

@@ -12,6 +12,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from console.model import ConsoleModel
 from console.video import STALE_MS
+from console.wire import protocol as p
 
 _FONT = "DejaVu Sans"
 _LEVEL_COLOR = {"ok": "#3fb950", "warning": "#d29922", "limit": "#f85149"}
@@ -66,7 +67,7 @@ class CameraView(QtWidgets.QWidget):
         m = self.model
         self._centre_mark(qp, box)
         if m.connected and m.axes:
-            self._bend(qp, box, m.axes["bend"].measured)
+            self._bend(qp, box, m.axes["bend"].measured, m.limits.get("bend"))
             self._roll(qp, box, m.axes["rotation"].measured)
             self._forceps(qp, box, m)
         self._force(qp, QtCore.QRectF(self.width() - 30, box.top() + 20, 14, box.height() - 40), m)
@@ -92,10 +93,12 @@ class CameraView(QtWidgets.QWidget):
         for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             qp.drawLine(c + QtCore.QPointF(6 * dx, 6 * dy), c + QtCore.QPointF(16 * dx, 16 * dy))
 
-    def _bend(self, qp, box, bend_deg: float) -> None:
-        # The image's top is the bend's side (the simulator's camera up): the arrow shows how far and which way.
+    def _bend(self, qp, box, bend_deg: float, stroke: p.AxisInfo | None) -> None:
+        # The image's top is the bend's side (the simulator's camera up): the arrow shows how far and which
+        # way, full length at the end of the robot's bend stroke on that side.
         c = box.center()
-        length = box.height() * 0.3 * min(1.0, abs(bend_deg) / 160.0)
+        end = (stroke.max if bend_deg >= 0 else -stroke.min) if stroke else 0.0
+        length = box.height() * 0.3 * (min(1.0, abs(bend_deg) / end) if end > 0 else 0.0)
         sign = -1.0 if bend_deg >= 0 else 1.0
         tip = c + QtCore.QPointF(0, sign * (22 + length))
         qp.setPen(QtGui.QPen(QtGui.QColor("#e3b341"), 3))
@@ -120,7 +123,7 @@ class CameraView(QtWidgets.QWidget):
 
     def _forceps(self, qp, box, m: ConsoleModel) -> None:
         delivered, jaw = m.axes["forceps"].measured, m.axes["jaw"].measured
-        channel = m.info.channel_length if (m.info and m.info.channel_length > 0) else None
+        channel = m.robot.channel_length if (m.robot and m.robot.channel_length > 0) else None
         if channel is None:
             out = ""
         elif delivered <= channel:
@@ -134,14 +137,14 @@ class CameraView(QtWidgets.QWidget):
         qp.setPen(QtCore.Qt.NoPen)
         qp.setBrush(QtGui.QColor("#21262d"))
         qp.drawRoundedRect(bar, 4, 4)
-        tip, info = m.tip, m.info
-        if tip is None or info is None:
+        tip, robot = m.tip, m.robot
+        if tip is None or robot is None:
             return
-        full = 1.25 * info.force_limit
+        full = 1.25 * robot.force_limit
         h = bar.height() * min(1.0, tip.force / full)
         qp.setBrush(QtGui.QColor(_LEVEL_COLOR[m.force_level]))
         qp.drawRoundedRect(QtCore.QRectF(bar.left(), bar.bottom() - h, bar.width(), h), 3, 3)
-        for value, color in ((info.force_warning, "#d29922"), (info.force_limit, "#f85149")):
+        for value, color in ((robot.force_warning, "#d29922"), (robot.force_limit, "#f85149")):
             y = bar.bottom() - bar.height() * value / full
             qp.setPen(QtGui.QPen(QtGui.QColor(color), 2))
             qp.drawLine(QtCore.QPointF(bar.left() - 4, y), QtCore.QPointF(bar.right() + 4, y))
@@ -199,7 +202,8 @@ class CameraView(QtWidgets.QWidget):
         video = m.video
         age = video.age_ms()
         if age is None:
-            self._text(qp, box.center().x() - 80, box.center().y() + 30, "no video", "#8b98a9", 16, True)
+            words = "this robot has no camera" if m.robot and "camera" not in m.robot.instruments else "no video"
+            self._text(qp, box.center().x() - 80, box.center().y() + 30, words, "#8b98a9", 16, True)
             return
         self._text(qp, box.right() - 8, box.top() + 6, f"{video.fps():.0f} fps   {age:.0f} ms",
                    "#f0f4f8", 12, align=QtCore.Qt.AlignRight)

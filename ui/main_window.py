@@ -116,11 +116,11 @@ class TipRow(_Readout):
         super().__init__(grid, row, "Tip contact force", "N", ForceBar())
 
     def show(self, model: ConsoleModel) -> None:
-        tip, info = model.tip, model.info
-        if tip is None or info is None or not model.connected:
+        tip, robot = model.tip, model.robot
+        if tip is None or robot is None or not model.connected:
             self.value.setText("—")
             self.detail.setText("no tip model from the robot")
-            self.bar.set_force(None, 0.15, 0.2, "ok")
+            self.bar.set_force(None, None, None, "ok")
             self.flag.setText("")
             return
         level = model.force_level
@@ -128,8 +128,8 @@ class TipRow(_Readout):
         x, y, z = tip.position
         where = f"in {tip.branch}    " if tip.branch else ""
         self.detail.setText(f"{where}deflection {tip.deflection:.2f} mm    tip ({x:.1f}, {y:.1f}, {z:.1f}) mm    "
-                            f"warn {info.force_warning:g} / limit {info.force_limit:g} N")
-        self.bar.set_force(tip.force, info.force_warning, info.force_limit, level)
+                            f"warn {robot.force_warning:g} / limit {robot.force_limit:g} N")
+        self.bar.set_force(tip.force, robot.force_warning, robot.force_limit, level)
         self.flag.setText({"ok": "", "warning": "WARNING", "limit": "LIMIT"}[level])
         restyle(self.flag, active=level != "ok", level={"ok": "", "warning": "warn", "limit": "danger"}[level])
 

@@ -185,7 +185,7 @@ class Navigate(Tour):
 
     def channel_mm(self) -> float:
         """Forceps travel inside the scope's working channel (the robot info says)."""
-        return self.model.info.channel_length if self.model.info else 0.0
+        return self.model.robot.channel_length if self.model.robot else 0.0
 
     def biopsy(self) -> tuple[bool, str]:
         touched = wait_until(lambda: self.tip().touches_nodule, 2.0)

@@ -143,10 +143,11 @@ class ForceBar(QtWidgets.QWidget):
         super().__init__(parent)
         self.setMinimumHeight(22)
         self._force: float | None = None
-        self._warning, self._limit = 0.15, 0.2
+        self._warning: float | None = None  # the robot's thresholds (None: no robot yet)
+        self._limit: float | None = None
         self._level = "ok"
 
-    def set_force(self, force: float | None, warning: float, limit: float, level: str) -> None:
+    def set_force(self, force: float | None, warning: float | None, limit: float | None, level: str) -> None:
         values = (force, warning, limit, level)
         if values != (self._force, self._warning, self._limit, self._level):
             self._force, self._warning, self._limit, self._level = values
@@ -160,6 +161,9 @@ class ForceBar(QtWidgets.QWidget):
         qp.setPen(QtCore.Qt.NoPen)
         qp.setBrush(QtGui.QColor("#0d1117"))
         qp.drawRoundedRect(r, 4, 4)
+        if self._limit is None:
+            qp.end()
+            return
         if self._force is not None:
             fill = QtCore.QRectF(r.left(), r.top(), r.width() * min(1.0, self._force / full), r.height())
             qp.setBrush(QtGui.QColor(self.COLORS[self._level]))

@@ -67,7 +67,26 @@ STRAIGHT_TOL_DEG = STRAIGHT_TIP_DEG / 2  # a bend above this is straightened for
 FORCEPS_OUT_MM = 0.5  # protrusion above which the forceps count as out of the scope
 AT_TARGET_MM = 1.0  # a point target (radius 0) counts as reached this close
 DELIVER_INTO_MM = 1.0  # deliver this far into a target (at most its radius)
-ROTATE_DEG_S, BEND_DEG_S = 45.0, 40.0  # the axes' full speeds: the cost of the two ways to aim
+
+
+@dataclass(frozen=True)
+class Steering:
+    """What aiming needs of the robot's rotation and bend axes (from its robot-info reply): their full
+    speeds, the cost of the two ways to aim, and the bend's stroke. The defaults weigh both axes alike
+    and limit nothing: a guide for a robot is given that robot's (console.nav.navigation)."""
+
+    rotate_deg_s: float = 1.0
+    bend_deg_s: float = 1.0
+    bend_min: float = -180.0
+    bend_max: float = 180.0
+
+    @classmethod
+    def of_axes(cls, axes: dict) -> "Steering":
+        rot, bend = axes["rotation"], axes["bend"]
+        return cls(rot.max_speed, bend.max_speed, bend.min, bend.max)
+
+    def clamp(self, bend: float) -> float:
+        return min(self.bend_max, max(self.bend_min, bend))
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,7 +122,8 @@ class Guidance:
 
 
 def guide(airway: Airway, plan: Plan, position, direction, up, *, forceps_protrusion_mm: float = 0.0,
-          bend_deg: float | None = None, previous: Guidance | None = None, lens: Lens = Lens()) -> Guidance:
+          bend_deg: float | None = None, previous: Guidance | None = None, lens: Lens = Lens(),
+          steering: Steering = Steering()) -> Guidance:
     """What to do from this tip pose (see the module docstring). `previous` is the last answer: the
     tip's airway and the steering in progress carry over so the answer does not flicker near
     divisions. Raises ValueError for a non-finite pose."""
@@ -123,7 +143,7 @@ def guide(airway: Airway, plan: Plan, position, direction, up, *, forceps_protru
     plane, bend_obs = _bend_plane(axis, d, u)
     bend_now = float(bend_deg) if bend_deg is not None else bend_obs
     idx = plan.index(tb)
-    ctx = _Ctx(airway, plan, pos, d, R, axis, plane, bend_now, protrusion, previous, lens)
+    ctx = _Ctx(airway, plan, pos, d, R, axis, plane, bend_now, protrusion, previous, lens, steering)
 
     if idx < 0:
         return ctx.off_path(tb, s)
@@ -140,8 +160,8 @@ def guide(airway: Airway, plan: Plan, position, direction, up, *, forceps_protru
 class Guide:
     """Per-frame guidance toward one plan, keeping the previous answer; `retarget` plans anew."""
 
-    def __init__(self, airway: Airway, plan: Plan | None = None, lens: Lens = Lens()):
-        self.airway, self.lens = airway, lens
+    def __init__(self, airway: Airway, plan: Plan | None = None, lens: Lens = Lens(), steering: Steering = Steering()):
+        self.airway, self.lens, self.steering = airway, lens, steering
         self.plan = plan if plan is not None else make_plan(airway)
         self.last: Guidance | None = None
 
@@ -155,7 +175,7 @@ class Guide:
     def update(self, position, direction, up, forceps_protrusion_mm: float = 0.0,
                bend_deg: float | None = None) -> Guidance:
         self.last = guide(self.airway, self.plan, position, direction, up, forceps_protrusion_mm=forceps_protrusion_mm,
-                          bend_deg=bend_deg, previous=self.last, lens=self.lens)
+                          bend_deg=bend_deg, previous=self.last, lens=self.lens, steering=self.steering)
         return self.last
 
 
@@ -252,10 +272,12 @@ def _bend_plane(axis: np.ndarray, d: np.ndarray, u: np.ndarray) -> tuple[np.ndar
     return plane, math.degrees(math.atan2(float(d @ plane), float(d @ axis)))
 
 
-def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, tilt: float | None = None) -> tuple[float, float]:
+def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, steering: Steering,
+         tilt: float | None = None) -> tuple[float, float]:
     """(rotation, bend) that point the tip along `want`: the bend plane turned onto it with bend up,
     or opposite with bend down, whichever takes less time (a switch of side costs half a second more,
-    and up is preferred on a tie). With `tilt`, the bend is that many degrees toward `want` instead."""
+    and up is preferred on a tie) among those within the bend's stroke (the nearest to it when
+    neither is). With `tilt`, the bend is that many degrees toward `want` instead."""
     across = want - (want @ axis) * axis
     n = _norm(across)
     if n < 1e-9:
@@ -268,10 +290,12 @@ def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, tilt: f
     options = [(up, tilt, 1), (_wrap(up + 180.0), -tilt, -1)]
 
     def cost(o):
+        beyond = abs(o[1] - steering.clamp(o[1]))  # degrees the bend's stroke lacks: ruled out first
         switch = 0.5 if prev_sign and o[2] != prev_sign else 0.0
-        return abs(o[0]) / ROTATE_DEG_S + abs(o[1] - bend_now) / BEND_DEG_S + switch + (0.0 if o[2] > 0 else 0.1)
+        seconds = abs(o[0]) / steering.rotate_deg_s + abs(o[1] - bend_now) / steering.bend_deg_s
+        return beyond, seconds + switch + (0.0 if o[2] > 0 else 0.1)
     rot, bend, _ = min(options, key=cost)
-    return rot, bend
+    return rot, steering.clamp(bend)
 
 
 def _wrap(a: float) -> float:
@@ -289,10 +313,10 @@ def _bend_words(bend_to: float, bend_now: float) -> str:
 class _Ctx:
     """One call's inputs and the pieces of the answer every branch of the logic shares."""
 
-    def __init__(self, airway, plan, pos, d, R, axis, plane, bend_now, protrusion, previous, lens):
+    def __init__(self, airway, plan, pos, d, R, axis, plane, bend_now, protrusion, previous, lens, steering):
         self.airway, self.plan, self.pos, self.d, self.R = airway, plan, pos, d, R
         self.axis, self.plane, self.bend_now, self.protrusion = axis, plane, bend_now, protrusion
-        self.previous, self.lens = previous, lens
+        self.previous, self.lens, self.steering = previous, lens, steering
 
     # the three situations
 
@@ -365,7 +389,7 @@ class _Ctx:
         else:
             prev_sign = prev.bend_dir if prev is not None and prev.steering_for == child.id else 0
             rot, bend_to = _aim(self.axis, self.plane, self.bend_now, way_in_across(self.airway, child.id), prev_sign,
-                                tilt=ENTER_BEND_DEG)
+                                self.steering, tilt=ENTER_BEND_DEG)
         parts = []
         if abs(rot) > ROTATE_TOL_DEG:
             parts.append(_rotation_words(rot))
@@ -442,7 +466,7 @@ class _Ctx:
         prev_sign = prev.bend_dir if prev is not None and prev.stage == "forceps" else 0
         # the bend the pose shows is what the forceps follow here: aim with it, not the drive's value
         _, seen = _bend_plane(self.axis, self.d, -self.R[:, 1])
-        rot, bend_to = _aim(self.axis, self.plane, seen, want, prev_sign)
+        rot, bend_to = _aim(self.axis, self.plane, seen, want, prev_sign, self.steering)
         parts = []
         if abs(rot) > ROTATE_TOL_DEG:
             parts.append(_rotation_words(rot))

@@ -18,9 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from console.nav.em import EmTrack
-from console.nav.guidance import Guidance, Guide
+from console.nav.guidance import Guidance, Guide, Steering
+from console.nav.lens import Lens
 from console.nav.planning import Plan, snap
 from console.nav.registration import Registration, RegistrationError
+from console.wire.robot import Robot
 
 log = logging.getLogger(__name__)
 
@@ -46,13 +48,11 @@ _EMPTY = NavFrame(False, None, None, None, None, 0.0, "no EM samples yet")
 
 
 class Navigation:
-    def __init__(self, em: EmTrack, registration: Registration, scope_diameter: float = 5.2,
-                 forceps_diameter: float = 1.8):
+    def __init__(self, em: EmTrack, registration: Registration):
         self.em, self.registration = em, registration
         self.airway = registration.airway
         self.guide = Guide(self.airway)
-        if (scope_diameter, forceps_diameter) != (self.guide.plan.scope_diameter, self.guide.plan.forceps_diameter):
-            self.guide.retarget(None, scope_diameter=scope_diameter, forceps_diameter=forceps_diameter)
+        self._target = None  # the target point picked, None: the nodule
         self.frame: NavFrame = _EMPTY
         self.plan_version = 0  # bumped when the plan changes: the map redraws the path then
         self.update_ms: deque[float] = deque(maxlen=2000)  # per update, for the benchmark
@@ -61,9 +61,23 @@ class Navigation:
     def plan(self) -> Plan:
         return self.guide.plan
 
+    def use_robot(self, robot: Robot) -> None:
+        """Plan, register, aim and project with this robot's scope, forceps, axes and lens."""
+        self.registration.use_scope(robot.scope_diameter)
+        self.guide.lens = Lens(robot.lens.fov_deg, robot.lens.distortion)
+        if {"rotation", "bend"} <= robot.axes.keys():
+            self.guide.steering = Steering.of_axes(robot.axes)
+        plan = self.guide.plan
+        if (plan.scope_diameter, plan.forceps_diameter) != (robot.scope_diameter, robot.forceps_diameter):
+            self.guide.retarget(self._target, scope_diameter=robot.scope_diameter,
+                                forceps_diameter=robot.forceps_diameter)
+            self.guide.last = None
+            self.plan_version += 1
+
     def retarget(self, point=None) -> Plan:
         """Plan to a new target (None: the nodule)."""
         plan = self.guide.retarget(point)
+        self._target = point
         self.guide.last = None
         self.plan_version += 1
         log.info("target %s: path %s", np.round(plan.target, 1).tolist(), " → ".join(plan.names))

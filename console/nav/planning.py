@@ -34,6 +34,7 @@ from functools import lru_cache
 import numpy as np
 
 from console.nav.airway import Airway
+from console.wire.robot import DEFAULTS
 
 PROJECTIONS = {"coronal": (0, 2), "sagittal": (1, 2), "axial": (0, 1)}  # the airway axes each map view shows
 
@@ -118,8 +119,8 @@ class Plan:
                 "forceps_heading": None if self.forceps_heading is None else np.round(self.forceps_heading, 3).tolist()}
 
 
-def plan(airway: Airway, target_point=None, scope_diameter: float = 5.2, forceps_diameter: float = 1.8,
-         target_radius: float | None = None) -> Plan:
+def plan(airway: Airway, target_point=None, scope_diameter: float = DEFAULTS["scope_diameter"],
+         forceps_diameter: float = DEFAULTS["forceps_diameter"], target_radius: float | None = None) -> Plan:
     """The route from the trachea to the airway nearest `target_point` (default: the phantom's nodule,
     with its radius; a point has radius 0 unless `target_radius` says otherwise). ~1-2 ms."""
     if target_point is None:

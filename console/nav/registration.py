@@ -15,9 +15,9 @@ import numpy as np
 
 from console.nav.airway import Airway
 from console.nav.kinematics import rotation_from_vector
+from console.wire.robot import DEFAULTS
 
 STATES = ("none", "landmark", "refined")
-SCOPE_DIAMETER_MM = 5.2  # the tip never enters a narrower airway: the trail is matched to wider ones only
 MIN_SPREAD_MM = 1.0  # paired points closer than this (RMS) to a line do not fix the rotation about it
 
 
@@ -124,11 +124,15 @@ class Registration:
     `fre_mm` is their RMS error), "refined" (ICP on the trail from the landmark solution,
     `residual_mm` is the trail's RMS distance to the centerlines)."""
 
-    def __init__(self, airway: Airway, scope_diameter: float = SCOPE_DIAMETER_MM):
+    def __init__(self, airway: Airway, scope_diameter: float = DEFAULTS["scope_diameter"]):
         self.airway = airway
         self.landmarks: dict[str, Landmark] = {lm.name: lm for lm in landmarks(airway)}
-        self._reachable = [b.id for b in airway.branches if b.diameter >= scope_diameter]
+        self.use_scope(scope_diameter)
         self.reset()
+
+    def use_scope(self, diameter: float) -> None:
+        """The tip never enters an airway narrower than the scope: the trail is matched to the wider ones."""
+        self._reachable = [b.id for b in self.airway.branches if b.diameter >= diameter]
 
     def reset(self) -> None:
         """Forget the landmarks and the solution."""

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 import msgspec
+from msgspec import UNSET, UnsetType
 
 PROTOCOL_VERSION = 2  # 2: commands on cmd/<master>/<name>, the estop command, MoveTo.speed required
 
@@ -324,19 +325,34 @@ class Contact(msgspec.Struct):
     at: float = -1.0  # mm from the section's base; < 0: at the tip
 
 
+class LensInfo(msgspec.Struct):
+    """The camera's projection: field of view across the image circle, and distortion (1 = equidistant
+    fisheye ... 0 = pinhole-like; the model in docs/camera.md)."""
+
+    fov_deg: float
+    distortion: float
+
+
 class RobotInfo(msgspec.Struct):
+    """What the robot is. The figures after `capabilities` are optional: a slave that leaves one out
+    gets the documented default (console.wire.robot.DEFAULTS, docs/protocol.md) and the console says so."""
+
     v: int
     robot_id: str
     software: str
-    axes: list[AxisInfo]
+    axes: list[AxisInfo]  # strokes, speeds and accelerations, per axis
     telemetry_hz: float
     watchdog_ms: float
     max_validity_ms: float
     coil_turns_at_max: float
-    capabilities: list[str]
-    force_warning: float = 0.15  # N: the console warns at this tip contact force
-    force_limit: float = 0.2  # N: the slave blocks advance at this force (docs/architecture.md §3)
-    channel_length: float = 0.0  # mm of forceps delivery inside the working channel (0: unknown)
+    capabilities: list[str]  # commands it obeys, and the instruments it has ("camera", "em", "tip")
+    force_warning: float | UnsetType = UNSET  # N: the console warns at this tip contact force
+    force_limit: float | UnsetType = UNSET  # N: the slave blocks advance at this force (docs/architecture.md §3)
+    channel_length: float | UnsetType = UNSET  # mm of forceps delivery inside the working channel (0: unknown)
+    scope_diameter: float | UnsetType = UNSET  # mm, the scope's outer diameter: airways narrower stop it
+    forceps_diameter: float | UnsetType = UNSET  # mm: airways narrower stop the forceps
+    bending_length: float | UnsetType = UNSET  # mm, the active bending section (the kinematics' l0)
+    lens: LensInfo | UnsetType = UNSET  # the camera's
 
 
 # ---------------------------------------------------------------------------------------------

@@ -35,9 +35,10 @@ def test_console_is_qt_free_and_knows_neither_ui_nor_simulator():
 
 
 def test_the_subpackages_stand_below_the_model():
-    # The wire knows nothing of navigation or recording; navigation reads only the wire's messages;
+    # The wire knows nothing of navigation or recording; navigation reads only the wire's messages and
+    # the robot's description;
     # neither they nor recording know the model, the commands or the CLI at the top of console/.
-    own = {"wire": ("console.wire.",), "nav": ("console.nav.", "console.wire.protocol"),
+    own = {"wire": ("console.wire.",), "nav": ("console.nav.", "console.wire.protocol", "console.wire.robot"),
            "recording": ("console.recording.", "console.wire.", "console.nav.em", "console.history")}
     for pkg, may in own.items():
         for path in (ROOT / "console" / pkg).glob("*.py"):

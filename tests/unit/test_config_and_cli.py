@@ -58,3 +58,20 @@ def test_cli_bad_config_value_is_one_line(tmp_path, capsys):
     assert main(["sim", "--config", str(f)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "bronchoconsole: config error: axes.axial.max_speed must be > 0"
+
+
+def test_a_robot_file_describes_another_robot_and_only_that(tmp_path):
+    thin = SimConfig.load(robot_file="resources/robots/thin-scope.toml")
+    assert (thin.rod.diameter, thin.lumen.forceps_diameter, thin.camera.fov_deg) == (3.0, 1.0, 110.0)
+    assert (thin.axes["bend"].min, thin.axes["bend"].max) == (-90.0, 90.0)
+    assert thin.axes["axial"] == SimConfig.load().axes["axial"], "what it does not say stays the default"
+    with pytest.raises(ConfigError, match="'watchdog_ms' does not describe the robot"):
+        SimConfig.load(robot_file=write(tmp_path, "watchdog_ms = 500.0\n"))
+    with pytest.raises(ConfigError, match="'rod.diamter'"):
+        SimConfig.load(robot_file=write(tmp_path, "[rod]\ndiamter = 3.0\n"))
+
+
+def test_cli_missing_robot_file_prints_usage(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", "--robot", "no-such-robot.toml"])
+    assert exc.value.code == 2 and "no-such-robot.toml" in capsys.readouterr().err

@@ -8,15 +8,18 @@ import numpy as np
 import pytest
 
 from backend_sim.camera import Camera
+from backend_sim.config import SimConfig
 from console.nav.airway import Airway, Nodule
 from console.nav.guidance import (ADVANCE, AT_LIMIT, AT_TARGET, DELIVER, ENTER_BEND_DEG, RETRACT, STEER, STOP_TOL_MM, WITHDRAW,
-                              Guide, guide, locate, opening)
+                              Guide, Steering, guide, locate, opening)
 from console.nav.lens import Lens, image_angle
 from console.nav.planning import plan
 from tests.unit.test_lumen import ENTRY, scope
 from tests.unit.test_planning import airway, angle_deg, least_aim_tilt, nodule_plan  # noqa: F401 (fixtures)
 
 CHANNEL = 600.0  # forceps travel inside the scope (the lumen model's default)
+# the simulated robot's rotation and bend axes, as its robot-info reply gives them to the console
+ROBOT = Steering.of_axes({name: axis.info() for name, axis in SimConfig.load().axes.items()})
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,8 @@ def circle_median(img):
 
 def answer(airway, p, state, bend=0.0, forceps=0.0, previous=None):
     return guide(airway, p, state.tip_position, state.tip_direction, state.tip_up,
-                 forceps_protrusion_mm=max(0.0, forceps - CHANNEL), bend_deg=bend, previous=previous)
+                 forceps_protrusion_mm=max(0.0, forceps - CHANNEL), bend_deg=bend, previous=previous,
+                 steering=ROBOT)
 
 
 # -- at known poses ---------------------------------------------------------------------------------
@@ -94,6 +98,24 @@ def test_at_the_upper_lobe_division_following_the_advice_takes_the_scope_into_it
     for ax in np.arange(ENTRY + 142.0, ENTRY + 156.0, 0.5):
         wrong = other.update(ax, -r.rotate_deg, bend)
     assert wrong.route[-1] != "RUL"
+
+
+def test_the_advised_bend_stays_within_the_robots_stroke(airway, nodule_plan):
+    _, st, _ = straight_pose(airway, nodule_plan, ENTRY + 142.0, rotation_at_end=0.0)  # 8 mm before the RUL
+    free = answer(airway, nodule_plan, st)
+    assert free.action == STEER and free.bend_to_deg != 0.0
+
+    def told(bend_min, bend_max):
+        steering = Steering(ROBOT.rotate_deg_s, ROBOT.bend_deg_s, bend_min, bend_max)
+        return guide(airway, nodule_plan, st.tip_position, st.tip_direction, st.tip_up, bend_deg=0.0,
+                     steering=steering)
+
+    # a robot that bends only the other way: turn half a revolution more, bend to the other side
+    other = told(*((-90.0, 0.0) if free.bend_to_deg > 0 else (0.0, 90.0)))
+    assert other.bend_to_deg == -free.bend_to_deg
+    assert abs((other.rotate_deg - free.rotate_deg) % 360.0 - 180.0) < 1e-6
+    # a stroke narrower than the bend wanted: the advice stops at its end
+    assert abs(told(-2.0, 2.0).bend_to_deg) == 2.0
 
 
 def test_the_rotation_advice_brings_the_opening_to_the_bend_side_of_the_image(airway, nodule_plan):
@@ -212,7 +234,7 @@ class Operator:
     `rng`, the guidance sees the pose with tracker-like noise (0.5 mm RMS, 0.3° RMS, as guidance_bench)."""
 
     def __init__(self, airway, p, axial=ENTRY, rotation=0.0, bend=0.0, sc=None, rng=None):
-        self.sc, self.guide, self.rng = sc or scope(airway), Guide(airway, p), rng
+        self.sc, self.guide, self.rng = sc or scope(airway), Guide(airway, p, steering=ROBOT), rng
         self.axial, self.rotation, self.bend, self.forceps = axial, rotation, bend, 0.0
         self.log, self.max_force, self.states = [], {}, []
         self.advancing, self.refused, self._advanced = [], 0, False  # forces (N) while advancing

@@ -181,6 +181,8 @@ def test_nothing_is_sent_and_every_command_is_refused_with_the_reason(recording)
     try:
         link.seek(20.0)
         wait_for(m, lambda: m.connected, 5, "replayed telemetry")
+        assert notices[0].startswith("robot synthetic omits"), notices  # its info gives none of the figures
+        notices.clear()
         for what in ("jog", "move", "record", *(a.value for a in p.ActionName)):
             assert m.permission(what) == Permission(False, NO_ROBOT), what
         m.submit(c.JogPress("axial", 1))

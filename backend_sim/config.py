@@ -60,6 +60,7 @@ class CameraConfig:
     fov_deg: float
     distortion: float  # 1 = equidistant fisheye ... 0 = pinhole-like (console.nav.lens)
     jpeg_quality: int
+    source: str  # "": rendered in the phantom; a device index ("0") or a video file: a real source
 
 
 @dataclass(frozen=True)

@@ -25,8 +25,8 @@ import math
 import numpy as np
 
 from backend_sim.config import EmConfig
-from console.wire import protocol as p
 from console.nav.kinematics import matrix_from_quaternion, quaternion_from_matrix, rotation_from_vector
+from console.wire import protocol as p
 
 # The middle of the region the scope works in (airway frame, mm: around the main carina); a seeded
 # transform puts it near the measurement volume's centre.

@@ -260,9 +260,9 @@ class SimServer:
                 frame = camera.answer()
                 if frame is not None:
                     frame_seq += 1
-                    camera_pub.put(p.encode(p.CameraFrame(v=p.PROTOCOL_VERSION, seq=frame_seq, stamp=frame[0],
-                                                          width=cam_cfg.width, height=cam_cfg.height,
-                                                          jpeg=frame[1])))
+                    stamp, jpeg, width, height = frame
+                    camera_pub.put(p.encode(p.CameraFrame(v=p.PROTOCOL_VERSION, seq=frame_seq, stamp=stamp,
+                                                          width=width, height=height, jpeg=jpeg)))
                 status_due = now >= next_status
                 if status_due or c.status_changed:
                     if n_periods > 10:
@@ -332,6 +332,10 @@ def _tip_handler(cfg: SimConfig):
 
 
 def _camera_handler(cfg):
+    """Frames for a tip pose: rendered in the airway phantom, or with `[camera] source` from a real
+    source through OpenCV (a UVC device index, or a video file, played in a loop), the pose unused."""
+    if cfg.source:
+        return _captured_frames(cfg)
     from backend_sim.camera import Camera, encode_jpeg
     from console.nav.airway import Airway
 
@@ -345,7 +349,30 @@ def _camera_handler(cfg):
         if key not in last:
             last.clear()
             last[key] = encode_jpeg(camera.render(position, direction, up, protrusion_mm, jaw_mm), cfg.jpeg_quality)
-        return stamp, last[key]
+        return stamp, last[key], cfg.width, cfg.height
+    return frame
+
+
+def _captured_frames(cfg):
+    import cv2
+
+    from backend_sim.camera import encode_jpeg
+
+    device = cfg.source.isdigit()
+    capture = cv2.VideoCapture(int(cfg.source) if device else cfg.source)
+    if not capture.isOpened():
+        raise ValueError(f"camera source {cfg.source!r} does not open "
+                         f"({'no such video device' if device else 'not a video file OpenCV can read'})")
+
+    def frame(*_pose):
+        ok, image = capture.read()  # a device: blocks until its next frame
+        if not ok and not device:  # the file's end: from its start again
+            capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            ok, image = capture.read()
+        if not ok:
+            raise RuntimeError(f"camera source {cfg.source!r} gave no frame")
+        stamp = time.time()
+        return stamp, encode_jpeg(image, cfg.jpeg_quality), image.shape[1], image.shape[0]
     return frame
 
 
@@ -353,7 +380,11 @@ def _worker_process(conn, make_handler, cfg) -> None:
     """A model in a process of its own, answering the newest request: a rod solve or a frame holds the
     GIL for milliseconds, which on a thread stretched the 1 kHz loop's period p99 from 1.05 to 4.8 ms
     (measured)."""
-    handle = make_handler(cfg)
+    try:
+        handle = make_handler(cfg)
+    except Exception as exc:  # e.g. a camera source that does not open: say so, at once
+        conn.send(f"failed: {exc}")
+        return
     # Started at the loop's priority (imports, phantom, texture: at nice 10 beside a busy machine's
     # normal processes that took 10 s instead of 1.5 s); now 10 below it, so that the 1 kHz loop wins
     # the CPU over the models (POSIX; nice 0 when the loop runs at nice -10).
@@ -384,8 +415,11 @@ class _Worker:
         self.idle = True
 
     def wait_ready(self, timeout_s: float) -> None:
-        if not self._conn.poll(timeout_s) or self._conn.recv() != "ready":
+        if not self._conn.poll(timeout_s):
             raise RuntimeError(f"{self._proc.name} did not start within {timeout_s} s")
+        said = self._conn.recv()
+        if said != "ready":
+            raise RuntimeError(f"{self._proc.name} {said}")
 
     def ask(self, *request) -> None:
         self._conn.send(request)
@@ -449,6 +483,9 @@ def serve(cfg: SimConfig, exit_with_parent: bool = False, tls: TlsSettings | Non
         log.info("mutual TLS on %s; access control from %s", cfg.listen, tls.access_control)
     try:
         server.run(session)
+    except RuntimeError as exc:  # a model that could not start
+        log.error("%s", exc)
+        return 1
     finally:
         if links is not None:
             links.undeclare()

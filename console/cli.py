@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--sim-config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
     demo.add_argument("--robot", type=_existing_file, metavar="FILE",
                       help="simulate another robot (TOML: its axes, scope, camera; e.g. resources/robots/thin-scope.toml)")
+    demo.add_argument("--camera", metavar="SOURCE",
+                      help="the simulator's video from a real source: a UVC device index (0) or a video file")
     demo.add_argument("--tls", action="store_true",
                       help="over mutual TLS on loopback, with certificates freshly paired in a temporary folder")
 
@@ -95,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", type=_existing_file, metavar="FILE", help="simulator config overrides (TOML)")
     sim.add_argument("--robot", type=_existing_file, metavar="FILE",
                      help="another robot (TOML: its axes, scope, camera; e.g. resources/robots/thin-scope.toml)")
+    sim.add_argument("--camera", metavar="SOURCE",
+                     help="video from a real source instead of the renderer: a UVC device index (0) or a video file")
     sim.add_argument("--tls-dir", type=Path, metavar="DIR",
                      help="tls/: the robot's pairing files (default: this user's pairing of the robot id)")
     sim.add_argument("--insecure", action="store_true",
@@ -360,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
             from backend_sim.config import SimConfig
             from backend_sim.server import serve
 
-            cfg = SimConfig.load(args.config, args.robot, robot_id=args.robot_id, listen=args.listen)
+            camera = {"source": args.camera} if args.camera is not None else None
+            cfg = SimConfig.load(args.config, args.robot, robot_id=args.robot_id, listen=args.listen, camera=camera)
             tls = _sim_tls(args, cfg.listen, cfg.robot_id)
             return serve(cfg, exit_with_parent=args.exit_with_parent, tls=tls)
         if args.command in ("demo", "connect"):

@@ -25,21 +25,21 @@ from pathlib import Path
 
 from console import __version__
 from console import commands as c
-from console.wire import protocol as p
-from console.nav.airway import Airway
 from console.config import ConsoleConfig
-from console.nav.em import EmTrack
-from console.wire.estop import EStopPath
 from console.events import Signal
-from console.wire.heartbeat import Heartbeats
 from console.history import JointHistory
-from console.wire.link import Link
+from console.nav.airway import Airway
+from console.nav.em import EmTrack
+from console.nav.navigation import Navigation
+from console.nav.registration import Registration
 from console.recording.recorder import Recorder, topic_of
 from console.recording.session import SessionRecording
-from console.nav.navigation import Navigation
-from console.wire.priority import raise_priority
-from console.nav.registration import Registration
 from console.video import VideoFeed
+from console.wire import protocol as p
+from console.wire.estop import EStopPath
+from console.wire.heartbeat import Heartbeats
+from console.wire.link import Link
+from console.wire.priority import raise_priority
 from console.wire.robot import Robot
 from console.wire.zenoh_config import link_security
 

@@ -38,9 +38,9 @@ import numpy as np
 
 from console import commands as c
 from console import logs
-from console.wire import protocol as p
 from console.model import Permission
 from console.report import Figure, Result, Series, Table
+from console.wire import protocol as p
 
 log = logging.getLogger(__name__)
 

@@ -10,12 +10,12 @@ from typing import Callable
 
 import zenoh
 
-from console.wire import protocol as p
 from console.config import ConsoleConfig
-from console.wire.heartbeat import Heartbeats, HeartbeatSpec
-from console.wire.link import ZenohLink
 from console.model import ConsoleModel
 from console.simproc import free_port, start_simulator, stop_simulator
+from console.wire import protocol as p
+from console.wire.heartbeat import Heartbeats, HeartbeatSpec
+from console.wire.link import ZenohLink
 from console.wire.zenoh_config import session_config
 
 

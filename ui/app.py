@@ -9,9 +9,9 @@ import os
 import sys
 
 from console.config import ConsoleConfig
-from console.wire.link import ZenohLink
 from console.model import ConsoleModel
 from console.simproc import free_port, start_simulator, stop_simulator
+from console.wire.link import ZenohLink
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     if args.command == "demo":
         endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
         cfg = ConsoleConfig.load(args.config, tls=tls, robot_id=args.robot_id or "demo", connect=endpoint)
-        sim = start_simulator(endpoint, cfg.robot_id, args.sim_config, args.log_level, args.robot)
+        sim = start_simulator(endpoint, cfg.robot_id, args.sim_config, args.log_level, args.robot, args.camera)
     else:
         cfg = ConsoleConfig.load(args.config, tls=tls, robot_id=args.robot_id, connect=args.endpoint)
     try:

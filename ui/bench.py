@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from console.wire import protocol as p
 from console.simproc import free_port, start_simulator, stop_simulator
+from console.wire import protocol as p
 from console.wire.zenoh_config import session_config
 
 _ECHO_SERVER = """
@@ -746,8 +746,8 @@ _IDLE_CONSOLE = """
 import sys, time, resource
 from PySide6 import QtCore
 from console.config import ConsoleConfig
-from console.wire.link import ZenohLink
 from console.model import ConsoleModel
+from console.wire.link import ZenohLink
 from ui.app import build_window, make_app
 ep, rid, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
 app = make_app(headless=True)

@@ -59,8 +59,10 @@ class CameraView(QtWidgets.QWidget):
         side = min(self.width() - 40, self.height())
         box = QtCore.QRectF((self.width() - 40 - side) / 2, (self.height() - side) / 2, side, side)
         image = self._frame()
-        if image is not None:
-            qp.drawImage(box, image)
+        if image is not None:  # at its own aspect (a real camera's 4:3 too), centred in the square
+            scale = side / max(image.width(), image.height())
+            w, h = image.width() * scale, image.height() * scale
+            qp.drawImage(QtCore.QRectF(box.center().x() - w / 2, box.center().y() - h / 2, w, h), image)
             if self._image_seq != self.painted_seq:
                 self.latency_ms.append((time.time() - self.model.video.latest.stamp) * 1e3)
             self.painted_seq = self._image_seq

@@ -17,8 +17,8 @@ from typing import Callable
 from PySide6 import QtCore, QtWidgets
 from PySide6.QtTest import QTest
 
-from console.nav.airway import Airway
 from console.model import ConsoleModel
+from console.nav.airway import Airway
 from console.wire.protocol import ActionName
 
 log = logging.getLogger(__name__)

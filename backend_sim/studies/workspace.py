@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.config import SimConfig
-from console.report import Figure, Result, Series, Table
 from console.nav.kinematics import BETA_AT_MAX_RADIUS, RHO_MAX, inverse_position, tip_position
+from console.report import Figure, Result, Series, Table
 
 ADVANCE_SPEED = 5.0  # mm/s, steady insertion during the helical advancement
 DURATIONS = (6.0, 12.0)  # s, the seed's two runs

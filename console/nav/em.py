@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from console.wire import protocol as p
 from console.nav.kinematics import matrix_from_quaternion
+from console.wire import protocol as p
 
 STALE_S = 0.5  # no sample for longer than this → stale (issue 5)
 TRAIL_S = 60.0  # the trail keeps this much history

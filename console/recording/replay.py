@@ -35,11 +35,11 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from console.wire import protocol as p
-from console.nav.em import TRAIL_S
 from console.history import WINDOW_S
-from console.wire.link import AliveCallback, DataCallback, Link, ReplyCallback
+from console.nav.em import TRAIL_S
 from console.recording.recorder import CHANNELS, from_json, from_metadata, to_wire
+from console.wire import protocol as p
+from console.wire.link import AliveCallback, DataCallback, Link, ReplyCallback
 
 log = logging.getLogger(__name__)
 

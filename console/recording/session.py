@@ -12,8 +12,8 @@ from typing import Callable
 import msgspec
 
 from console import logs
-from console.wire import protocol as p
 from console.recording.recorder import OperatorEvent, Recorder
+from console.wire import protocol as p
 
 log = logging.getLogger(__name__)
 

@@ -21,9 +21,9 @@ from types import SimpleNamespace
 
 import pytest
 
-import console
 from console import commands as c
 from console.simproc import free_port
+import console
 from tests.helpers import make_model, ready_model, run_for, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -12,9 +12,9 @@ from mcap.reader import make_reader
 
 from backend_sim.config import SimConfig
 from console import commands as c
-from console.wire import protocol as p
 from console.nav.airway import Airway
 from console.nav.kinematics import matrix_from_quaternion
+from console.wire import protocol as p
 from console.wire.zenoh_config import session_config
 from tests.helpers import RawPeer, SimProcess, landmark_procedure, make_model, run_for, wait_for
 

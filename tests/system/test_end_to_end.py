@@ -11,8 +11,8 @@ import pytest
 import zenoh
 
 from console import commands as c
-from console.wire import protocol as p
 from console.simproc import free_port
+from console.wire import protocol as p
 from console.wire.zenoh_config import session_config
 from tests.helpers import RawPeer, SimProcess, make_model, ready_model, run_for, wait_for
 

@@ -7,8 +7,8 @@ import zenoh
 
 from backend_sim.config import SimConfig
 from backend_sim.lumen import ScopeInLumen
-from console.wire import protocol as p
 from console.nav.airway import Airway
+from console.wire import protocol as p
 from console.wire.zenoh_config import session_config
 from tests.helpers import RawPeer, SimProcess, wait_for
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from console import commands as c
-from console.wire import protocol as p
 from console.trial import TrackingTrial, drive, load_recording, report, trial_profiles
+from console.wire import protocol as p
 from tests.helpers import make_model, ready_model, wait_for
 
 pytestmark = pytest.mark.system

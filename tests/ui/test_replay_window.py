@@ -10,8 +10,8 @@ import pytest
 from PySide6 import QtCore
 from PySide6.QtTest import QTest
 
-from console.wire.protocol import ActionName
 from console.recording.replay import NO_ROBOT
+from console.wire.protocol import ActionName
 from tests.ui.conftest import shown_window
 from tests.unit.test_replay import START, replay_model
 from ui.bench import synthetic_recording

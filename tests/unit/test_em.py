@@ -8,9 +8,9 @@ import pytest
 
 from backend_sim.config import SimConfig
 from backend_sim.em_tracker import EmTracker, hidden_transform
-from console.wire import protocol as p
 from console.nav.em import EmTrack
 from console.nav.kinematics import matrix_from_quaternion, quaternion_from_matrix, rotation_from_vector
+from console.wire import protocol as p
 from resources import ConfigError
 
 NAN3, NAN4 = [math.nan] * 3, [math.nan] * 4

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from console.wire import protocol as p
 from console.history import JointHistory
+from console.wire import protocol as p
 
 
 def joints(stamp: float, commanded: float, measured: float, names=p.AXES) -> p.JointState:

@@ -13,8 +13,8 @@ from cryptography.x509.verification import PolicyBuilder, Store, VerificationErr
 
 from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
-from console.wire import protocol as p
 from console.config import ConsoleConfig
+from console.wire import protocol as p
 from console.wire.pairing import Pairing, PairingError, access_control, certificate_identity, installed_robot_tls
 from console.wire.zenoh_config import TlsSettings, link_security, session_config
 from resources import ConfigError

@@ -17,8 +17,8 @@ import pytest
 from mcap.reader import make_reader
 
 from console import logs
-from console.wire import protocol as p
 from console.cli import main
+from console.wire import protocol as p
 from console.recording.recorder import (CHANNELS, CompressedImage, OperatorEvent, Recorder, compressed_image,
                               export_csv, json_schema, stream)
 from tests.recording_helpers import FailingFile, full_disk, slow_disk
@@ -132,8 +132,8 @@ def test_an_em_sensor_without_pose_records_its_nan_as_schema_valid_null(tmp_path
 # A writer that records 2000 messages/s until it is killed; it prints how many it has queued.
 KILLED_WRITER = r"""
 import sys, time
-from console.wire import protocol as p
 from console.recording.recorder import Recorder
+from console.wire import protocol as p
 rec = Recorder(sys.argv[1], {"software": "killed"})
 i = 0
 while True:

@@ -17,12 +17,12 @@ import pytest
 from mcap.reader import make_reader
 
 from console import commands as c
-from console.wire import protocol as p
 from console.cli import main
 from console.config import ConsoleConfig
 from console.model import ConsoleModel, Permission
 from console.recording.recorder import CHANNELS, Recorder, recover
 from console.recording.replay import NO_ROBOT, Recording, RecordingError, ReplayClock, open_replay
+from console.wire import protocol as p
 from tests.helpers import wait_for
 from tests.unit.test_recorder import KILLED_WRITER, ROOT, keep_log_handlers  # noqa: F401 (fixture)
 from ui.bench import synthetic_recording

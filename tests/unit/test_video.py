@@ -5,8 +5,8 @@ import time
 import cv2
 import numpy as np
 
-from console.wire import protocol as p
 from console.video import VideoFeed
+from console.wire import protocol as p
 
 
 def _frame(seq: int, size: int = 400) -> p.CameraFrame:

@@ -46,6 +46,9 @@ class RodConfig:
     force_limit: float  # N: advance is blocked at this contact force
 
 
+# The rules the simulator can break for the conformance command's own tests ("": none, the default).
+BREAKABLE_RULES = ("", "jog_expiry", "estop_latch")
+
 # What a robot description file may hold: its axes, bending section, camera and working channel.
 ROBOT_SECTIONS = ("axes", "rod", "camera", "lumen")
 
@@ -136,6 +139,7 @@ class SimConfig:
     homing_speed_fraction: float
     following_error_fault: float
     coil_turns_at_max: float
+    break_rule: str  # tests of `bronchoconsole conformance` only: one rule of the contract broken on purpose
     axes: dict[str, AxisConfig]
     rod: RodConfig
     camera: CameraConfig
@@ -200,6 +204,9 @@ class SimConfig:
                 raise ConfigError(f"{key} must be > 0")
         if raw["command_latency_ms"] < 0:
             raise ConfigError("command_latency_ms must be >= 0")
+        if raw["break_rule"] not in BREAKABLE_RULES:
+            raise ConfigError(f"break_rule must be one of {', '.join(map(repr, BREAKABLE_RULES))}, "
+                              f"got {raw['break_rule']!r}")
         if not 0 < raw["homing_speed_fraction"] <= 1:
             raise ConfigError("homing_speed_fraction must be in (0, 1]")
         return cls(**raw)

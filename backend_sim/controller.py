@@ -13,6 +13,7 @@ States (console.wire.protocol.State):
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -276,7 +277,7 @@ class Controller:
                     axis.stop()
                     self._refuse(h.master, h.seq, blocked)
                 elif name in msg.velocity:
-                    axis.jog(msg.velocity[name], expires)
+                    axis.jog(msg.velocity[name], math.inf if self.cfg.break_rule == "jog_expiry" else expires)
                 elif axis.mode == "jog":
                     axis.stop()
         elif isinstance(msg, MoveTo):
@@ -323,7 +324,8 @@ class Controller:
             self.status_changed = True
             return True, ""
         if action is ActionName.ENABLE:
-            if s not in (State.DISABLED, State.PROTECTIVE_STOP):
+            broken = (State.ESTOP,) if self.cfg.break_rule == "estop_latch" else ()  # tests only: unlatched
+            if s not in (State.DISABLED, State.PROTECTIVE_STOP, *broken):
                 return False, f"cannot enable in {s.value}"
             self.drives_on = True
             self.last_heartbeat = now

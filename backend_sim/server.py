@@ -463,6 +463,8 @@ def serve(cfg: SimConfig, exit_with_parent: bool = False, tls: TlsSettings | Non
     # machine, as an embedded controller would; its model workers drop 10 below it once started.
     raised, how = raise_priority()
     (log.info if raised else log.warning)("simulator priority: %s", how)
+    if cfg.break_rule:
+        log.warning("BROKEN ON PURPOSE (break_rule = %r): this simulator violates the contract, for tests", cfg.break_rule)
     server = SimServer(cfg)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())

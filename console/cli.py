@@ -34,6 +34,12 @@ def _existing_file(text: str) -> Path:
     return path
 
 
+def _positive_int(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of at least 1")
+    return int(text)
+
+
 def _speed(text: str) -> float:
     from console.recording.replay import MAX_SPEED, MIN_SPEED
 
@@ -89,6 +95,14 @@ def build_parser() -> argparse.ArgumentParser:
                          help="tls/: which paired console to be (default: the only operator paired)")
     connect.add_argument("--insecure", action="store_true",
                          help="allow plain tcp/ beyond loopback: anyone on the network can command the robot")
+
+    conformance = sub.add_parser("conformance", help="check a slave against the wire contract (it moves the robot)")
+    conformance.add_argument("endpoint", type=_endpoint, metavar="ENDPOINT", help="the slave, e.g. tcp/127.0.0.1:7447")
+    conformance.add_argument("--robot-id", default="tbr1", help="robot id (key prefix tbr/<id>/; default tbr1)")
+    conformance.add_argument("--json", type=Path, metavar="FILE", help="also write every result as JSON")
+    conformance.add_argument("--trials", type=_positive_int, default=5, metavar="N", help="watchdog trials (default 5)")
+    conformance.add_argument("--all-limits", action="store_true",
+                             help="drive every axis into its soft limit, however far (default: those within 10 s)")
 
     sim = sub.add_parser("sim", help="the simulated slave robot alone")
     sim.add_argument("--listen", type=_endpoint, metavar="ENDPOINT",
@@ -376,6 +390,10 @@ def main(argv: list[str] | None = None) -> int:
             from ui.app import run
 
             return run(args)
+        if args.command == "conformance":
+            from console import conformance
+
+            return conformance.run(args.endpoint, args.robot_id, args.trials, args.all_limits, args.json)
         if args.command == "experiment":
             return _experiment(args)
         if args.command == "recover":

@@ -75,3 +75,11 @@ def test_cli_missing_robot_file_prints_usage(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["sim", "--robot", "no-such-robot.toml"])
     assert exc.value.code == 2 and "no-such-robot.toml" in capsys.readouterr().err
+
+
+def test_cli_conformance_needs_an_endpoint_and_whole_trials(capsys):
+    for argv in (["conformance"], ["conformance", "localhost:7447"], ["conformance", "tcp/127.0.0.1:7447", "--trials", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2, argv
+    assert "'0' is not a whole number of at least 1" in capsys.readouterr().err

@@ -40,6 +40,16 @@ def _positive_int(text: str) -> int:
     return int(text)
 
 
+def _groups(text: str) -> tuple[str, ...]:
+    from console.conformance import GROUPS as groups
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in groups]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown group {unknown[0] if unknown else text!r} (groups: {', '.join(groups)})")
+    return names
+
+
 def _speed(text: str) -> float:
     from console.recording.replay import MAX_SPEED, MIN_SPEED
 
@@ -103,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     conformance.add_argument("--trials", type=_positive_int, default=5, metavar="N", help="watchdog trials (default 5)")
     conformance.add_argument("--all-limits", action="store_true",
                              help="drive every axis into its soft limit, however far (default: those within 10 s)")
+    conformance.add_argument("--only", type=_groups, default=(), metavar="GROUP[,GROUP]",
+                             help="only these groups of rules (info, rates and control always run): "
+                                  "jog-validity, watchdog, estop, ordering, malformed, limits")
 
     sim = sub.add_parser("sim", help="the simulated slave robot alone")
     sim.add_argument("--listen", type=_endpoint, metavar="ENDPOINT",
@@ -393,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "conformance":
             from console import conformance
 
-            return conformance.run(args.endpoint, args.robot_id, args.trials, args.all_limits, args.json)
+            return conformance.run(args.endpoint, args.robot_id, args.trials, args.all_limits, args.json, args.only)
         if args.command == "experiment":
             return _experiment(args)
         if args.command == "recover":

@@ -19,13 +19,17 @@ import msgspec
 import zenoh
 
 from console.wire import protocol as p
+from console.wire.priority import raise_priority
 from console.wire.zenoh_config import session_config
 
 # The least telemetry rates the contract asks for (Hz), per capability ("" : always).
 RATES = {"joints": ("", 100.0), "status": ("", 10.0), "tip": ("tip", 45.0), "camera": ("camera", 25.0),
          "em": ("em", 20.0)}
+RATE_TOLERANCE = 0.95  # a rate counts as met within 5 %
+RATE_WINDOW_S = 4.0  # averaged over this long (one late status at 10 Hz costs 2.5 %)
 JOG_VALIDITY_MS = 100.0  # the single jog each axis gets in the jog-validity rule
 MARGIN_MS = 60.0  # what the contract allows on top of a timed rule: link, telemetry period, a busy machine
+GROUPS = ("jog-validity", "watchdog", "estop", "ordering", "malformed", "limits")  # the rules, by group, in order
 LIMIT_REACH_S = 10.0  # soft limits are checked where full speed reaches them within this (--all-limits: all)
 
 
@@ -120,7 +124,8 @@ class Conformance:
         self.session = zenoh.open(session_config(connect=[endpoint]))
         self.status: p.Status | None = None
         self.joints: p.JointState | None = None
-        self.arrivals = {name: deque(maxlen=4000) for name in RATES}
+        self.arrivals = {name: deque(maxlen=8000) for name in RATES}  # (arrived, the slave's stamp)
+        self.received = dict.fromkeys(RATES, 0)
         self._subs = [self.session.declare_subscriber(getattr(self.keys, name), self._on(name)) for name in RATES]
         self.a = self.b = None
         self.info: p.RobotInfo | None = None
@@ -129,12 +134,14 @@ class Conformance:
         kind = p.STATE[name]
 
         def got(sample) -> None:
-            self.arrivals[name].append(time.monotonic())
+            try:
+                msg = p.decode(kind, sample.payload.to_bytes())
+            except p.ProtocolError:
+                return
+            self.arrivals[name].append((time.monotonic(), msg.stamp))
+            self.received[name] += 1
             if name in ("status", "joints"):
-                try:
-                    setattr(self, name, p.decode(kind, sample.payload.to_bytes()))
-                except p.ProtocolError:
-                    pass
+                setattr(self, name, msg)
         return got
 
     # -- helpers -----------------------------------------------------------------------------------
@@ -182,19 +189,18 @@ class Conformance:
             raise NotReady(f"the robot did not come back to READY at rest (state {self.state()})")
 
     # -- the run -----------------------------------------------------------------------------------
-    def run(self) -> list[Result]:
+    def run(self, only: tuple[str, ...] = ()) -> list[Result]:
+        """Every group of rules, or those named in `only` (robot info, liveliness, rates and control
+        always run: the others need them)."""
+        groups = {"jog-validity": self._jog_validities, "watchdog": self._watchdog, "estop": self._estop,
+                  "ordering": self._ordering, "malformed": self._hostile, "limits": self._limits}
         try:
             self._connect()
             self._control()
-            for axis in p.AXES:
-                self._jog_validity(axis)
-            self._watchdog()
-            self._estop()
-            self._ordering()
-            for name in p.COMMANDS:
-                self._malformed(name)
-            self._still_running()
-            self._limits()
+            self._rates()
+            for name in GROUPS:
+                if not only or name in only:
+                    groups[name]()
         except NotReady as exc:
             self.record("setup", False, str(exc))
         finally:
@@ -220,14 +226,19 @@ class Conformance:
         alive = list(self.session.liveliness().get(self.keys.slave_alive, timeout=2.0))
         self.record("liveliness", any(r.ok is not None for r in alive), f"token {self.keys.slave_alive} "
                     + ("declared" if alive else "not found"))
-        time.sleep(2.0)
+    def _rates(self) -> None:
+        """Telemetry rates in the steady state (after homing), by the slave's own stamps: what it
+        publishes, whatever this machine adds on the way."""
+        time.sleep(RATE_WINDOW_S)
         now = time.monotonic()
         for name, (capability, least) in RATES.items():
             if capability and capability not in self.info.capabilities:
                 self.record(f"telemetry rate {name}", None, f"no {capability!r} capability")
                 continue
-            hz = sum(1 for t in self.arrivals[name] if now - t <= 2.0) / 2.0
-            self.record(f"telemetry rate {name}", hz >= least, f"{hz:.1f} Hz (at least {least:g})", hz=hz)
+            stamps = [stamp for arrived, stamp in self.arrivals[name] if now - arrived <= RATE_WINDOW_S]
+            hz = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 2 and stamps[-1] > stamps[0] else 0.0
+            self.record(f"telemetry rate {name}", hz >= RATE_TOLERANCE * least,
+                        f"{hz:.1f} Hz (at least {least:g}, less {100 * (1 - RATE_TOLERANCE):g} %)", hz=round(hz, 2))
 
     def _control(self) -> None:
         if self.status.holder:
@@ -274,7 +285,7 @@ class Conformance:
         x = self.axis(axis).measured
         return 1.0 if info.max - x >= x - info.min else -1.0
 
-    def _command_ends(self, axis: str, timeout: float = 3.0) -> float | None:
+    def _command_ends(self, axis: str, timeout: float = 1.5) -> float | None:
         """Seconds from now to the last change of the axis's commanded position (the trajectory, which
         the contract stops; the measured position lags it by the drive), once it has held still for
         100 ms; 0 if it never changed, None if it still changes after `timeout`."""
@@ -288,6 +299,10 @@ class Conformance:
                 return changed - t0
             time.sleep(0.002)
         return None
+
+    def _jog_validities(self) -> None:
+        for axis in p.AXES:
+            self._jog_validity(axis)
 
     def _jog_validity(self, axis: str) -> None:
         self.ready()
@@ -348,13 +363,15 @@ class Conformance:
         self._latched("with a stale seq", lambda: self.a.estop(seq=0))
 
     def _moves(self, send: Callable[[], None], axis: str) -> bool:
-        """Whether what `send` puts moves the axis; then released and at rest again."""
-        before = self.positions()
+        """Whether what `send` puts moves the axis's command (the measured position still lags a
+        previous one by the drive); then released, and the command still again."""
+        resolution = next(a for a in self.info.axes if a.name == axis).resolution
+        before = self.axis(axis).commanded
         send()
         time.sleep(0.4)
-        moved = self.unmoved({axis: before[axis]}) > 1.0
+        moved = abs(self.axis(axis).commanded - before) > resolution
         self.a.jog()
-        self.wait(self.at_rest, 3.0)
+        self._command_ends(axis)
         return moved
 
     def _ordering(self) -> None:
@@ -380,6 +397,11 @@ class Conformance:
         new = self._moves(lambda: self.a.jog(100.0, **{axis: speed}), axis)
         self.record("ordering: epochs", not old and new, "an older epoch's jog: " + ("MOVED" if old else "ignored")
                     + "; a newer epoch's first jog: " + ("moved" if new else "IGNORED"))
+
+    def _hostile(self) -> None:
+        for name in p.COMMANDS:
+            self._malformed(name)
+        self._still_running()
 
     def _malformed(self, name: str) -> None:
         """Hostile payloads on cmd/<A>/<name>: each rejected and counted, nothing moves."""
@@ -435,10 +457,11 @@ class Conformance:
 
     def _still_running(self) -> None:
         replies = list(self.session.get(self.keys.info, timeout=5.0))
-        n = len(self.arrivals["status"])
+        n = self.received["status"]
         time.sleep(0.5)
-        self.record("still running after the hostile payloads", bool(replies) and len(self.arrivals["status"]) > n,
-                    f"robot info {'answers' if replies else 'SILENT'}; status {'flowing' if len(self.arrivals['status']) > n else 'STOPPED'}")
+        flowing = self.received["status"] > n
+        self.record("still running after the hostile payloads", bool(replies) and flowing,
+                    f"robot info {'answers' if replies else 'SILENT'}; status {'flowing' if flowing else 'STOPPED'}")
 
     def _limits(self) -> None:
         for info in self.info.axes:
@@ -475,9 +498,10 @@ class Conformance:
         self.session.close()
 
 
-def run(endpoint: str, robot_id: str, trials: int, all_limits: bool, json_out=None) -> int:
+def run(endpoint: str, robot_id: str, trials: int, all_limits: bool, json_out=None, only=()) -> int:
     """Check the slave at `endpoint`; exit code 0 only if no rule failed."""
-    results = Conformance(endpoint, robot_id, trials, all_limits).run()
+    raise_priority()  # it keeps time (heartbeats, the delays it measures) as the console's keeper does
+    results = Conformance(endpoint, robot_id, trials, all_limits).run(tuple(only))
     failed = [r for r in results if r.verdict == "FAIL"]
     counts = {v: sum(r.verdict == v for r in results) for v in ("PASS", "FAIL", "SKIP")}
     print(f"{counts['PASS']} passed, {counts['FAIL']} failed, {counts['SKIP']} skipped")

@@ -13,10 +13,10 @@ from tests.helpers import SimProcess
 pytestmark = pytest.mark.system
 
 
-def conformance(sim, tmp_path) -> tuple[int, dict, str]:
+def conformance(sim, tmp_path, *options: str) -> tuple[int, dict, str]:
     out = tmp_path / "result.json"
     run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "conformance", sim.endpoint,
-                          "--robot-id", sim.robot_id, "--json", str(out), "--trials", "3"],
+                          "--robot-id", sim.robot_id, "--json", str(out), "--trials", "3", *options],
                          capture_output=True, text=True, timeout=300)
     return run.returncode, json.loads(out.read_text()), run.stdout
 
@@ -56,15 +56,16 @@ def test_every_rule_passes_on_the_bundled_simulator(robot_id, tmp_path):
     assert stdout.splitlines()[-1].endswith("0 failed, 2 skipped"), stdout
 
 
-@pytest.mark.parametrize("broken, rules", [
-    ("jog_expiry", {f"jog validity {a}" for a in ("axial", "rotation", "bend", "forceps", "jaw")}),
-    ("estop_latch", {"e-stop latch (from the holder)", "e-stop latch (from another master)",
-                     "e-stop latch (with a stale seq)"}),
+@pytest.mark.parametrize("broken, group, rules", [
+    ("jog_expiry", "jog-validity", {f"jog validity {a}" for a in ("axial", "rotation", "bend", "forceps", "jaw")}),
+    ("estop_latch", "estop", {"e-stop latch (from the holder)", "e-stop latch (from another master)",
+                              "e-stop latch (with a stale seq)"}),
 ])
-def test_a_rule_broken_on_purpose_fails_its_check(robot_id, tmp_path, broken, rules):
+def test_a_rule_broken_on_purpose_fails_its_check(robot_id, tmp_path, broken, group, rules):
+    # the group that checks it, and one that does not (it still passes)
     sim = started(robot_id, tmp_path, f'break_rule = "{broken}"\n')
     try:
-        code, result, stdout = conformance(sim, tmp_path)
+        code, result, stdout = conformance(sim, tmp_path, "--only", f"{group},watchdog")
     finally:
         sim.stop()
     failed = {rule for rule, v in verdicts(result).items() if v == "FAIL"}

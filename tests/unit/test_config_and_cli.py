@@ -78,8 +78,10 @@ def test_cli_missing_robot_file_prints_usage(capsys):
 
 
 def test_cli_conformance_needs_an_endpoint_and_whole_trials(capsys):
-    for argv in (["conformance"], ["conformance", "localhost:7447"], ["conformance", "tcp/127.0.0.1:7447", "--trials", "0"]):
+    for argv in (["conformance"], ["conformance", "localhost:7447"], ["conformance", "tcp/127.0.0.1:7447", "--trials", "0"],
+                 ["conformance", "tcp/127.0.0.1:7447", "--only", "estop,wachdog"]):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2, argv
-    assert "'0' is not a whole number of at least 1" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "'0' is not a whole number of at least 1" in err and "unknown group 'wachdog'" in err

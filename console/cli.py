@@ -114,8 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     conformance.add_argument("--all-limits", action="store_true",
                              help="drive every axis into its soft limit, however far (default: those within 10 s)")
     conformance.add_argument("--only", type=_groups, default=(), metavar="GROUP[,GROUP]",
-                             help="only these groups of rules (info, rates and control always run): "
-                                  "jog-validity, watchdog, estop, ordering, malformed, limits")
+                             help="only these groups of rules (info, liveliness and control always run): "
+                                  "rates, jog-validity, watchdog, estop, ordering, malformed, limits")
 
     sim = sub.add_parser("sim", help="the simulated slave robot alone")
     sim.add_argument("--listen", type=_endpoint, metavar="ENDPOINT",

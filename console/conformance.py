@@ -29,7 +29,7 @@ RATE_TOLERANCE = 0.95  # a rate counts as met within 5 %
 RATE_WINDOW_S = 4.0  # averaged over this long (one late status at 10 Hz costs 2.5 %)
 JOG_VALIDITY_MS = 100.0  # the single jog each axis gets in the jog-validity rule
 MARGIN_MS = 60.0  # what the contract allows on top of a timed rule: link, telemetry period, a busy machine
-GROUPS = ("jog-validity", "watchdog", "estop", "ordering", "malformed", "limits")  # the rules, by group, in order
+GROUPS = ("rates", "jog-validity", "watchdog", "estop", "ordering", "malformed", "limits")  # the rules, by group
 LIMIT_REACH_S = 10.0  # soft limits are checked where full speed reaches them within this (--all-limits: all)
 
 
@@ -190,14 +190,13 @@ class Conformance:
 
     # -- the run -----------------------------------------------------------------------------------
     def run(self, only: tuple[str, ...] = ()) -> list[Result]:
-        """Every group of rules, or those named in `only` (robot info, liveliness, rates and control
-        always run: the others need them)."""
-        groups = {"jog-validity": self._jog_validities, "watchdog": self._watchdog, "estop": self._estop,
+        """Every group of rules, or those named in `only` (robot info, liveliness and control always
+        run: the others need them)."""
+        groups = {"rates": self._rates, "jog-validity": self._jog_validities, "watchdog": self._watchdog, "estop": self._estop,
                   "ordering": self._ordering, "malformed": self._hostile, "limits": self._limits}
         try:
             self._connect()
             self._control()
-            self._rates()
             for name in GROUPS:
                 if not only or name in only:
                     groups[name]()

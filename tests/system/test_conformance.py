@@ -35,8 +35,13 @@ def started(robot_id, tmp_path, config: str | None = None) -> SimProcess:
     return sim
 
 
+# faster rotation, bend and jaw: their soft limits are reached in about a second (the rules are the same)
+FAST_ENDS = ("[axes.rotation]\nmax_speed = 180.0\nmax_accel = 1200.0\n[axes.bend]\nmax_speed = 160.0\n"
+             "max_accel = 800.0\n[axes.jaw]\nmax_speed = 30.0\nmax_accel = 180.0\n")
+
+
 def test_every_rule_passes_on_the_bundled_simulator(robot_id, tmp_path):
-    sim = started(robot_id, tmp_path)
+    sim = started(robot_id, tmp_path, FAST_ENDS)
     try:
         code, result, stdout = conformance(sim, tmp_path)
     finally:
@@ -65,7 +70,7 @@ def test_a_rule_broken_on_purpose_fails_its_check(robot_id, tmp_path, broken, gr
     # the group that checks it, and one that does not (it still passes)
     sim = started(robot_id, tmp_path, f'break_rule = "{broken}"\n')
     try:
-        code, result, stdout = conformance(sim, tmp_path, "--only", f"{group},watchdog")
+        code, result, stdout = conformance(sim, tmp_path, "--only", f"{group},ordering")
     finally:
         sim.stop()
     failed = {rule for rule, v in verdicts(result).items() if v == "FAIL"}

@@ -252,16 +252,20 @@ def test_telemetry_keeps_its_rate_after_a_burst_of_commands(sim):
         peer.close()
 
 
-@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="thread nice values are read from Linux's /proc")
-def test_the_simulators_models_run_ten_below_its_loop_once_started(sim):
+def test_the_simulators_models_run_below_its_loop_once_started(sim):
     # They start at the loop's priority (at nice 10 beside a busy machine's processes the start took
-    # 10 s instead of 1.5 s), then every thread of theirs drops 10 below the loop.
+    # 10 s instead of 1.5 s), then drop below it: on Linux every thread of theirs 10 nice values below
+    # the loop's; on Windows they keep the normal class under the loop's above-normal one.
     peer = RawPeer(sim, "nice")
     try:
         peer.wait(lambda: peer.latest_status() is not None, 30, "status")  # the models are ready
         loop = psutil.Process(sim.proc.pid)
         workers = [w for w in loop.children() if "spawn_main" in " ".join(w.cmdline())]
         assert len(workers) == 2, "the tip model and the camera renderer"
+        if sys.platform == "win32":
+            assert loop.nice() == psutil.ABOVE_NORMAL_PRIORITY_CLASS
+            assert all(w.nice() == psutil.NORMAL_PRIORITY_CLASS for w in workers)
+            return
 
         def nice_of_threads(proc: psutil.Process) -> set[int]:
             return {psutil.Process(t.id).nice() for t in proc.threads()}

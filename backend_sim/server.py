@@ -442,7 +442,7 @@ def _watch_parent(server: SimServer) -> None:
     """Stop when stdin reaches EOF: the parent console holds the pipe's other end, so its exit
     (clean, crash or kill -9) closes it. Works the same on Windows."""
     try:
-        while sys.stdin.buffer.read(1024):
+        while os.read(sys.stdin.fileno(), 1024):  # unbuffered: no lock left held at interpreter shutdown
             pass
     except (OSError, ValueError):
         pass

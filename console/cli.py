@@ -50,6 +50,20 @@ def _groups(text: str) -> tuple[str, ...]:
     return names
 
 
+def _port(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"port {text!r} must be a whole number from 1 to 65535")
+    return int(text)
+
+
+def _igtl_option(sp: argparse.ArgumentParser) -> None:
+    from console.igtl import DEFAULT_PORT
+
+    sp.add_argument("--igtl", nargs="?", type=_port, const=DEFAULT_PORT, metavar="PORT",
+                    help=f"serve the tip, the EM sensors, the target, the plan and the camera to 3D Slicer over "
+                         f"OpenIGTLink on 127.0.0.1:PORT (default {DEFAULT_PORT})")
+
+
 def _speed(text: str) -> float:
     from console.recording.replay import MAX_SPEED, MIN_SPEED
 
@@ -86,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "the nodule, biopsy)")
         sp.add_argument("--record", nargs="?", const="", metavar="FILE",
                         help="record the session to MCAP (default: a new file in the per-user recordings folder)")
+        _igtl_option(sp)
 
     demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
     gui_options(demo)
@@ -176,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--speed", type=_speed, default=1.0, help="0.25 to 4 (default 1)")
     replay.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="start this far in")
     replay.add_argument("--paused", action="store_true", help="open paused at --start")
+    _igtl_option(replay)
     replay.add_argument("--headless", action="store_true",
                         help="offscreen: play to the end, then write a screenshot and replay.json to --out")
     replay.add_argument("--out", type=Path, metavar="DIR", help="with --headless: where (default replay-out)")

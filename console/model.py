@@ -98,6 +98,7 @@ class ConsoleModel:
         self.step_mode = False
 
         self.changed = Signal()  # emitted by poll() when anything shown may have changed
+        self.em_sample = Signal()  # (sample) each EM sample, in order, as poll() takes it
         self.notice = Signal()  # (text, level) for the operator: refusals, errors
         self.rec = SessionRecording(self.session_metadata)
         self.notice.connect(lambda text, level: self._record_event("notice", level, text=text))
@@ -220,6 +221,7 @@ class ConsoleModel:
             elif kind == "em":
                 self.em.take(item, t)
                 self._navigation_due = True
+                self.em_sample.emit(item)
             elif kind == "slave_alive":
                 self.slave_alive = item
                 self.heartbeat_heard = False

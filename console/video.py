@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from console.events import Signal
 from console.wire import protocol as p
 
 STALE_MS = 200.0  # the newest frame older than this: the operator is warned (issue 4)
@@ -40,6 +41,7 @@ class VideoFeed:
         self._stop = False
         self.active = True  # decode what arrives (see set_active)
         self.latest: Picture | None = None
+        self.arrived = Signal()  # (frame) every frame as it arrives, on the link's thread
         self.received = 0
         self.decoded = 0
         self.dropped = 0  # replaced before they were decoded
@@ -58,6 +60,7 @@ class VideoFeed:
             self.received += 1
             self._arrivals.append(self._clock())
         self._wake.set()
+        self.arrived.emit(frame)
 
     def set_active(self, active: bool) -> None:
         """Decode frames (the video is on screen) or only keep the newest (it is not: ~3 % of a core saved)."""

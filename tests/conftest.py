@@ -38,6 +38,22 @@ def _frozen_heap():
     yield
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _normal_priority():
+    """A console model raises its process (here: this test worker) above normal, and its threads keep
+    that. Each module ends back at normal priority, so the worker's next, CPU-bound tests do not compete
+    at a raised priority with the other worker's console and simulator (a second robot stack on the
+    same cores, which no real tablet has)."""
+    yield
+    if hasattr(os, "getpriority") and os.getpriority(os.PRIO_PROCESS, 0) < 0:
+        from console.wire.priority import lower_priority
+
+        try:
+            lower_priority(-os.getpriority(os.PRIO_PROCESS, 0))  # to nice 0
+        except OSError:  # a thread that ended meanwhile
+            pass
+
+
 @pytest.fixture
 def robot_id(request) -> str:
     return f"t{os.getpid()}x{next(_robot_ids)}"

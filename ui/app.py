@@ -108,16 +108,45 @@ def _show(window, cfg: ConsoleConfig, fullscreen: bool) -> None:
         window.show()
 
 
+def _igtl_server(args: argparse.Namespace):
+    """`--igtl PORT`: the OpenIGTLink server (None without the option), listening before anything starts;
+    OSError if the port is taken."""
+    if getattr(args, "igtl", None) is None:
+        return None
+    from console import igtl
+
+    return igtl.Server(args.igtl)
+
+
+def _feed_igtl(server, model: ConsoleModel) -> None:
+    if server is not None:
+        from console import igtl
+
+        igtl.Feed(model, server)
+
+
+def _igtl_refused(args: argparse.Namespace, exc: OSError) -> int:
+    print(f"bronchoconsole: --igtl {args.igtl}: cannot listen on 127.0.0.1:{args.igtl}: {exc.strerror or exc}",
+          file=sys.stderr)
+    return 2
+
+
 def run_replay(args: argparse.Namespace, link, settings: dict) -> int:
     """`replay FILE`: the console on a recording (`link`: its ReplayLink), no robot. Headless, it plays
     to the end and writes a screenshot and a summary to --out."""
     cfg = ConsoleConfig.load(args.config, **settings)
-    model = None
+    model = igtl = None
+    try:
+        igtl = _igtl_server(args)
+    except OSError as exc:
+        link.close()
+        return _igtl_refused(args, exc)
     try:
         app = make_app(args.headless)
         model = ConsoleModel(cfg, link, clock=link.clock.now, wall_clock=link.clock.now)
         app.aboutToQuit.connect(model.close)
         model.start()
+        _feed_igtl(igtl, model)
         link.set_speed(args.speed)
         link.seek(args.start)
         window = build_window(model, replay=link)
@@ -128,6 +157,8 @@ def run_replay(args: argparse.Namespace, link, settings: dict) -> int:
             return _replay_headless(window, model, link, args.out)
         return app.exec()
     finally:
+        if igtl is not None:
+            igtl.close()
         if model is not None:
             model.close()
         else:
@@ -159,6 +190,10 @@ def _replay_headless(window, model: ConsoleModel, link, out) -> int:
 def run(args: argparse.Namespace) -> int:
     sim = model = None
     tls = getattr(args, "tls_settings", None)  # the CLI's: this console's pairing certificate, or None
+    try:
+        igtl = _igtl_server(args)
+    except OSError as exc:
+        return _igtl_refused(args, exc)
     if args.command == "demo":
         endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
         cfg = ConsoleConfig.load(args.config, tls=tls, robot_id=args.robot_id or "demo", connect=endpoint)
@@ -172,6 +207,7 @@ def run(args: argparse.Namespace) -> int:
         model.start()
         if args.record is not None:
             model.start_recording(args.record or None)
+        _feed_igtl(igtl, model)
         window = build_window(model)
         _log_first_paint(app)
         if sys.platform == "win32":
@@ -186,6 +222,8 @@ def run(args: argparse.Namespace) -> int:
             return run_scenario(args.scenario, window, model, args.out)
         return app.exec()
     finally:
+        if igtl is not None:
+            igtl.close()
         if model is not None:
             model.close()
         if sim is not None:

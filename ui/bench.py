@@ -905,10 +905,12 @@ def run(args: argparse.Namespace, mechanics=None) -> int:
         result.update(_in_subprocess("recording_cost", endpoint, robot_id, 5.0))
         result.update(_in_subprocess("recorder_capacity"))
         result.update(_in_subprocess("replay_figures"))
+        from console import igtl
         from console.nav.guidance import guidance_bench
         from console.nav.registration import registration_bench
 
         result["registration_solve"] = registration_bench()
+        result["igtl"] = igtl.benchmark()  # --igtl: packing and serving, beside a plain socket's floor
         result["guidance"] = guidance_bench()
         result["targets"] = {"round_trip_p99_ms": 5.0, "round_trip_over_floor": 25.0, "button_to_wire_ms": 16.0,
                              "idle_cpu_fraction": 0.15, "camera_to_screen_p99_ms": 100.0}

@@ -5,6 +5,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 from PySide6 import QtCore
@@ -111,3 +112,68 @@ def test_replay_command_headless_plays_to_the_end(recording, tmp_path):
     assert report["reached_end"] and report["refused_sends"] == 0 and (tmp_path / "replay-end.png").stat().st_size
     # the synthetic session's last sample: axial 300 + 200 sin(2π · 19.995 / 20)
     assert report["positions"]["axial"] == pytest.approx(300 + 200 * math.sin(2 * math.pi * 19.995 / 20), abs=1e-4)  # rounded in the report
+
+
+def read_igtl(sock, until: float) -> dict[str, list]:
+    """Every OpenIGTLink message on `sock` until it closes or `until` (monotonic), decoded by pyigtl, per
+    device (pyigtl's own client keeps only each device's newest between two reads)."""
+    import pyigtl
+
+    got, buf = {}, b""
+    sock.settimeout(0.2)
+    while time.monotonic() < until:
+        try:
+            chunk = sock.recv(1 << 20)
+        except TimeoutError:
+            continue
+        if not chunk:
+            break
+        buf += chunk
+        while len(buf) >= 58:
+            header = pyigtl.MessageBase.parse_header(buf[:58])
+            end = 58 + header["body_size"]
+            if len(buf) < end:
+                break
+            msg = pyigtl.MessageBase.create_message(header["message_type"])
+            msg.unpack(header, buf[58:end])
+            got.setdefault(msg.device_name, []).append(msg)
+            buf = buf[end:]
+    return got
+
+
+def test_replay_serves_the_recording_to_an_openigtlink_client(recording, tmp_path):
+    """`replay FILE --igtl PORT`, as a user would start it for 3D Slicer: an OpenIGTLink client receives
+    the recorded EM sensor, the target and plan, and the camera, each EM sample and frame as replayed."""
+    import socket
+
+    from console.simproc import free_port
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "console.cli", "replay", str(recording), "--headless",
+                             "--start", "14", "--igtl", str(port), "--out", str(tmp_path)],
+                            env=dict(os.environ, QT_QPA_PLATFORM="offscreen"), stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                sock = socket.create_connection(("127.0.0.1", port), timeout=1)
+                break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline, "the replay never listened"
+                time.sleep(0.1)
+        got = read_igtl(sock, time.monotonic() + 90)
+        sock.close()
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert {"TipToTracker", "Target", "Plan", "Camera"} <= set(got), sorted(got)
+    played_from = START + 14.5  # the stamps are the recording's slave stamps
+    em = [m.timestamp for m in got["TipToTracker"] if m.timestamp >= played_from]
+    camera = [m.timestamp for m in got["Camera"] if m.timestamp >= played_from]
+    span = em[-1] - em[0]
+    assert span > 3.0 and len(em) >= 0.9 * 40 * span and len(camera) >= 0.6 * 30 * span, (len(em), len(camera), span)
+    assert em == sorted(em) and len(set(em)) == len(em), "in order, each once"
+    assert got["Camera"][-1].image.shape[-1] == 3
+    assert "OpenIGTLink server on 127.0.0.1" in err

@@ -64,6 +64,14 @@ def _igtl_option(sp: argparse.ArgumentParser) -> None:
                          f"OpenIGTLink on 127.0.0.1:PORT (default {DEFAULT_PORT})")
 
 
+def _foxglove_option(sp: argparse.ArgumentParser) -> None:
+    from console.recording.live import DEFAULT_PORT
+
+    sp.add_argument("--foxglove", nargs="?", type=_port, const=DEFAULT_PORT, metavar="PORT",
+                    help=f"serve the recording's channels live to Foxglove (WebSocket, ws://127.0.0.1:PORT, "
+                         f"default {DEFAULT_PORT})")
+
+
 def _speed(text: str) -> float:
     from console.recording.replay import MAX_SPEED, MIN_SPEED
 
@@ -101,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--record", nargs="?", const="", metavar="FILE",
                         help="record the session to MCAP (default: a new file in the per-user recordings folder)")
         _igtl_option(sp)
+        _foxglove_option(sp)
 
     demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
     gui_options(demo)
@@ -192,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="start this far in")
     replay.add_argument("--paused", action="store_true", help="open paused at --start")
     _igtl_option(replay)
+    _foxglove_option(replay)
     replay.add_argument("--headless", action="store_true",
                         help="offscreen: play to the end, then write a screenshot and replay.json to --out")
     replay.add_argument("--out", type=Path, metavar="DIR", help="with --headless: where (default replay-out)")

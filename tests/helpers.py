@@ -558,3 +558,67 @@ def agent_main() -> None:
             out.flush()
     finally:
         console.close()
+
+
+class FoxgloveClient:
+    """A Foxglove WebSocket client (the `foxglove.sdk.v1` subprotocol) on a thread of its own: reads the
+    advertised channels, subscribes to `topics`, and collects each message as (log time ns, its
+    JSON-decoded payload) per topic until closed."""
+
+    def __init__(self, port: int, topics: tuple[str, ...], timeout_s: float = 10.0):
+        self.port, self.topics = port, topics
+        self.channels: dict[str, dict] = {}
+        self.messages: dict[str, list[tuple[int, dict]]] = {t: [] for t in topics}
+        self._ready, self._stop, self._error = threading.Event(), threading.Event(), None
+        self._thread = threading.Thread(target=self._run, args=(timeout_s,), daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s + 5) or self._error:
+            self.close()
+            raise AssertionError(f"Foxglove client: {self._error or 'no channels advertised'}")
+
+    def _run(self, timeout_s: float) -> None:
+        import json
+        import struct
+
+        from websockets.exceptions import ConnectionClosed
+        from websockets.sync.client import connect
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                ws = connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+                break
+            except OSError as exc:
+                if time.monotonic() > deadline:
+                    self._error = repr(exc)
+                    self._ready.set()
+                    return
+                time.sleep(0.1)
+        with ws:
+            try:
+                self.server_info = json.loads(ws.recv(timeout=5))
+                while not set(self.topics) <= set(self.channels):
+                    op = json.loads(ws.recv(timeout=5))
+                    if op["op"] == "advertise":
+                        self.channels.update({c["topic"]: c for c in op["channels"]})
+                subscriptions = [{"id": n, "channelId": self.channels[t]["id"]} for n, t in enumerate(self.topics, 1)]
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+            except (TimeoutError, ConnectionClosed, KeyError) as exc:
+                self._error = repr(exc)
+                self._ready.set()
+                return
+            self._ready.set()
+            while not self._stop.is_set():
+                try:
+                    frame = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                except ConnectionClosed:
+                    return
+                if isinstance(frame, bytes) and frame[0] == 1:  # message data: op, subscription, log time, payload
+                    sub, log_time = struct.unpack_from("<IQ", frame, 1)
+                    self.messages[self.topics[sub - 1]].append((log_time, json.loads(frame[13:])))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)

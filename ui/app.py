@@ -108,45 +108,61 @@ def _show(window, cfg: ConsoleConfig, fullscreen: bool) -> None:
         window.show()
 
 
-def _igtl_server(args: argparse.Namespace):
-    """`--igtl PORT`: the OpenIGTLink server (None without the option), listening before anything starts;
-    OSError if the port is taken."""
-    if getattr(args, "igtl", None) is None:
-        return None
-    from console import igtl
+class _Outlets:
+    """`--igtl PORT` and `--foxglove PORT`: their servers, listening before anything else starts (a port
+    taken is `Refused`), fed by the model once it exists."""
 
-    return igtl.Server(args.igtl)
+    class Refused(Exception):
+        pass
 
+    def __init__(self, args: argparse.Namespace):
+        self.igtl = self.live = None
+        flag, port = "--igtl", getattr(args, "igtl", None)
+        try:
+            if port is not None:
+                from console import igtl
 
-def _feed_igtl(server, model: ConsoleModel) -> None:
-    if server is not None:
-        from console import igtl
+                self.igtl = igtl.Server(port)
+            flag, port = "--foxglove", getattr(args, "foxglove", None)
+            if port is not None:
+                from console.recording.live import FoxgloveLive
 
-        igtl.Feed(model, server)
+                self.live = FoxgloveLive(port)
+        except (OSError, RuntimeError) as exc:  # foxglove-sdk says RuntimeError
+            self.close()
+            why = getattr(exc, "strerror", None) or str(exc)
+            raise self.Refused(f"bronchoconsole: {flag} {port}: cannot listen on 127.0.0.1:{port}: {why}") from None
 
+    def feed(self, model: ConsoleModel) -> None:
+        if self.igtl is not None:
+            from console import igtl
 
-def _igtl_refused(args: argparse.Namespace, exc: OSError) -> int:
-    print(f"bronchoconsole: --igtl {args.igtl}: cannot listen on 127.0.0.1:{args.igtl}: {exc.strerror or exc}",
-          file=sys.stderr)
-    return 2
+            igtl.Feed(model, self.igtl)
+        model.rec.live = self.live
+
+    def close(self) -> None:
+        for server in (self.igtl, self.live):
+            if server is not None:
+                server.close()
 
 
 def run_replay(args: argparse.Namespace, link, settings: dict) -> int:
     """`replay FILE`: the console on a recording (`link`: its ReplayLink), no robot. Headless, it plays
     to the end and writes a screenshot and a summary to --out."""
     cfg = ConsoleConfig.load(args.config, **settings)
-    model = igtl = None
+    model = None
     try:
-        igtl = _igtl_server(args)
-    except OSError as exc:
+        outlets = _Outlets(args)
+    except _Outlets.Refused as exc:
         link.close()
-        return _igtl_refused(args, exc)
+        print(exc, file=sys.stderr)
+        return 2
     try:
         app = make_app(args.headless)
         model = ConsoleModel(cfg, link, clock=link.clock.now, wall_clock=link.clock.now)
         app.aboutToQuit.connect(model.close)
         model.start()
-        _feed_igtl(igtl, model)
+        outlets.feed(model)
         link.set_speed(args.speed)
         link.seek(args.start)
         window = build_window(model, replay=link)
@@ -157,8 +173,7 @@ def run_replay(args: argparse.Namespace, link, settings: dict) -> int:
             return _replay_headless(window, model, link, args.out)
         return app.exec()
     finally:
-        if igtl is not None:
-            igtl.close()
+        outlets.close()
         if model is not None:
             model.close()
         else:
@@ -191,9 +206,10 @@ def run(args: argparse.Namespace) -> int:
     sim = model = None
     tls = getattr(args, "tls_settings", None)  # the CLI's: this console's pairing certificate, or None
     try:
-        igtl = _igtl_server(args)
-    except OSError as exc:
-        return _igtl_refused(args, exc)
+        outlets = _Outlets(args)
+    except _Outlets.Refused as exc:
+        print(exc, file=sys.stderr)
+        return 2
     if args.command == "demo":
         endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
         cfg = ConsoleConfig.load(args.config, tls=tls, robot_id=args.robot_id or "demo", connect=endpoint)
@@ -207,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         model.start()
         if args.record is not None:
             model.start_recording(args.record or None)
-        _feed_igtl(igtl, model)
+        outlets.feed(model)
         window = build_window(model)
         _log_first_paint(app)
         if sys.platform == "win32":
@@ -222,8 +238,7 @@ def run(args: argparse.Namespace) -> int:
             return run_scenario(args.scenario, window, model, args.out)
         return app.exec()
     finally:
-        if igtl is not None:
-            igtl.close()
+        outlets.close()
         if model is not None:
             model.close()
         if sim is not None:

@@ -1,5 +1,5 @@
 """The session's recording, as the console model runs it: one MCAP file at a time, started and stopped
-by the operator (or --record); every message in and out and every operator event is handed to it
+by the operator (or --record), and the same channels live (--foxglove); every message in and out and every operator event is handed to it
 where it passes, a queue append that never blocks. Stopping returns at once: the recorder's writer
 finishes the file in the background ("saving"), and a new file waits until it is complete."""
 
@@ -22,6 +22,7 @@ class SessionRecording:
     def __init__(self, metadata: Callable[[], dict]):
         self._metadata = metadata  # the "session" metadata record, asked for when a recording starts
         self.recorder: Recorder | None = None  # the recording in progress, or the last one
+        self.live = None  # a FoxgloveLive (--foxglove): the same channels, served as they pass
         self._state_seen = ""
 
     @property
@@ -68,6 +69,8 @@ class SessionRecording:
             rec.wait(wait_s)
 
     def robot_info(self, info: p.RobotInfo) -> None:
+        if self.live is not None:
+            self.live.record("/info", info)
         if self.recording:
             self.recorder.add_metadata("robot", msgspec.to_builtins(info))
             self.recorder.record("/info", info)
@@ -76,6 +79,8 @@ class SessionRecording:
         rec = self.recorder
         if rec is not None:
             rec.record(topic, msg, size)
+        if self.live is not None:
+            self.live.record(topic, msg)
 
     def event(self, kind: str, name: str, args: dict | None = None, text: str = "") -> None:
         self.record("/console/event", OperatorEvent(kind, name, args or {}, text))

@@ -24,7 +24,7 @@ import pytest
 from console import commands as c
 from console.simproc import free_port
 import console
-from tests.helpers import make_model, ready_model, run_for, wait_for
+from tests.helpers import FoxgloveClient, make_model, ready_model, run_for, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 EXE = ".exe" if sys.platform == "win32" else ""
@@ -72,13 +72,24 @@ def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle, tmp_path):
     sim_err = open(tmp_path / "sim.stderr", "w+")  # a file, not a pipe nobody reads while it runs
     server = subprocess.Popen([str(cli), "--log-level", "WARNING", "sim", "--listen", sim.endpoint,
                                "--robot-id", sim.robot_id], stdin=subprocess.DEVNULL, stderr=sim_err)
-    gui = subprocess.Popen([str(cli), "connect", sim.endpoint, "--robot-id", sim.robot_id], env=env,
+    igtl_port, fox_port = free_port(), free_port()
+    gui = subprocess.Popen([str(cli), "connect", sim.endpoint, "--robot-id", sim.robot_id, "--igtl", str(igtl_port),
+                            "--foxglove", str(fox_port)], env=env,
                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    watcher = model = None
+    watcher = model = fox = None
     try:
         watcher = make_model(sim, take_control_on_connect=False)
         wait_for(watcher, lambda: watcher.holder.startswith("console-"), 30, "the frozen console in control")
         assert watcher.holder != watcher.master_id
+        # Its OpenIGTLink (fastcrc inside) and Foxglove (foxglove-sdk's native library) servers answer.
+        import pyigtl
+
+        igtl = pyigtl.OpenIGTLinkClient(port=igtl_port)
+        plan = igtl.wait_for_message("Plan", timeout=20)
+        igtl.stop()
+        assert plan is not None and plan.names[-1] == "forceps end"
+        fox = FoxgloveClient(fox_port, ("/state/joints",))
+        wait_for(watcher, lambda: len(fox.messages["/state/joints"]) > 10, 10, "joints on Foxglove")
         gui.terminate()
         gui.wait(10)
         wait_for(watcher, lambda: watcher.holder == "", 5, "control released when the frozen console died")
@@ -93,6 +104,8 @@ def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle, tmp_path):
         wait_for(model, lambda: model.tip is not None and model.tip.solve_ms > 0, 10, "a tip state")
         assert server.poll() is None
     finally:
+        if fox is not None:
+            fox.close()
         for m in (watcher, model):
             if m is not None:
                 m.close()

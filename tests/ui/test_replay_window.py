@@ -141,17 +141,20 @@ def read_igtl(sock, until: float) -> dict[str, list]:
     return got
 
 
-def test_replay_serves_the_recording_to_an_openigtlink_client(recording, tmp_path):
-    """`replay FILE --igtl PORT`, as a user would start it for 3D Slicer: an OpenIGTLink client receives
-    the recorded EM sensor, the target and plan, and the camera, each EM sample and frame as replayed."""
+def test_replay_serves_3d_slicer_and_foxglove_live(recording, tmp_path):
+    """`replay FILE --igtl PORT --foxglove PORT`, as a user would start it: an OpenIGTLink client
+    receives the recorded EM sensor, the target and plan, and the camera, each EM sample and frame as
+    replayed; a Foxglove client the recording's channels as they play."""
     import socket
 
     from console.simproc import free_port
+    from tests.helpers import FoxgloveClient
 
-    port = free_port()
+    port, fox_port = free_port(), free_port()
     proc = subprocess.Popen([sys.executable, "-m", "console.cli", "replay", str(recording), "--headless",
-                             "--start", "14", "--igtl", str(port), "--out", str(tmp_path)],
+                             "--start", "14", "--igtl", str(port), "--foxglove", str(fox_port), "--out", str(tmp_path)],
                             env=dict(os.environ, QT_QPA_PLATFORM="offscreen"), stderr=subprocess.PIPE, text=True)
+    fox = None
     try:
         deadline = time.monotonic() + 30
         while True:
@@ -161,10 +164,13 @@ def test_replay_serves_the_recording_to_an_openigtlink_client(recording, tmp_pat
             except OSError:
                 assert proc.poll() is None and time.monotonic() < deadline, "the replay never listened"
                 time.sleep(0.1)
+        fox = FoxgloveClient(fox_port, ("/state/joints", "/state/camera"))
         got = read_igtl(sock, time.monotonic() + 90)
         sock.close()
         _, err = proc.communicate(timeout=30)
     finally:
+        if fox is not None:
+            fox.close()
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err[-2000:]
@@ -176,4 +182,7 @@ def test_replay_serves_the_recording_to_an_openigtlink_client(recording, tmp_pat
     assert span > 3.0 and len(em) >= 0.9 * 40 * span and len(camera) >= 0.6 * 30 * span, (len(em), len(camera), span)
     assert em == sorted(em) and len(set(em)) == len(em), "in order, each once"
     assert got["Camera"][-1].image.shape[-1] == 3
-    assert "OpenIGTLink server on 127.0.0.1" in err
+    assert "OpenIGTLink server on 127.0.0.1" in err and "Foxglove live on ws://127.0.0.1" in err
+    joints = [m for _, m in fox.messages["/state/joints"]]
+    assert len(joints) >= 0.8 * 200 * span and joints[-1]["stamp"] >= played_from + 3.0, (len(joints), span)
+    assert len(fox.messages["/state/camera"]) >= 0.6 * 30 * span

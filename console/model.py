@@ -33,6 +33,7 @@ from console.nav.em import EmTrack
 from console.nav.navigation import Navigation
 from console.nav.registration import Registration
 from console.recording.recorder import Recorder, topic_of
+from console.scene import SceneFeed
 from console.recording.session import SessionRecording
 from console.video import VideoFeed
 from console.wire import protocol as p
@@ -101,6 +102,7 @@ class ConsoleModel:
         self.em_sample = Signal()  # (sample) each EM sample, in order, as poll() takes it
         self.notice = Signal()  # (text, level) for the operator: refusals, errors
         self.rec = SessionRecording(self.session_metadata)
+        self.scene = SceneFeed(self)  # Foxglove's 3D channels, while recorded or watched live
         self.notice.connect(lambda text, level: self._record_event("notice", level, text=text))
 
         self._inbox: deque = deque()

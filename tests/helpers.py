@@ -562,13 +562,15 @@ def agent_main() -> None:
 
 class FoxgloveClient:
     """A Foxglove WebSocket client (the `foxglove.sdk.v1` subprotocol) on a thread of its own: reads the
-    advertised channels, subscribes to `topics`, and collects each message as (log time ns, its
-    JSON-decoded payload) per topic until closed."""
+    advertised channels, subscribes to `topics`, and collects each message per topic until closed;
+    `messages` has them as (log time ns, JSON-decoded payload). The thread only stores the frames: in a
+    test process that stands in for the console's GUI thread, decoding 30 camera frames a second
+    beside it would hold the GIL from it."""
 
     def __init__(self, port: int, topics: tuple[str, ...], timeout_s: float = 10.0):
         self.port, self.topics = port, topics
         self.channels: dict[str, dict] = {}
-        self.messages: dict[str, list[tuple[int, dict]]] = {t: [] for t in topics}
+        self._frames: list[bytes] = []
         self._ready, self._stop, self._error = threading.Event(), threading.Event(), None
         self._thread = threading.Thread(target=self._run, args=(timeout_s,), daemon=True)
         self._thread.start()
@@ -578,7 +580,6 @@ class FoxgloveClient:
 
     def _run(self, timeout_s: float) -> None:
         import json
-        import struct
 
         from websockets.exceptions import ConnectionClosed
         from websockets.sync.client import connect
@@ -615,9 +616,19 @@ class FoxgloveClient:
                     continue
                 except ConnectionClosed:
                     return
-                if isinstance(frame, bytes) and frame[0] == 1:  # message data: op, subscription, log time, payload
-                    sub, log_time = struct.unpack_from("<IQ", frame, 1)
-                    self.messages[self.topics[sub - 1]].append((log_time, json.loads(frame[13:])))
+                if isinstance(frame, bytes) and frame[0] == 1:  # message data
+                    self._frames.append(frame)
+
+    @property
+    def messages(self) -> dict[str, list[tuple[int, dict]]]:
+        import json
+        import struct
+
+        out: dict[str, list[tuple[int, dict]]] = {t: [] for t in self.topics}
+        for frame in list(self._frames):  # op, subscription id, log time, payload
+            sub, log_time = struct.unpack_from("<IQ", frame, 1)
+            out[self.topics[sub - 1]].append((log_time, json.loads(frame[13:])))
+        return out
 
     def close(self) -> None:
         self._stop.set()

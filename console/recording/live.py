@@ -31,6 +31,7 @@ DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket connection
 class FoxgloveLive:
     def __init__(self, port: int = DEFAULT_PORT, name: str = "BronchoConsole"):
         import foxglove
+        from foxglove.websocket import ServerListener
 
         self._context = foxglove.Context()
         self._channels = {}
@@ -39,7 +40,15 @@ class FoxgloveLive:
             schema = foxglove.Schema(name=doc["title"], encoding="jsonschema", data=json.dumps(doc).encode())
             self._channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding="json",
                                                      context=self._context)
-        self._server = foxglove.start_server(name=name, host="127.0.0.1", port=port, context=self._context)
+        self._subscribed: set[str] = set()  # topics a client subscribed to since `newly_subscribed` last said
+        live = self
+
+        class Listener(ServerListener):  # its defaults do nothing; called on foxglove-sdk's threads
+            def on_subscribe(self, client, channel) -> None:
+                live._subscribed.add(channel.topic)
+
+        self._server = foxglove.start_server(name=name, host="127.0.0.1", port=port, context=self._context,
+                                             server_listener=Listener())
         self.port = self._server.port
         self.sent = 0
         log.info("Foxglove live on ws://127.0.0.1:%d", self.port)
@@ -53,6 +62,14 @@ class FoxgloveLive:
             msg = compressed_image(msg)
         channel.log(msgspec.json.encode(msg), log_time=time.time_ns())
         self.sent += 1
+
+    def newly_subscribed(self, topic: str) -> bool:
+        """Whether a client subscribed to `topic` since the last call (a state sent rarely, such as the
+        scene, is sent again for it)."""
+        if topic in self._subscribed:
+            self._subscribed.discard(topic)
+            return True
+        return False
 
     def close(self) -> None:
         self._server.stop()

@@ -32,6 +32,8 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from console.recording import scene_schemas as scene
+from console.recording.scene_schemas import Time
 from console.wire import protocol as p
 
 log = logging.getLogger(__name__)
@@ -39,11 +41,6 @@ log = logging.getLogger(__name__)
 CHUNK_SIZE = 128 * 1024  # bytes before a chunk is closed (docs/architecture.md §6: 64–256 KiB)
 FLUSH_S = 0.25  # the open chunk is written out at least this often
 QUEUE_BYTES = 16 * 1024 * 1024  # backlog the writer may fall behind by before messages drop (~10 s with camera)
-
-
-class Time(msgspec.Struct):
-    sec: int
-    nsec: int
 
 
 class CompressedImage(msgspec.Struct):
@@ -75,8 +72,10 @@ CHANNELS: dict[str, type] = {
     "/state/camera": CompressedImage,  # from p.CameraFrame
     "/info": p.RobotInfo,
     "/console/event": OperatorEvent,
+    "/tf": scene.FrameTransforms,  # Foxglove's 3D panel: the EM sensors and the registration (console/scene.py)
+    "/scene": scene.SceneUpdate,  # and the airway, the plan, the target
 }
-SCHEMA_NAMES = {CompressedImage: "foxglove.CompressedImage", Time: "foxglove.Time"}
+SCHEMA_NAMES = {CompressedImage: "foxglove.CompressedImage", **scene.SCHEMA_NAMES}
 CAMERA_FRAME_ID = "bronchoscope"
 
 

@@ -183,6 +183,7 @@ def test_replay_serves_3d_slicer_and_foxglove_live(recording, tmp_path):
     assert em == sorted(em) and len(set(em)) == len(em), "in order, each once"
     assert got["Camera"][-1].image.shape[-1] == 3
     assert "OpenIGTLink server on 127.0.0.1" in err and "Foxglove live on ws://127.0.0.1" in err
-    joints = [m for _, m in fox.messages["/state/joints"]]
+    msgs = fox.messages
+    joints = [m for _, m in msgs["/state/joints"]]
     assert len(joints) >= 0.8 * 200 * span and joints[-1]["stamp"] >= played_from + 3.0, (len(joints), span)
-    assert len(fox.messages["/state/camera"]) >= 0.6 * 30 * span
+    assert len(msgs["/state/camera"]) >= 0.6 * 30 * span

@@ -101,7 +101,7 @@ def image(device: str, rgb: np.ndarray, stamp: float, ijk_to_ras: np.ndarray) ->
 
 
 class _Item:
-    """The newest message of one device, packed on first demand (by whichever client wants it first)."""
+    """One message of a device, packed on first demand (by whichever client wants it first)."""
 
     def __init__(self, version: int, make: Callable[[], bytes | None]):
         self.version, self._make = version, make
@@ -270,11 +270,6 @@ class Feed:
 
     def camera_frame(self, frame) -> None:
         self.server.offer("Camera", lambda: _camera(frame))
-
-    def close(self) -> None:
-        self.model.changed.disconnect(self.update)
-        self.model.em_sample.disconnect(self.em_sample)
-        self.model.video.arrived.disconnect(self.camera_frame)
 
 
 def sensor_device(sensor: str) -> str:

@@ -9,47 +9,42 @@ import sys
 import time
 from pathlib import Path
 
+import platformdirs
+
 APP = "BronchoConsole"
 
 
+def _name() -> str:
+    """The folders' name: BronchoConsole where folders are capitalised, bronchoconsole on Linux."""
+    return APP if sys.platform in ("win32", "darwin") else APP.lower()
+
+
 def user_log_dir() -> Path:
-    """Per-user log folder: BRONCHOCONSOLE_LOG_DIR, else the platform's usual place."""
+    """Per-user log folder: BRONCHOCONSOLE_LOG_DIR, else the platform's (%LOCALAPPDATA%\\BronchoConsole\\Logs,
+    ~/Library/Logs/BronchoConsole, $XDG_STATE_HOME/bronchoconsole/log)."""
     override = os.environ.get("BRONCHOCONSOLE_LOG_DIR")
-    if override:
-        return Path(override)
-    if sys.platform == "win32":
-        return Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local")) / APP / "Logs"
-    if sys.platform == "darwin":
-        return Path.home() / "Library" / "Logs" / APP
-    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(state) / APP.lower() / "log"
+    return Path(override) if override else Path(platformdirs.user_log_dir(_name(), appauthor=False))
 
 
 def user_recordings_dir() -> Path:
-    """Per-user recordings folder: BRONCHOCONSOLE_DATA_DIR/recordings, else the platform's usual place."""
+    """Per-user recordings folder: BRONCHOCONSOLE_DATA_DIR/recordings, else in the platform's data folder
+    (%LOCALAPPDATA%\\BronchoConsole\\Recordings, ~/Library/Application Support/BronchoConsole/Recordings,
+    $XDG_DATA_HOME/bronchoconsole/recordings)."""
     override = os.environ.get("BRONCHOCONSOLE_DATA_DIR")
     if override:
         return Path(override) / "recordings"
-    if sys.platform == "win32":
-        return Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local")) / APP / "Recordings"
-    if sys.platform == "darwin":
-        return Path.home() / "Library" / "Application Support" / APP / "Recordings"
-    data = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(data) / APP.lower() / "recordings"
+    folder = "recordings" if _name().islower() else "Recordings"
+    return Path(platformdirs.user_data_dir(_name(), appauthor=False)) / folder
 
 
 def user_config_dir() -> Path:
-    """Per-user settings folder (pairing certificates and keys live here): BRONCHOCONSOLE_CONFIG_DIR,
-    else the platform's usual place."""
+    """Per-user settings folder (pairing certificates and keys live here): BRONCHOCONSOLE_CONFIG_DIR, else
+    the platform's (%APPDATA%\\BronchoConsole, ~/Library/Application Support/BronchoConsole,
+    $XDG_CONFIG_HOME/bronchoconsole)."""
     override = os.environ.get("BRONCHOCONSOLE_CONFIG_DIR")
     if override:
         return Path(override)
-    if sys.platform == "win32":
-        return Path(os.environ.get("APPDATA", Path.home() / "AppData" / "Roaming")) / APP
-    if sys.platform == "darwin":
-        return Path.home() / "Library" / "Application Support" / APP
-    config = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
-    return Path(config) / APP.lower()
+    return Path(platformdirs.user_config_dir(_name(), appauthor=False, roaming=True))
 
 
 def new_recording_path(now: float | None = None) -> Path:

@@ -111,7 +111,10 @@ def test_tracker_samples_at_40_hz_with_the_configured_noise(robot_id, tmp_path):
         got = listener.samples[first:]
         span = got[-1].stamp - got[0].stamp
         assert (len(got) - 1) / span == pytest.approx(40.0, rel=0.05)
-        assert np.all(np.diff([s.seq for s in got]) == 1)
+        # numbered by one; telemetry is dropped rather than queued (docs/protocol.md), so a busy machine
+        # may lose one now and then on its way to this listener
+        gaps = np.diff([s.seq for s in got])
+        assert np.all(gaps >= 1) and np.count_nonzero(gaps > 1) <= 2, gaps
         assert model.em.rate_hz == pytest.approx(40.0, rel=0.1) and model.em.received >= len(got) - 5
         # against the truth of each frame: p_airway = R p_tracker + t
         pos_err, ang_err = [], []

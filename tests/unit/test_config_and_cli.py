@@ -1,3 +1,5 @@
+import sys
+
 import pytest
 
 from backend_sim.config import SimConfig
@@ -85,3 +87,19 @@ def test_cli_conformance_needs_an_endpoint_and_whole_trials(capsys):
         assert exc.value.code == 2, argv
     err = capsys.readouterr().err
     assert "'0' is not a whole number of at least 1" in err and "unknown group 'wachdog'" in err
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the XDG folders are Linux's; Windows and macOS come from platformdirs alike")
+def test_the_per_user_folders_follow_the_platform_and_the_overrides(monkeypatch, tmp_path):
+    from console import logs
+
+    for name in ("BRONCHOCONSOLE_LOG_DIR", "BRONCHOCONSOLE_DATA_DIR", "BRONCHOCONSOLE_CONFIG_DIR"):
+        monkeypatch.delenv(name, raising=False)
+    for name in ("XDG_STATE_HOME", "XDG_DATA_HOME", "XDG_CONFIG_HOME"):
+        monkeypatch.setenv(name, str(tmp_path / name))
+    assert logs.user_log_dir() == tmp_path / "XDG_STATE_HOME" / "bronchoconsole" / "log"
+    assert logs.user_recordings_dir() == tmp_path / "XDG_DATA_HOME" / "bronchoconsole" / "recordings"
+    assert logs.user_config_dir() == tmp_path / "XDG_CONFIG_HOME" / "bronchoconsole"
+    monkeypatch.setenv("BRONCHOCONSOLE_DATA_DIR", str(tmp_path / "mine"))
+    assert logs.user_recordings_dir() == tmp_path / "mine" / "recordings"
+    assert logs.new_recording_path(0).parent == tmp_path / "mine" / "recordings"

@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from console import logs
 from console.cli import main
 from console.wire import protocol as p
+from console.recording import scene_schemas as sc
 from console.recording.recorder import (CHANNELS, CompressedImage, OperatorEvent, Recorder, compressed_image,
                               export_csv, json_schema, stream)
 from tests.recording_helpers import FailingFile, full_disk, slow_disk
@@ -68,6 +69,12 @@ def sample(topic: str, i: int):
                                      watchdog_ms=100.0, max_validity_ms=150.0, coil_turns_at_max=6.5,
                                      capabilities=["jog"]),
         "/console/event": lambda: OperatorEvent("command", "JogPress", {"axis": "axial", "direction": 1}),
+        "/tf": lambda: sc.FrameTransforms([sc.FrameTransform(sc.Time(1700000000 + i, 25_000_000), "tracker", "em_tip",
+                                                             sc.Vector3(0.01, -0.02, 0.3 + i / 1000),
+                                                             sc.Quaternion(0.0, 0.8, 0.0, 0.6))]),
+        "/scene": lambda: sc.SceneUpdate([], [sc.SceneEntity(
+            sc.Time(1700000000 + i, 0), "airway", "target", sc.Duration(0, 0), True, spheres=[sc.SpherePrimitive(
+                sc.ORIGIN, sc.Vector3(0.01, 0.01, 0.01), sc.Color(0.9, 0.1, 0.1, 0.8))])]),
     }[topic]()
 
 

@@ -125,19 +125,3 @@ def test_a_foxglove_client_watches_the_session_live_on_the_recordings_channels(s
     assert len(recorded.get("/tf", [])) >= 40 and recorded.get("/scene")
     check_3d([json.loads(d) for d in recorded["/tf"]], [json.loads(d) for d in recorded["/scene"]], model, R, t)
 
-
-def test_the_port_taken_is_a_one_line_error(tmp_path):
-    import socket
-    import subprocess
-    import sys
-
-    held = socket.create_server(("127.0.0.1", 0))
-    port = held.getsockname()[1]
-    try:
-        done = subprocess.run([sys.executable, "-m", "console.cli", "demo", "--headless", "--foxglove", str(port)],
-                              capture_output=True, text=True, timeout=60)
-    finally:
-        held.close()
-    assert done.returncode == 2
-    assert done.stderr.strip().splitlines()[-1].startswith(
-        f"bronchoconsole: --foxglove {port}: cannot listen on 127.0.0.1:{port}"), done.stderr

@@ -161,18 +161,3 @@ def test_what_a_client_sends_is_ignored_and_a_bad_jpeg_is_skipped(rig):
     assert junk.recv(58)[:2] == struct.pack(">H", igtl.VERSION), "the junk client is sent messages too"
     junk.close()
 
-
-def test_the_port_taken_is_a_one_line_error(tmp_path):
-    import subprocess
-    import sys
-
-    held = socket.create_server(("127.0.0.1", 0))
-    port = held.getsockname()[1]
-    try:
-        done = subprocess.run([sys.executable, "-m", "console.cli", "demo", "--headless", "--igtl", str(port)],
-                              capture_output=True, text=True, timeout=60)
-    finally:
-        held.close()
-    assert done.returncode == 2
-    lines = done.stderr.strip().splitlines()
-    assert lines[-1].startswith(f"bronchoconsole: --igtl {port}: cannot listen on 127.0.0.1:{port}"), done.stderr

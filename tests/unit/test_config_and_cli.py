@@ -103,3 +103,20 @@ def test_the_per_user_folders_follow_the_platform_and_the_overrides(monkeypatch,
     monkeypatch.setenv("BRONCHOCONSOLE_DATA_DIR", str(tmp_path / "mine"))
     assert logs.user_recordings_dir() == tmp_path / "mine" / "recordings"
     assert logs.new_recording_path(0).parent == tmp_path / "mine" / "recordings"
+
+
+@pytest.mark.parametrize("flag", ["--igtl", "--foxglove"])
+def test_a_taken_port_is_a_one_line_error_before_anything_starts(flag):
+    import socket
+    import subprocess
+
+    held = socket.create_server(("127.0.0.1", 0))
+    port = held.getsockname()[1]
+    try:
+        done = subprocess.run([sys.executable, "-m", "console.cli", "demo", "--headless", flag, str(port)],
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        held.close()
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].startswith(
+        f"bronchoconsole: {flag} {port}: cannot listen on 127.0.0.1:{port}"), done.stderr

@@ -28,6 +28,7 @@ class SceneFeed:
     def __init__(self, model, clock=time.monotonic):
         self.model, self._clock = model, clock
         self._plan_version = None
+        self._recorder = None  # the recording last sent the scene: a new one gets it at its start
         self._scene_at = -np.inf
         model.em_sample.connect(self.em_sample)
         model.changed.connect(self.update)
@@ -50,11 +51,13 @@ class SceneFeed:
         self.model.rec.record("/tf", s.FrameTransforms(transforms))
 
     def update(self) -> None:
-        nav, live = self.model.navigation, self.model.rec.live
+        nav, rec = self.model.navigation, self.model.rec
+        recorder = rec.recorder if rec.recording else None
         due = (nav.plan_version != self._plan_version or self._clock() - self._scene_at >= SCENE_EVERY_S
-               or (live is not None and live.newly_subscribed("/scene")))
+               or (rec.live is not None and rec.live.newly_subscribed("/scene"))
+               or (recorder is not None and recorder is not self._recorder))
         if due and self._wanted:
-            self._plan_version, self._scene_at = nav.plan_version, self._clock()
+            self._plan_version, self._recorder, self._scene_at = nav.plan_version, recorder, self._clock()
             self.model.rec.record("/scene", scene(self.model.airway, nav.plan, time.time()), 64 * 1024)
 
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import subprocess
 import threading
 import time
+from pathlib import Path
 from typing import Callable
 
 import zenoh
@@ -561,75 +564,115 @@ def agent_main() -> None:
 
 
 class FoxgloveClient:
-    """A Foxglove WebSocket client (the `foxglove.sdk.v1` subprotocol) on a thread of its own: reads the
-    advertised channels, subscribes to `topics`, and collects each message per topic until closed;
-    `messages` has them as (log time ns, JSON-decoded payload). The thread only stores the frames: in a
-    test process that stands in for the console's GUI thread, decoding 30 camera frames a second
-    beside it would hold the GIL from it."""
+    """A Foxglove viewer: a process of its own at normal priority (as Foxglove on another machine would
+    be, and so that decoding its stream never holds this process's GIL, which here stands in for the
+    console's GUI thread). It speaks the `foxglove.sdk.v1` WebSocket subprotocol, reads the advertised
+    channels, subscribes to `topics` and stores every message; `messages` has them per topic as (log
+    time ns, JSON-decoded payload). It starts at once; `ready` says when it has subscribed (a test
+    that stands in for the GUI thread polls its model meanwhile: `wait_for(model, lambda: c.ready)`)."""
 
-    def __init__(self, port: int, topics: tuple[str, ...], timeout_s: float = 10.0):
-        self.port, self.topics = port, topics
-        self.channels: dict[str, dict] = {}
-        self._frames: list[bytes] = []
-        self._ready, self._stop, self._error = threading.Event(), threading.Event(), None
-        self._thread = threading.Thread(target=self._run, args=(timeout_s,), daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout_s + 5) or self._error:
-            self.close()
-            raise AssertionError(f"Foxglove client: {self._error or 'no channels advertised'}")
+    def __init__(self, port: int, topics: tuple[str, ...]):
+        import multiprocessing
+        import tempfile
 
-    def _run(self, timeout_s: float) -> None:
-        import json
+        self.topics = topics
+        self._out = Path(tempfile.mkdtemp(prefix="foxglove-client-"))
+        ctx = multiprocessing.get_context("spawn")
+        self._ready, self._stop = ctx.Event(), ctx.Event()
+        self._proc = ctx.Process(target=_foxglove_viewer, args=(port, topics, str(self._out), self._ready,
+                                                                self._stop), daemon=True)
+        self._proc.start()
 
-        from websockets.exceptions import ConnectionClosed
-        from websockets.sync.client import connect
+    @property
+    def ready(self) -> bool:
+        """Subscribed (AssertionError with the viewer's reason if it gave up)."""
+        if not self._ready.is_set():
+            return False
+        if (self._out / "error.txt").is_file():
+            raise AssertionError(f"Foxglove client: {(self._out / 'error.txt').read_text()}")
+        return True
 
+    def wait_ready(self, timeout_s: float = 20.0) -> None:
+        """For a test with no model to poll meanwhile."""
         deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                ws = connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
-                break
-            except OSError as exc:
-                if time.monotonic() > deadline:
-                    self._error = repr(exc)
-                    self._ready.set()
-                    return
-                time.sleep(0.1)
-        with ws:
-            try:
-                self.server_info = json.loads(ws.recv(timeout=5))
-                while not set(self.topics) <= set(self.channels):
-                    op = json.loads(ws.recv(timeout=5))
-                    if op["op"] == "advertise":
-                        self.channels.update({c["topic"]: c for c in op["channels"]})
-                subscriptions = [{"id": n, "channelId": self.channels[t]["id"]} for n, t in enumerate(self.topics, 1)]
-                ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
-            except (TimeoutError, ConnectionClosed, KeyError) as exc:
-                self._error = repr(exc)
-                self._ready.set()
-                return
-            self._ready.set()
-            while not self._stop.is_set():
-                try:
-                    frame = ws.recv(timeout=0.2)
-                except TimeoutError:
-                    continue
-                except ConnectionClosed:
-                    return
-                if isinstance(frame, bytes) and frame[0] == 1:  # message data
-                    self._frames.append(frame)
+        while not self.ready:
+            assert time.monotonic() < deadline, "Foxglove client: no answer"
+            time.sleep(0.05)
+
+    @property
+    def channels(self) -> dict[str, dict]:
+        return json.loads((self._out / "channels.json").read_text())
 
     @property
     def messages(self) -> dict[str, list[tuple[int, dict]]]:
-        import json
         import struct
 
         out: dict[str, list[tuple[int, dict]]] = {t: [] for t in self.topics}
-        for frame in list(self._frames):  # op, subscription id, log time, payload
-            sub, log_time = struct.unpack_from("<IQ", frame, 1)
+        data = (self._out / "frames.bin").read_bytes() if (self._out / "frames.bin").is_file() else b""
+        at = 0
+        while at + 4 <= len(data):
+            (size,) = struct.unpack_from("<I", data, at)
+            frame = data[at + 4:at + 4 + size]
+            if len(frame) < size:
+                break  # the viewer is still writing this one
+            at += 4 + size
+            sub, log_time = struct.unpack_from("<IQ", frame, 1)  # op, subscription id, log time, payload
             out[self.topics[sub - 1]].append((log_time, json.loads(frame[13:])))
         return out
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5)
+        self._proc.join(timeout=10)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+
+
+def _foxglove_viewer(port: int, topics: tuple[str, ...], out: str, ready, stop) -> None:
+    """FoxgloveClient's process: connect, subscribe, append each message frame to frames.bin."""
+    import struct
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    from console.wire.priority import lower_priority
+
+    if hasattr(os, "getpriority") and os.getpriority(os.PRIO_PROCESS, 0) < 0:
+        lower_priority(-os.getpriority(os.PRIO_PROCESS, 0))  # a viewer runs at normal priority
+    folder = Path(out)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+            break
+        except OSError as exc:
+            if time.monotonic() > deadline:
+                (folder / "error.txt").write_text(repr(exc))
+                ready.set()
+                return
+            time.sleep(0.1)
+    with ws, open(folder / "frames.bin", "ab", buffering=0) as frames:
+        channels: dict[str, dict] = {}
+        try:
+            json.loads(ws.recv(timeout=5))  # serverInfo
+            while not set(topics) <= set(channels):
+                op = json.loads(ws.recv(timeout=5))
+                if op["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in op["channels"]})
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": n, "channelId": channels[t]["id"]} for n, t in enumerate(topics, 1)]}))
+        except (TimeoutError, ConnectionClosed, KeyError) as exc:
+            (folder / "error.txt").write_text(repr(exc))
+            ready.set()
+            return
+        (folder / "channels.json").write_text(json.dumps(channels))
+        ready.set()
+        while not stop.is_set():
+            try:
+                frame = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:
+                return
+            if isinstance(frame, bytes) and frame[0] == 1:  # message data
+                frames.write(struct.pack("<I", len(frame)) + frame)

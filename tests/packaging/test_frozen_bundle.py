@@ -89,6 +89,7 @@ def test_frozen_sim_serves_and_frozen_connect_takes_control(bundle, tmp_path):
         igtl.stop()
         assert plan is not None and plan.names[-1] == "forceps end"
         fox = FoxgloveClient(fox_port, ("/state/joints",))
+        wait_for(watcher, lambda: fox.ready, 30, "a Foxglove viewer subscribed")
         wait_for(watcher, lambda: len(fox.messages["/state/joints"]) > 10, 10, "joints on Foxglove")
         gui.terminate()
         gui.wait(10)

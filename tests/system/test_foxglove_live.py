@@ -65,14 +65,16 @@ def test_a_foxglove_client_watches_the_session_live_on_the_recordings_channels(s
         run_for(model, 0.5)
         assert live.sent == 0, "nothing is encoded while no one watches"
         client = FoxgloveClient(live.port, TOPICS)
+        wait_for(model, lambda: client.ready, 30, "the Foxglove viewer subscribed")
+        channels = client.channels
         rec = model.start_recording(tmp_path / "session.mcap")
         # Every recording channel is advertised, with the recording's own schema.
-        assert set(client.channels) == set(CHANNELS)
+        assert set(channels) == set(CHANNELS)
         for topic, kind in CHANNELS.items():
-            advertised = client.channels[topic]
+            advertised = channels[topic]
             assert advertised["encoding"] == "json" and advertised["schemaEncoding"] == "jsonschema"
             assert json.loads(advertised["schema"]) == json_schema(kind)
-        assert client.channels["/state/camera"]["schemaName"] == "foxglove.CompressedImage"
+        assert channels["/state/camera"]["schemaName"] == "foxglove.CompressedImage"
 
         start = model.axes["axial"].measured
         model.submit(c.JogPress("axial", 1))

@@ -165,6 +165,7 @@ def test_replay_serves_3d_slicer_and_foxglove_live(recording, tmp_path):
                 assert proc.poll() is None and time.monotonic() < deadline, "the replay never listened"
                 time.sleep(0.1)
         fox = FoxgloveClient(fox_port, ("/state/joints", "/state/camera"))
+        fox.wait_ready()
         got = read_igtl(sock, time.monotonic() + 90)
         sock.close()
         _, err = proc.communicate(timeout=30)

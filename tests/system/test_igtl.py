@@ -63,7 +63,9 @@ def poll_until(model, received, cond, timeout, what):
 
 def test_slicer_receives_the_sensors_the_registered_tip_the_registration_target_plan_and_camera(rig):
     model, server, got, _ = rig
-    sent_frames = {}  # what the simulator's camera sent, by stamp
+    sent_frames = {}  # what the simulator's camera sent, by frame number
+    taken = []  # the EM samples the console took
+    model.em_sample.connect(taken.append)
     model.video.arrived.connect(lambda f: sent_frames.__setitem__(f.seq, f))
     wait_for(model, lambda: model.em.sample is not None and sent_frames, 20, "EM and camera")
     # A registration the test chose: tracker points = the landmarks moved by a known rigid transform.
@@ -87,11 +89,11 @@ def test_slicer_receives_the_sensors_the_registered_tip_the_registration_target_
     assert len(both) >= 20, "one of each per EM sample"
     for stamp in both[-5:]:
         assert np.allclose(tips[stamp], reg.transform @ sensors[stamp], atol=2e-3)
-    # The sensor's pose is the tracker's: the newest EM sample's tip sensor, position and orientation.
-    sample = model.em.sample
-    tip = next(s for s in sample.sensors if s.name == "tip")
+    # The sensor's pose is the tracker's: the EM sample of the same stamp, position and orientation.
     newest = got.newest("TipToTracker")
-    assert newest.timestamp == pytest.approx(sample.stamp, abs=1e-3)
+    sample = min(taken, key=lambda x: abs(x.stamp - newest.timestamp))
+    assert sample.stamp == pytest.approx(newest.timestamp, abs=1e-6)
+    tip = next(s for s in sample.sensors if s.name == "tip")
     assert np.allclose(newest.matrix[:3, 3], tip.position, atol=1e-3)
     assert np.allclose(newest.matrix[:3, :3], matrix_from_quaternion(tip.orientation), atol=1e-5)
     # EM at its own rate: every sample reached the client (40 Hz), none twice.

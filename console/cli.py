@@ -13,7 +13,7 @@ import multiprocessing
 import sys
 from pathlib import Path
 
-from console import __version__, logs
+from console import FOXGLOVE_PORT, IGTL_PORT, __version__, logs
 from console.wire.zenoh_config import check_endpoint
 from resources import ConfigError
 
@@ -56,20 +56,13 @@ def _port(text: str) -> int:
     return int(text)
 
 
-def _igtl_option(sp: argparse.ArgumentParser) -> None:
-    from console.igtl import DEFAULT_PORT
-
-    sp.add_argument("--igtl", nargs="?", type=_port, const=DEFAULT_PORT, metavar="PORT",
+def _outlet_options(sp: argparse.ArgumentParser) -> None:
+    sp.add_argument("--igtl", nargs="?", type=_port, const=IGTL_PORT, metavar="PORT",
                     help=f"serve the tip, the EM sensors, the target, the plan and the camera to 3D Slicer over "
-                         f"OpenIGTLink on 127.0.0.1:PORT (default {DEFAULT_PORT})")
-
-
-def _foxglove_option(sp: argparse.ArgumentParser) -> None:
-    from console.recording.live import DEFAULT_PORT
-
-    sp.add_argument("--foxglove", nargs="?", type=_port, const=DEFAULT_PORT, metavar="PORT",
+                         f"OpenIGTLink on 127.0.0.1:PORT (default {IGTL_PORT})")
+    sp.add_argument("--foxglove", nargs="?", type=_port, const=FOXGLOVE_PORT, metavar="PORT",
                     help=f"serve the recording's channels live to Foxglove (WebSocket, ws://127.0.0.1:PORT, "
-                         f"default {DEFAULT_PORT})")
+                         f"default {FOXGLOVE_PORT})")
 
 
 def _speed(text: str) -> float:
@@ -108,8 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "the nodule, biopsy)")
         sp.add_argument("--record", nargs="?", const="", metavar="FILE",
                         help="record the session to MCAP (default: a new file in the per-user recordings folder)")
-        _igtl_option(sp)
-        _foxglove_option(sp)
+        _outlet_options(sp)
 
     demo = sub.add_parser("demo", help="start the bundled simulator and the console connected to it")
     gui_options(demo)
@@ -200,8 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--speed", type=_speed, default=1.0, help="0.25 to 4 (default 1)")
     replay.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="start this far in")
     replay.add_argument("--paused", action="store_true", help="open paused at --start")
-    _igtl_option(replay)
-    _foxglove_option(replay)
+    _outlet_options(replay)
     replay.add_argument("--headless", action="store_true",
                         help="offscreen: play to the end, then write a screenshot and replay.json to --out")
     replay.add_argument("--out", type=Path, metavar="DIR", help="with --headless: where (default replay-out)")

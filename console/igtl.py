@@ -39,11 +39,11 @@ from dataclasses import dataclass
 import numpy as np
 from fastcrc import crc64
 
+from console import IGTL_PORT
 from console.nav.kinematics import matrix_from_quaternion
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PORT = 18944  # OpenIGTLink's registered port, Slicer's default
 HEADER = struct.Struct(">H12s20sIIQQ")  # version, type, device name, stamp (s, 2^-32 s), body size, CRC-64
 NAME_BYTES = 20
 VERSION = 1
@@ -123,7 +123,7 @@ class _Item:
 class Server:
     """A TCP server for OpenIGTLink clients on `host:port` (0: a free port; see `.port`)."""
 
-    def __init__(self, port: int = DEFAULT_PORT, host: str = "127.0.0.1"):
+    def __init__(self, port: int = IGTL_PORT, host: str = "127.0.0.1"):
         self._listener = socket.create_server((host, port))
         self.host, self.port = host, self._listener.getsockname()[1]
         self._cond = threading.Condition()

@@ -4,8 +4,8 @@ registered, the tracker in the airway frame, so the registered tip is `em_tip` s
 on `/scene` the airway tree, the plan and the target in the airway frame. Metres, as Foxglove's.
 
 Made only while the session is recorded or watched live, on the GUI thread as the model takes each
-EM sample; the scene again when the plan changes, when a live viewer subscribes to it, and every
-`SCENE_EVERY_S`.
+EM sample; the scene again when the plan changes, when a recording starts or a live viewer subscribes
+to it, and every `SCENE_EVERY_S`.
 """
 
 from __future__ import annotations

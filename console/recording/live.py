@@ -20,16 +20,16 @@ import time
 
 import msgspec
 
+from console import FOXGLOVE_PORT
 from console.recording.recorder import CHANNELS, compressed_image, json_schema
 from console.wire import protocol as p
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket connection
 
 
 class FoxgloveLive:
-    def __init__(self, port: int = DEFAULT_PORT, name: str = "BronchoConsole"):
+    def __init__(self, port: int = FOXGLOVE_PORT, name: str = "BronchoConsole"):
         import foxglove
         from foxglove.websocket import ServerListener
 

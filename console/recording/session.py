@@ -1,7 +1,8 @@
 """The session's recording, as the console model runs it: one MCAP file at a time, started and stopped
-by the operator (or --record), and the same channels live (--foxglove); every message in and out and every operator event is handed to it
-where it passes, a queue append that never blocks. Stopping returns at once: the recorder's writer
-finishes the file in the background ("saving"), and a new file waits until it is complete."""
+by the operator (or --record), and the same channels live (--foxglove); every message in and out and
+every operator event is handed to it where it passes, a queue append that never blocks. Stopping
+returns at once: the recorder's writer finishes the file in the background ("saving"), and a new file
+waits until it is complete."""
 
 from __future__ import annotations
 

@@ -41,7 +41,7 @@ class SceneFeed:
     def em_sample(self, sample) -> None:
         if not self._wanted:
             return
-        stamp = _time(sample.stamp)
+        stamp = s.Time.of(sample.stamp)
         transforms = [s.FrameTransform(stamp, "tracker", f"em_{x.name}", _vector(x.position),
                                        s.Quaternion(*x.orientation[1:], x.orientation[0]))
                       for x in sample.sensors if x.state == "ok"]
@@ -63,7 +63,7 @@ class SceneFeed:
 
 def scene(airway, plan, stamp: float) -> s.SceneUpdate:
     """The airway tree (its centrelines), the planned route and the target, in the airway frame."""
-    t = _time(stamp)
+    t = s.Time.of(stamp)
     forever = s.Duration(0, 0)
     tree = [_vector(p) for b in airway.branches for p in (b.points[0], b.points[-1])]
     entities = [
@@ -78,11 +78,6 @@ def scene(airway, plan, stamp: float) -> s.SceneUpdate:
         s.SpherePrimitive(s.Pose(_vector(plan.target), s.IDENTITY), s.Vector3(size, size, size),
                           s.Color(*TARGET_RGBA))]))
     return s.SceneUpdate([], entities)
-
-
-def _time(stamp: float) -> s.Time:
-    sec = int(stamp)
-    return s.Time(sec, min(999_999_999, int((stamp - sec) * 1e9)))
 
 
 def _vector(mm) -> s.Vector3:

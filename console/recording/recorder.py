@@ -106,9 +106,7 @@ def json_schema(kind: type) -> dict:
 
 
 def compressed_image(frame: p.CameraFrame) -> CompressedImage:
-    sec = int(frame.stamp)
-    return CompressedImage(Time(sec, min(999_999_999, int((frame.stamp - sec) * 1e9))),
-                           CAMERA_FRAME_ID, frame.jpeg, "jpeg")
+    return CompressedImage(Time.of(frame.stamp), CAMERA_FRAME_ID, frame.jpeg, "jpeg")
 
 
 def camera_frame(image: CompressedImage, seq: int) -> p.CameraFrame:

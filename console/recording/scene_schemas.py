@@ -11,6 +11,12 @@ class Time(msgspec.Struct):
     sec: int
     nsec: int
 
+    @classmethod
+    def of(cls, stamp: float) -> Time:
+        """UNIX seconds as Foxglove's time."""
+        sec = int(stamp)
+        return cls(sec, min(999_999_999, int((stamp - sec) * 1e9)))
+
 
 class Vector3(msgspec.Struct):
     x: float

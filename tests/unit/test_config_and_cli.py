@@ -89,7 +89,6 @@ def test_cli_conformance_needs_an_endpoint_and_whole_trials(capsys):
     assert "'0' is not a whole number of at least 1" in err and "unknown group 'wachdog'" in err
 
 
-@pytest.mark.skipif(sys.platform != "linux", reason="the XDG folders are Linux's; Windows and macOS come from platformdirs alike")
 def test_the_per_user_folders_follow_the_platform_and_the_overrides(monkeypatch, tmp_path):
     from console import logs
 
@@ -97,9 +96,20 @@ def test_the_per_user_folders_follow_the_platform_and_the_overrides(monkeypatch,
         monkeypatch.delenv(name, raising=False)
     for name in ("XDG_STATE_HOME", "XDG_DATA_HOME", "XDG_CONFIG_HOME"):
         monkeypatch.setenv(name, str(tmp_path / name))
-    assert logs.user_log_dir() == tmp_path / "XDG_STATE_HOME" / "bronchoconsole" / "log"
-    assert logs.user_recordings_dir() == tmp_path / "XDG_DATA_HOME" / "bronchoconsole" / "recordings"
-    assert logs.user_config_dir() == tmp_path / "XDG_CONFIG_HOME" / "bronchoconsole"
+    # the documented places: the last parts of each path, per platform
+    documented = {
+        "win32": (("BronchoConsole", "Logs"), ("BronchoConsole", "Recordings"), ("Roaming", "BronchoConsole")),
+        "darwin": (("Logs", "BronchoConsole"), ("Application Support", "BronchoConsole", "Recordings"),
+                   ("Application Support", "BronchoConsole")),
+    }.get(sys.platform)
+    folders = (logs.user_log_dir(), logs.user_recordings_dir(), logs.user_config_dir())
+    if documented is None:  # Linux and the other XDG systems: under the XDG folders set above
+        assert folders == (tmp_path / "XDG_STATE_HOME" / "bronchoconsole" / "log",
+                           tmp_path / "XDG_DATA_HOME" / "bronchoconsole" / "recordings",
+                           tmp_path / "XDG_CONFIG_HOME" / "bronchoconsole")
+    else:
+        for folder, tail in zip(folders, documented):
+            assert folder.parts[-len(tail):] == tail, folder
     monkeypatch.setenv("BRONCHOCONSOLE_DATA_DIR", str(tmp_path / "mine"))
     assert logs.user_recordings_dir() == tmp_path / "mine" / "recordings"
     assert logs.new_recording_path(0).parent == tmp_path / "mine" / "recordings"

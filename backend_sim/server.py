@@ -269,8 +269,10 @@ class SimServer:
                         loop_p99_us = float(np.percentile(periods[: min(n_periods, len(periods))], 99)) * 1e6
                     status_seq += 1
                     status_pub.put(p.encode(c.status(status_seq, time.time(), loop_p99_us)))
-                    if status_due:
-                        next_status = max(next_status + status_period, now)
+                    if status_due:  # a fixed rate: a period missed while held up is sent late, not skipped
+                        next_status += status_period
+                        if now - next_status > resync_s:
+                            next_status = now
                 delay = next_tick - time.monotonic()
                 if delay > 0:
                     self._wake.wait(delay)

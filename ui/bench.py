@@ -797,38 +797,58 @@ def _poll_until(model, cond, timeout_s: float) -> float | None:
 
 
 def safety_delays(trials: int = 5) -> dict:
-    """How soon the robot stops for a frozen console (the GUI thread stops polling: the keeper falls
-    silent after gui_stall_ms, the slave's watchdog trips), and how soon a console sees a killed robot
-    as disconnected and a restarted one again, each over `trials`, against the real simulator."""
+    """How soon the robot stops for a frozen console (the GUI thread stops polling with a rotation jog
+    held: the jog expires and the axis stops; the keeper falls silent after gui_stall_ms and the
+    slave's watchdog latches a protective stop), and how soon a console sees a killed robot as
+    disconnected and a restarted one again, each over `trials`, against the real simulator."""
     from console import commands as c
     from console.config import ConsoleConfig
     from console.wire.link import ZenohLink
     from console.model import ConsoleModel
 
-    frozen, lost, back = [], [], []
+    frozen, still, lost, back = [], [], [], []
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     sim = start_simulator(endpoint, "safety", log_level="ERROR")
     watcher = zenoh.open(session_config(connect=[endpoint]))
-    stops: list[float] = []
-    sub = watcher.declare_subscriber(p.Keys("safety").status, lambda smp: stops.append(time.monotonic())
-                                     if p.decode(p.Status, smp.payload.to_bytes()).state == "PROTECTIVE_STOP" else None)
+    stops: list[float] = []  # when the watcher saw PROTECTIVE_STOP
+    rotation: list[tuple[float, float]] = []  # (when the watcher saw it, the rotation axis's velocity)
+    keys = p.Keys("safety")
+    subs = [watcher.declare_subscriber(keys.status, lambda smp: stops.append(time.monotonic())
+                                       if p.decode(p.Status, smp.payload.to_bytes()).state == "PROTECTIVE_STOP"
+                                       else None),
+            watcher.declare_subscriber(keys.joints, lambda smp: rotation.append(
+                (time.monotonic(), p.decode(p.JointState, smp.payload.to_bytes()).axes[1].velocity)))]
     model = ConsoleModel(ConsoleConfig.load(robot_id="safety", connect=endpoint), ZenohLink(endpoint))
     model.start()
     try:
         _poll_until(model, lambda: model.has_control and model.info is not None, 20)
+        model.submit(c.RequestAction(p.ActionName.ENABLE))
+        _poll_until(model, lambda: model.state == "READY", 5)
+        model.submit(c.RequestAction(p.ActionName.HOME))  # jogs need a homed robot
+        _poll_until(model, lambda: model.status.homed and model.state == "READY", 20)
         for _ in range(trials):
             model.submit(c.RequestAction(p.ActionName.ENABLE))
             _poll_until(model, lambda: model.state == "READY", 5)
-            _poll_until(model, lambda: False, 0.5)
+            model.submit(c.JogPress("rotation", 1))
+            if _poll_until(model, lambda: abs(model.axes["rotation"].velocity) > 1.0, 2) is None:
+                raise RuntimeError(f"the rotation jog did not move the robot ({model.state}: {model.status.reason})")
+            _poll_until(model, lambda: False, 0.3)
             stops.clear()
             model.poll()
             last_poll = time.monotonic()
+            speed = abs(model.axes["rotation"].velocity)
+            rotation.clear()
             deadline = last_poll + 3.0
             while not stops and time.monotonic() < deadline:
-                time.sleep(0.001)  # the GUI thread frozen: no poll
+                time.sleep(0.001)  # the GUI thread frozen, the finger still down: no poll
             if stops:
                 frozen.append(stops[0] - last_poll)
+            standing = next((t for t, v in list(rotation) if abs(v) < 0.01 * speed), None)  # below 1 %
+            if standing is not None:
+                still.append(standing - last_poll)
+            model.submit(c.JogRelease("rotation", 1))
+            _poll_until(model, lambda: model.connected, 5)  # what came during the freeze, taken in
         for _ in range(trials):
             _poll_until(model, lambda: model.connected, 20)
             t0 = time.monotonic()
@@ -843,12 +863,14 @@ def safety_delays(trials: int = 5) -> dict:
             if _poll_until(model, lambda: model.connected, 10) is not None:
                 back.append(time.monotonic() - alive)
     finally:
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         watcher.close()
         model.close()
         stop_simulator(sim)
     watchdog = model.info.watchdog_ms if model.info else None
-    return {"frozen_console_to_protective_stop": {**_stats(frozen), "gui_stall_ms": model.cfg.gui_stall_ms,
+    return {"frozen_console_to_held_axis_below_1_percent": {**_stats(still), "jog_validity_ms": model.cfg.jog_validity_ms},
+            "frozen_console_to_protective_stop": {**_stats(frozen), "gui_stall_ms": model.cfg.gui_stall_ms,
                                                    "slave_watchdog_ms": watchdog},
             "killed_robot_to_shown_disconnected": {**_stats(lost), "telemetry_stale_ms": model.cfg.telemetry_stale_ms},
             "restarted_robot_seen_to_connected": _stats(back)}

@@ -130,7 +130,7 @@ def test_slicer_receives_the_sensors_the_registered_tip_the_registration_target_
 
 def test_a_late_client_gets_the_target_and_plan_and_a_stalled_one_is_dropped_without_holding_others(rig):
     model, server, got, _ = rig
-    poll_until(model, got, lambda: "Plan" in got.by_device, 20, "the plan")
+    poll_until(model, got, lambda: {"Plan", "Camera"} <= set(got.by_device), 20, "the plan and the camera")
     late = Received(pyigtl.OpenIGTLinkClient(port=server.port))
     try:
         # The plan was offered before this client came; it is the newest, so it is sent on connect.

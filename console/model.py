@@ -16,8 +16,10 @@ import dataclasses
 import logging
 import math
 import platform
+import sys
 import threading
 import time
+import traceback
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,6 +117,7 @@ class ConsoleModel:
         self._program_until = 0.0
         self.last_jog: p.Jog | None = None  # the newest jog sent (what a program's command became on the wire)
         self._last_poll = time.monotonic()  # the GUI thread's last poll (the real clock: threads compare it)
+        self._gui_thread = threading.get_ident()  # the thread that polls (set again at each poll)
         self._stalled = False
         self.stalls = 0  # times the GUI thread stalled past gui_stall_ms and the heartbeats stopped
         self._asked_control = False
@@ -207,6 +210,7 @@ class ConsoleModel:
     def poll(self) -> None:
         """Drain what the link delivered; emit `changed`. Call it often (e.g. 60 Hz) on one thread."""
         self._last_poll = time.monotonic()
+        self._gui_thread = threading.get_ident()
         if self.heartbeats is not None:
             self.heartbeats.gui_alive()
         was_connected = self.connected
@@ -676,6 +680,11 @@ class ConsoleModel:
         the robot past its watchdog (100 ms)."""
         return self.heartbeats.intervals_ms(last) if self.heartbeats is not None else []
 
+    def _gui_stack(self) -> str:
+        """Where the GUI thread is now: the last frames of its Python stack (what held it up)."""
+        frame = sys._current_frames().get(self._gui_thread)
+        return "".join(traceback.format_stack(frame, limit=8)) if frame is not None else "(no Python frame)"
+
     def _tick_loop(self) -> None:
         """Refresh held jogs at heartbeat_hz; say when the GUI thread stalls and the heartbeats stop."""
         period = 1.0 / self.cfg.heartbeat_hz
@@ -689,9 +698,10 @@ class ConsoleModel:
                 self._stalled = stalled
                 self.stalls += stalled
                 if self.slave_alive:  # else there were no heartbeats to stop (e.g. the window is being built)
-                    (log.warning if stalled else log.info)("GUI thread %s: heartbeats %s",
-                                                           "stalled" if stalled else "responsive",
-                                                           "stopped" if stalled else "resumed")
+                    if stalled:
+                        log.warning("GUI thread stalled: heartbeats stopped; it is in:\n%s", self._gui_stack())
+                    else:
+                        log.info("GUI thread responsive: heartbeats resumed")
             with self._lock:
                 holding = bool(self._held)
             if holding:

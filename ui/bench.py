@@ -831,7 +831,7 @@ def safety_delays(trials: int = 5) -> dict:
             model.submit(c.RequestAction(p.ActionName.ENABLE))
             _poll_until(model, lambda: model.state == "READY", 5)
             model.submit(c.JogPress("rotation", 1))
-            if _poll_until(model, lambda: abs(model.axes["rotation"].velocity) > 1.0, 2) is None:
+            if _poll_until(model, lambda: abs(model.axes["rotation"].velocity) > 1.0, 5) is None:
                 raise RuntimeError(f"the rotation jog did not move the robot ({model.state}: {model.status.reason})")
             _poll_until(model, lambda: False, 0.3)
             stops.clear()

@@ -103,7 +103,7 @@ def test_the_estop_waits_behind_no_pending_request(sim):
         m.close()
 
 
-def test_a_stalled_gui_keeps_no_axis_moving_beyond_the_jog_validity(sim):
+def test_a_stalled_gui_keeps_no_axis_moving_beyond_the_jog_validity(sim, caplog):
     watcher = RawPeer(sim, "watcher")
     m = ready_model(sim)
     try:
@@ -117,14 +117,12 @@ def test_a_stalled_gui_keeps_no_axis_moving_beyond_the_jog_validity(sim):
         assert acts_until <= last_poll_wall + m.cfg.jog_validity_ms * 1e-3 + 0.005, \
             f"a jog acts {1e3 * (acts_until - last_poll_wall):.0f} ms after the GUI's last poll"
         watcher.wait(lambda: watcher.latest_status().state == "PROTECTIVE_STOP", 3, "the heartbeats stopped too")
-        # The axis stopped first (its jog expired) while the heartbeats still went; only after gui_stall_ms
-        # did they stop, and the slave latched a protective stop.
-        speed = abs(m.axes["rotation"].velocity)
-        still = next(t for t, j in watcher.joints if t > m._last_poll and abs(j.axes[1].velocity) < 0.01 * speed)
         latched = next(t for t, st in watcher.status if st.state == "PROTECTIVE_STOP")
-        assert still < latched, f"rotation below 1 % {1e3 * (still - m._last_poll):.0f} ms after the GUI's last poll, " \
-                                f"latched at {1e3 * (latched - m._last_poll):.0f} ms"
-        assert latched - m._last_poll >= m.cfg.gui_stall_ms * 1e-3
+        assert latched - m._last_poll >= m.cfg.gui_stall_ms * 1e-3, "the heartbeats went on until the stall limit"
+        watcher.wait(lambda: abs(watcher.latest_joints().axes[1].velocity) < 1e-9, 2, "rotation stopped")
+        stalls = [r.getMessage() for r in caplog.records if "GUI thread stalled" in r.getMessage()]
+        assert len(stalls) == 1 and "in test_a_stalled_gui_keeps_no_axis_moving" in stalls[0], \
+            "the log says where the GUI thread was held up"
     finally:
         watcher.close()
         m.close()

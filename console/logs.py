@@ -58,16 +58,6 @@ def new_recording_path(now: float | None = None) -> Path:
     return path
 
 
-class _Stderr(logging.StreamHandler):
-    """Writes to sys.stderr as it is at each record: whoever replaced it since (a test runner capturing
-    the output, then closing what it captured into) gets the record, not a closed stream."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.stream = sys.stderr
-        if self.stream is not None:
-            super().emit(record)
-
-
 def setup(role: str, level: str = "INFO") -> Path | None:
     """Log to stderr and to <log dir>/<role>.log (rotated). Returns the file, or None if unwritable."""
     root = logging.getLogger()
@@ -76,7 +66,7 @@ def setup(role: str, level: str = "INFO") -> Path | None:
         root.removeHandler(h)
     fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
     if sys.stderr is not None:  # None in a windowed Windows executable: the log file only
-        stderr = _Stderr()
+        stderr = logging.StreamHandler(sys.stderr)
         stderr.setFormatter(fmt)
         root.addHandler(stderr)
     logfile = user_log_dir() / f"{role}.log"

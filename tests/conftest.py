@@ -13,6 +13,7 @@ os.environ.setdefault("BRONCHOCONSOLE_DATA_DIR", os.path.join(_tmp, "data"))
 
 import gc  # noqa: E402
 import itertools  # noqa: E402
+import logging  # noqa: E402
 
 import pytest  # noqa: E402
 from hypothesis import settings  # noqa: E402
@@ -52,6 +53,20 @@ def _normal_priority():
             lower_priority(-os.getpriority(os.PRIO_PROCESS, 0))  # to nice 0
         except OSError:  # a thread that ended meanwhile
             pass
+
+
+@pytest.fixture(autouse=True)
+def _root_logging():
+    """A test that runs the command line in this process gets its logging set-up (a stderr handler on
+    pytest's capture of that test): removed afterwards, so later tests' threads do not log into it."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for handler in list(root.handlers):
+        if handler not in handlers:
+            root.removeHandler(handler)
+            handler.close()
+    root.setLevel(level)
 
 
 @pytest.fixture

@@ -5,7 +5,7 @@ Model and choices:
 - The tracker's frame is the field generator's. The airway frame (console.nav.airway) sits in it by a
   rigid transform p_tracker = R p_airway + T that the console does not know: given in `[em]`
   (rotation_deg, translation) or drawn from `seed` (any rotation; the chest near the volume's centre).
-- The tip sensor's pose is the tip model's (backend_sim.lumen through server._tip_handler): position,
+- The tip sensor's pose is the tip model's (backend_sim.lumen through instruments.tip_handler): position,
   tangent and up in the airway frame, the newest answer (50 Hz), so a sample is at most ~20 ms
   behind the drive. Its frame: z along the tangent, y toward up. The reference sensor's frame is the
   airway frame's orientation at `reference_position`.

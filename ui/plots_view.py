@@ -9,6 +9,7 @@ drag, or a two-finger pinch; all plots share the time axis; Reset zoom returns t
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pyqtgraph as pg
@@ -22,6 +23,9 @@ BACKGROUND = "#161b22"  # the panels' colour in resources/dark.qss
 COLORS = {"commanded": "#e3b341", "measured": "#58a6ff", "error": "#d2a8ff", "axis": "#8b98a9", "grid": 0.12}
 AXIS_LABELS = {"axial": "Advance", "rotation": "Rotation", "bend": "Bend", "forceps": "Forceps", "jaw": "Jaw"}
 _FONT_PX = 13
+# At most this share of the GUI thread goes to redrawing the plots, however slow a busy machine makes a
+# frame: that thread's polls keep the console's heartbeats going.
+MAX_SHARE = 0.5
 
 
 class _PinchView(pg.GraphicsLayoutWidget):
@@ -32,6 +36,13 @@ class _PinchView(pg.GraphicsLayoutWidget):
         self.setBackground(BACKGROUND)
         self.viewport().setAttribute(QtCore.Qt.WA_AcceptTouchEvents)
         self.viewport().grabGesture(QtCore.Qt.PinchGesture)
+
+    paint_s = 0.0  # how long the last paint took
+
+    def paintEvent(self, e) -> None:
+        t0 = time.perf_counter()
+        super().paintEvent(e)
+        self.paint_s = time.perf_counter() - t0
 
     def viewportEvent(self, e: QtCore.QEvent) -> bool:
         if e.type() == QtCore.QEvent.Gesture:
@@ -58,6 +69,7 @@ class PlotsView(QtWidgets.QFrame):
         self.seconds = seconds
         self.paused = False
         self.redraws = 0  # frames whose curves were set from the history
+        self._next_redraw = 0.0  # perf_counter: not before (the last frame's cost / MAX_SHARE after it began)
         self.shown_axes: tuple[str, ...] = AXES
         self._units: dict[str, str] = {}
 
@@ -209,10 +221,13 @@ class PlotsView(QtWidgets.QFrame):
         super().hideEvent(e)
 
     def redraw(self) -> None:
-        """One frame from the model's history (the timer calls it); nothing while paused."""
-        if self.paused:
+        """One frame from the model's history (the timer calls it); nothing while paused, nor while the
+        last frame's setting and painting, over MAX_SHARE, has not yet passed."""
+        start = time.perf_counter()
+        if self.paused or start < self._next_redraw:
             return
         self._draw()
+        self._next_redraw = start + (time.perf_counter() - start + self.graphics.paint_s) / MAX_SHARE
 
     def _draw(self) -> None:
         for axis, info in self.model.limits.items():

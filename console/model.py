@@ -24,6 +24,7 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 
 from console import __version__
 from console import commands as c
@@ -84,7 +85,7 @@ class ConsoleModel:
         self.status: p.Status | None = None
         self.tip: p.TipState | None = None  # the slave's rod model: tip pose, contact force, deflection
         self.video = VideoFeed(wall_clock)  # the bronchoscope camera, decoded off the GUI thread
-        self.airway = Airway.load(cfg.navigation["airway"] or None)  # the map's tree and the planner's graph
+        self.airway = Airway.load(cfg.navigation.airway or None)  # the map's tree and the planner's graph
         self.em = EmTrack(clock)  # the EM tracker: newest sample, sensor health, stale watchdog, tip trail
         self._em_health: tuple = ()
         self.registration = Registration(self.airway)  # EM tracker → airway, "none" until the operator makes one
@@ -664,8 +665,8 @@ class ConsoleModel:
             "host": platform.node(),
             "platform": platform.platform(),
             "python": platform.python_version(),
-            "config": dataclasses.asdict(self.cfg),
-            "phantom": {"file": self.cfg.navigation["airway"] or "phantom/default.json", **phantom},
+            "config": msgspec.to_builtins(self.cfg),
+            "phantom": {"file": self.cfg.navigation.airway or "phantom/default.json", **phantom},
             "phantom_seed": str(phantom.get("params", {}).get("seed", "")),
         }
 

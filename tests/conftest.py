@@ -28,6 +28,16 @@ if os.environ.get("CI"):
 _robot_ids = itertools.count()
 
 
+def pytest_collection_modifyitems(items):
+    """Which tests share a worker (`--dist loadgroup`): each module's together (its fixtures build once),
+    and every test of the real window (tests/ui) on one worker, one window at a time as on a tablet. Two
+    windows painting at once beside two simulators, at raised priority on two cores, held a page's first
+    paint past the GUI-stall limit (no tablet runs two consoles)."""
+    for item in items:
+        module = item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group("window" if module.startswith("tests/ui/") else module))
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _frozen_heap():
     """This process stands in for the console's GUI thread (its polls keep the heartbeat going). As the

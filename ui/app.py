@@ -101,8 +101,8 @@ def build_window(model: ConsoleModel, replay=None):
 
 def _show(window, cfg: ConsoleConfig, fullscreen: bool) -> None:
     w = cfg.window
-    window.resize(w["width"], w["height"])
-    if fullscreen or w["fullscreen"]:
+    window.resize(w.width, w.height)
+    if fullscreen or w.fullscreen:
         window.showFullScreen()
     else:
         window.show()

@@ -213,8 +213,7 @@ class PlotsView(QtWidgets.QFrame):
     # -- drawing -------------------------------------------------------------------------------
     def showEvent(self, e) -> None:
         super().showEvent(e)
-        self.redraw()
-        self._timer.start()
+        self._timer.start()  # its first frame in a pass of the event loop of its own, after the page's first paint
 
     def hideEvent(self, e) -> None:
         self._timer.stop()  # no redraws for a page nobody sees

@@ -31,14 +31,29 @@ def test_unknown_key_is_named(tmp_path):
 
 
 def test_wrong_type_and_bad_values_are_named(tmp_path):
-    with pytest.raises(ConfigError, match="'heartbeat_hz' must be float"):
+    with pytest.raises(ConfigError, match="'heartbeat_hz': expected `float`, got `str`"):
         ConsoleConfig.load(write(tmp_path, 'heartbeat_hz = "fast"\n'))
-    with pytest.raises(ConfigError, match="jog_validity_ms"):
+    with pytest.raises(ConfigError, match=r"'jog_validity_ms': expected `float` <= 150.0"):
         ConsoleConfig.load(write(tmp_path, "jog_validity_ms = 400\n"))
-    with pytest.raises(ConfigError, match="axes.jaw: min"):
+    with pytest.raises(ConfigError, match=r"'axes.jaw.min': 20.0 must be below max 15.0"):
         SimConfig.load(write(tmp_path, "[axes.jaw]\nmin = 20.0\n"))
-    with pytest.raises(ConfigError, match="not of the form"):
+    with pytest.raises(ConfigError, match="'connect': endpoint 'localhost:7447' is not of the form"):
         ConsoleConfig.load(write(tmp_path, 'connect = "localhost:7447"\n'))
+    with pytest.raises(ConfigError, match=r"'speed_presets.fast': must be in \(0, 1\], got 2.0"):
+        ConsoleConfig.load(write(tmp_path, "[speed_presets]\nfast = 2.0\n"))
+    with pytest.raises(ConfigError, match="'rod.steps': expected `int`, got `float`"):
+        SimConfig.load(write(tmp_path, "[rod]\nsteps = 2.5\n"))
+    with pytest.raises(ConfigError, match="'rod': expected a table, got `int`"):
+        SimConfig.load(write(tmp_path, "rod = 3\n"))
+    with pytest.raises(ConfigError, match=r"'rod.gravity': expected a list of length >= 3"):
+        SimConfig.load(write(tmp_path, "[rod]\ngravity = [0.0, 1.0]\n"))
+    with pytest.raises(ConfigError, match="'axes' must have one table for each of axial"):
+        SimConfig.load(write(tmp_path, "[axes.extra]\nunit = 'mm'\n"))
+
+
+def test_a_new_speed_preset_is_a_config_key_of_its_own(tmp_path):
+    cfg = ConsoleConfig.load(write(tmp_path, "[speed_presets]\nturbo = 0.9\n"))
+    assert cfg.speed_presets == {"fine": 0.1, "normal": 0.35, "fast": 1.0, "turbo": 0.9}
 
 
 def test_cli_typo_prints_usage(capsys):
@@ -59,7 +74,7 @@ def test_cli_bad_config_value_is_one_line(tmp_path, capsys):
     f = write(tmp_path, "[axes.axial]\nmax_speed = -1.0\n")
     assert main(["sim", "--config", str(f)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == "bronchoconsole: config error: axes.axial.max_speed must be > 0"
+    assert err[-1] == "bronchoconsole: config error: config key 'axes.axial.max_speed': expected `float` > 0.0"
 
 
 def test_a_robot_file_describes_another_robot_and_only_that(tmp_path):

@@ -1,8 +1,8 @@
 """The EM tracker: its wire messages, the simulator's sensor model, and the console's EmTrack."""
 
-import dataclasses
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -17,7 +17,7 @@ NAN3, NAN4 = [math.nan] * 3, [math.nan] * 4
 
 
 def em_cfg(**kw):
-    return dataclasses.replace(SimConfig.load().em, **kw)
+    return msgspec.structs.replace(SimConfig.load().em, **kw)
 
 
 def sensor(name="tip", state="ok", position=(1.0, 2.0, 3.0), orientation=(1.0, 0.0, 0.0, 0.0)):
@@ -127,13 +127,13 @@ def test_out_of_volume_and_missing_sensors_report_nan():
 
 
 @pytest.mark.parametrize("text, fragment", [
-    ("[em]\nrate_hz = 0.0\n", "em.rate_hz must be > 0"),
-    ("[em]\nposition_noise_mm = -1.0\n", "em.position_noise_mm must be >= 0"),
-    ("[em]\nrotation_deg = [1.0, 2.0]\n", "em.rotation_deg must be 3 numbers or []"),
-    ("[em]\nvolume_max = [250.0, 250.0, 10.0]\n", "must be below em.volume_max"),
+    ("[em]\nrate_hz = 0.0\n", "'em.rate_hz': expected `float` > 0.0"),
+    ("[em]\nposition_noise_mm = -1.0\n", "'em.position_noise_mm': expected `float` >= 0.0"),
+    ("[em]\nrotation_deg = [1.0, 2.0]\n", "'em.rotation_deg': must be 3 numbers or []"),
+    ("[em]\nvolume_max = [250.0, 250.0, 10.0]\n", "must be below volume_max [250.0, 250.0, 10.0]"),
     ("[em]\nmissing = [\"reference\"]\n", "no sensor 'reference'"),
     ("[em]\nseeds = 3\n", "unknown config key 'em.seeds'"),
-    ("[em]\ntruth = 1\n", "'em.truth' must be bool"),
+    ("[em]\ntruth = 1\n", "'em.truth': expected `bool`, got `int`"),
 ])
 def test_bad_em_config_names_the_key(tmp_path, text, fragment):
     f = tmp_path / "sim.toml"

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Annotated, Any, Iterable
 
+import msgspec
 import numpy as np
 
 import resources
@@ -349,109 +351,114 @@ class Airway:
         return t, foot, np.sqrt(np.einsum("ij,ij->i", p - foot, p - foot))
 
 
-# -- the file format, validated field by field ---------------------------------------------------
+# -- the file format: its types in msgspec Structs, its structure checked field by field ---------
+
+_Point = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]  # [x, y, z]
+
+
+class _BranchRecord(msgspec.Struct):
+    id: int
+    name: str
+    kind: str
+    generation: int
+    lobe: str | None
+    parent: int | None
+    children: list[int]
+    points: list[_Point]
+    radii: list[float]
+
+
+class _NoduleRecord(msgspec.Struct):
+    center: _Point
+    radius: float
+    branch: int
+
+
+class _AirwayRecord(msgspec.Struct):
+    format: str
+    version: int
+    frame: dict
+    generator: dict
+    branches: list[_BranchRecord]
+    nodule: _NoduleRecord
+
 
 def _parse(data: Any, source: str) -> Airway:
     def fail(field: str, problem: str):
         raise AirwayFileError(f"{source}: {field}: {problem}")
 
-    def need(obj: dict, key: str, where: str, kind, optional: bool = False):
-        field = f"{where}.{key}" if where else key
-        if key not in obj:
-            fail(field, "missing")
-        value = obj[key]
-        if value is None and optional:
-            return None
-        if kind is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        elif kind is int:
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, kind)
-        if not ok:
-            what = {float: "a number", int: "an integer", str: "a string", dict: "an object", list: "a list"}[kind]
-            fail(field, f"expected {what}{' or null' if optional else ''}, got {value!r:.60}")
-        return value
-
-    def vectors(value: Any, field: str, dims: int | None) -> np.ndarray:
-        rows = value if dims else [value]
-        if not isinstance(rows, list) or not all(
-            isinstance(r, list) and len(r) == 3 and all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)
-            for r in rows
-        ):
-            fail(field, "expected " + ("a list of [x, y, z] numbers" if dims else "[x, y, z] numbers"))
-        arr = np.array(rows, dtype=float)
-        return arr if dims else arr[0]
-
     if not isinstance(data, dict):
         fail("(top level)", "expected an object")
     if data.get("format") != FORMAT:
         fail("format", f"expected {FORMAT!r}, got {data.get('format')!r:.60}")
-    if need(data, "version", "", int) != VERSION:
-        fail("version", f"unsupported version {data['version']} (this build reads {VERSION})")
-    if need(data, "frame", "", dict) != FRAME:
-        fail("frame", f"expected {FRAME}, got {data['frame']}")
-    generator = need(data, "generator", "", dict)
-    raw = need(data, "branches", "", list)
-    if not raw:
+    try:
+        record = msgspec.convert(data, _AirwayRecord)
+    except msgspec.ValidationError as exc:
+        problem, _, at = str(exc).partition(" - at `$")
+        field = at.rstrip("`").lstrip(".")
+        missing = re.fullmatch(r"Object missing required field `(.+)`", problem)
+        if missing:
+            fail(".".join(part for part in (field, missing[1]) if part), "missing")
+        fail(field or "(top level)", problem[0].lower() + problem[1:])
+    if record.version != VERSION:
+        fail("version", f"unsupported version {record.version} (this build reads {VERSION})")
+    if record.frame != FRAME:
+        fail("frame", f"expected {FRAME}, got {record.frame}")
+    if not record.branches:
         fail("branches", "empty")
 
+    def finite(values, field: str) -> np.ndarray:
+        arr = np.array(values, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            fail(field, "expected finite numbers")
+        return arr
+
+    raw = record.branches
     branches: list[Branch] = []
     names: set[str] = set()
     for i, rb in enumerate(raw):
         w = f"branches[{i}]"
-        if not isinstance(rb, dict):
-            fail(w, "expected an object")
-        if need(rb, "id", w, int) != i:
+        if rb.id != i:
             fail(f"{w}.id", f"expected {i} (ids are the list positions)")
-        name = need(rb, "name", w, str)
-        if not name or name in names:
-            fail(f"{w}.name", f"{name!r} is empty or not unique")
-        names.add(name)
-        kind = need(rb, "kind", w, str)
-        if kind not in KINDS:
-            fail(f"{w}.kind", f"{kind!r} is not one of {', '.join(KINDS)}")
-        generation = need(rb, "generation", w, int)
-        lobe = need(rb, "lobe", w, str, optional=True)
-        if lobe is not None and lobe not in LOBES:
-            fail(f"{w}.lobe", f"{lobe!r} is not one of {', '.join(LOBES)} or null")
-        parent = need(rb, "parent", w, int, optional=True)
+        if not rb.name or rb.name in names:
+            fail(f"{w}.name", f"{rb.name!r} is empty or not unique")
+        names.add(rb.name)
+        if rb.kind not in KINDS:
+            fail(f"{w}.kind", f"{rb.kind!r} is not one of {', '.join(KINDS)}")
+        if rb.lobe is not None and rb.lobe not in LOBES:
+            fail(f"{w}.lobe", f"{rb.lobe!r} is not one of {', '.join(LOBES)} or null")
+        parent = rb.parent
         if (parent is None) != (i == 0):
             fail(f"{w}.parent", "only the first branch (the trachea) has no parent")
         if parent is not None and not 0 <= parent < i:
             fail(f"{w}.parent", f"{parent} must be the id of an earlier branch")
-        children = need(rb, "children", w, list)
-        if not all(isinstance(c, int) and not isinstance(c, bool) and i < c < len(raw) for c in children):
-            fail(f"{w}.children", f"expected ids of later branches, got {children!r:.60}")
-        points = vectors(need(rb, "points", w, list), f"{w}.points", 2)
+        if not all(i < c < len(raw) for c in rb.children):
+            fail(f"{w}.children", f"expected ids of later branches, got {rb.children!r:.60}")
+        points = finite(rb.points, f"{w}.points").reshape(-1, 3)
         if len(points) < 2 or np.any(np.linalg.norm(np.diff(points, axis=0), axis=1) <= 0):
             fail(f"{w}.points", "needs at least 2 points, no two consecutive ones equal")
-        radii = need(rb, "radii", w, list)
-        if len(radii) != len(points) or not all(
-                isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) and r > 0 for r in radii):
+        radii = finite(rb.radii, f"{w}.radii")
+        if len(radii) != len(points) or np.any(radii <= 0):
             fail(f"{w}.radii", f"expected {len(points)} positive numbers (one per point)")
         if parent is not None:
             up = branches[parent]
-            if i not in raw[parent].get("children", []):
+            if i not in raw[parent].children:
                 fail(f"{w}.parent", f"branch {parent} does not list {i} among its children")
-            if not up.generation <= generation <= up.generation + 1:
-                fail(f"{w}.generation", f"{generation} must be the parent's ({up.generation}) or one more")
+            if not up.generation <= rb.generation <= up.generation + 1:
+                fail(f"{w}.generation", f"{rb.generation} must be the parent's ({up.generation}) or one more")
             if np.linalg.norm(points[0] - up.points[-1]) > 1e-6:
                 fail(f"{w}.points", f"must start where branch {parent} ends, {up.points[-1].tolist()}")
-        branches.append(Branch(i, name, kind, generation, lobe, parent, tuple(children), points,
-                               np.array(radii, dtype=float)))
+        branches.append(Branch(i, rb.name, rb.kind, rb.generation, rb.lobe, parent, tuple(rb.children), points,
+                               radii))
     for b in branches:
         for c in b.children:
             if branches[c].parent != b.id:
                 fail(f"branches[{b.id}].children", f"{c} has parent {branches[c].parent}, not {b.id}")
 
-    rn = need(data, "nodule", "", dict)
-    center = vectors(need(rn, "center", "nodule", list), "nodule.center", None)
-    radius = need(rn, "radius", "nodule", float)
-    if radius <= 0:
-        fail("nodule.radius", f"must be positive, got {radius}")
-    nb = need(rn, "branch", "nodule", int)
-    if not 0 <= nb < len(branches):
-        fail("nodule.branch", f"{nb} is not a branch id")
-    return Airway(branches, Nodule(center, float(radius), nb), generator)
+    nodule = record.nodule
+    center = finite(nodule.center, "nodule.center")
+    if not nodule.radius > 0:
+        fail("nodule.radius", f"must be positive, got {nodule.radius}")
+    if not 0 <= nodule.branch < len(branches):
+        fail("nodule.branch", f"{nodule.branch} is not a branch id")
+    return Airway(branches, Nodule(center, float(nodule.radius), nodule.branch), record.generator)

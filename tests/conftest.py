@@ -30,9 +30,9 @@ _robot_ids = itertools.count()
 
 def pytest_collection_modifyitems(items):
     """Which tests share a worker (`--dist loadgroup`): each module's together (its fixtures build once),
-    and every test of the real window (tests/ui) on one worker, one window at a time as on a tablet. Two
-    windows painting at once beside two simulators, at raised priority on two cores, held a page's first
-    paint past the GUI-stall limit (no tablet runs two consoles)."""
+    and every test of the real window (tests/ui) on one worker: one window at a time, as on a tablet.
+    Two consoles painting at once, each beside its simulator at raised priority on two cores, is a
+    load no tablet carries."""
     for item in items:
         module = item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group("window" if module.startswith("tests/ui/") else module))

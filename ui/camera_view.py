@@ -134,10 +134,8 @@ class CameraView(QtWidgets.QWidget):
             out = f"   +{delivered - channel:.1f} mm beyond the tip"
         line = f"forceps {delivered:.0f} mm{out}   jaw {jaw:.1f} mm"
         room = self.width() - 38 - (box.left() + 8)  # up to the force bar
-        if out and QtGui.QFontMetricsF(QtGui.QFont(_FONT, 13)).horizontalAdvance(line) > room:
-            self._text(qp, box.left() + 8, box.bottom() - 54, f"forceps {delivered:.0f} mm   jaw {jaw:.1f} mm",
-                       "#f0f4f8", 13)
-            line = out.strip()  # where the forceps are: a line of its own below
+        if channel is not None and QtGui.QFontMetricsF(QtGui.QFont(_FONT, 13)).horizontalAdvance(line) > room:
+            line = line.replace(f" (exits at {channel:.0f} mm)", "")  # the short form where it would not fit
         self._text(qp, box.left() + 8, box.bottom() - 30, line, "#f0f4f8", 13)
 
     def _force(self, qp, bar, m: ConsoleModel) -> None:

@@ -135,10 +135,16 @@ class Tour:
         pump(120)  # let the last telemetry reach the screen before the screenshot
         shot = f"{len(self.results) + 1:02d}_{name}.png"
         # Encoded after the tour: PNG encoding holds the GIL for 100-160 ms here, long enough to
-        # starve the heartbeat thread into a protective stop on a busy machine (grab takes ~20 ms).
-        self.shots.append((shot, self.window.grab()))
+        # starve the heartbeat thread into a protective stop on a busy machine. Copied from what was
+        # painted last (3 ms), not painted anew: a window's grab() painted every pane again (14-27 ms
+        # quiet) and, beside 2 CPU burners, once held the GUI thread past the stall limit.
+        screen, window = self.window.screen(), self.window
+        self.shots.append((shot, screen.grabWindow(window.winId())))
         if camera:
-            self.shots.append((shot.replace(".png", "_camera.png"), self.window.camera_view.grab()))
+            cam = window.camera_view
+            at = cam.mapTo(window, QtCore.QPoint(0, 0))
+            self.shots.append((shot.replace(".png", "_camera.png"),
+                               screen.grabWindow(window.winId(), at.x(), at.y(), cam.width(), cam.height())))
         result = StepResult(name, ok, detail, self.positions(), self.model.state, shot, round(time.monotonic() - t0, 3))
         self.results.append(result)
         log.info("tour step %-16s %s  %s", name, "PASS" if ok else "FAIL", detail)

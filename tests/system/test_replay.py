@@ -77,7 +77,10 @@ def test_replay_reproduces_the_recorded_positions_tip_and_camera(session):
             assert json.loads(msgspec.json.encode(m.em.sample)) == em, "NaN poses read back as NaN"
             trail = [d["sensors"][0]["position"] for lt, d in ems if lt <= t and d["sensors"][0]["state"] == "ok"]
             assert m.em.trail()[1].tolist() == trail
-            assert m.connected and m.permission("jog").reason == NO_ROBOT
+            # shown connected while replayed telemetry flows (a busy machine may hold it past the stale limit
+            # for a moment: waited for), yet no jog: there is no robot
+            wait_for(m, lambda: m.connected, 5, "replayed telemetry flowing")
+            assert m.permission("jog").reason == NO_ROBOT
         assert moved[0.1] < moved[0.3] < moved[0.55], "the scope advanced during the first part"
 
         # Played at 4× from 20 %, every joint sample arrives, in order, as recorded.

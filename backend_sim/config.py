@@ -14,11 +14,7 @@ import msgspec
 
 import resources
 from console.wire.protocol import AXES, AxisInfo
-from resources import ConfigError
-
-Positive = Annotated[float, msgspec.Meta(gt=0)]
-NonNegative = Annotated[float, msgspec.Meta(ge=0)]
-Vector = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]  # [x, y, z]
+from resources import ConfigError, ConfigSection, NonNegative, Positive, Vector
 
 # The rules the simulator can break for the conformance command's own tests ("": none, the default).
 BREAKABLE_RULES = ("", "jog_expiry", "estop_latch")
@@ -27,11 +23,7 @@ BREAKABLE_RULES = ("", "jog_expiry", "estop_latch")
 ROBOT_SECTIONS = ("axes", "rod", "camera", "lumen")
 
 
-class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    pass
-
-
-class AxisConfig(_Section):
+class AxisConfig(ConfigSection):
     unit: str
     min: float
     max: float
@@ -58,7 +50,7 @@ class AxisConfig(_Section):
         )
 
 
-class RodConfig(_Section):
+class RodConfig(ConfigSection):
     """The bending section's Cosserat rod (backend_sim.rod), solved live by backend_sim.tip."""
 
     length: Positive  # mm, = l0 of the kinematics
@@ -77,7 +69,7 @@ class RodConfig(_Section):
             raise ValueError(f"force_warning: {self.force_warning} must not exceed force_limit {self.force_limit}")
 
 
-class CameraConfig(_Section):
+class CameraConfig(ConfigSection):
     """The bronchoscope camera (backend_sim.camera), rendered from the tip pose in its own process."""
 
     width: Annotated[int, msgspec.Meta(gt=0)]
@@ -89,7 +81,7 @@ class CameraConfig(_Section):
     source: str  # "": rendered in the phantom; a device index ("0") or a video file: a real source
 
 
-class LumenConfig(_Section):
+class LumenConfig(ConfigSection):
     """The scope in the airway phantom (backend_sim.lumen); off: the section in free space (rod only)."""
 
     enabled: bool
@@ -98,7 +90,7 @@ class LumenConfig(_Section):
     forceps_diameter: NonNegative  # mm
 
 
-class EmConfig(_Section):
+class EmConfig(ConfigSection):
     """The EM tracker (backend_sim.em_tracker): sensors, rate, noise, the hidden airway → tracker transform."""
 
     enabled: bool
@@ -130,7 +122,7 @@ class EmConfig(_Section):
         return ("tip", "reference") if self.reference else ("tip",)
 
 
-class SimConfig(_Section):
+class SimConfig(ConfigSection):
     robot_id: str
     listen: str
     loop_hz: Positive

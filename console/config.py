@@ -14,26 +14,19 @@ import msgspec
 import resources
 from console.wire.protocol import AXES, MAX_JOG_VALIDITY_MS, Keys
 from console.wire.zenoh_config import TlsSettings, check_endpoint
-from resources import ConfigError
+from resources import ConfigError, ConfigSection, Positive
 
 
 _consoles = itertools.count()
 
 
-Positive = Annotated[float, msgspec.Meta(gt=0)]
-
-
-class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    pass
-
-
-class Window(_Section):
+class Window(ConfigSection):
     width: Annotated[int, msgspec.Meta(gt=0)]
     height: Annotated[int, msgspec.Meta(gt=0)]
     fullscreen: bool
 
 
-class NavigationConfig(_Section):
+class NavigationConfig(ConfigSection):
     airway: str  # the patient's airway model (bronchoconsole-airway JSON); "" = the bundled phantom
 
     def __post_init__(self):
@@ -41,7 +34,7 @@ class NavigationConfig(_Section):
             raise ValueError(f"airway: no such file {self.airway!r}")
 
 
-class ConsoleConfig(_Section):
+class ConsoleConfig(ConfigSection):
     robot_id: str
     connect: str
     master_id: Annotated[str, msgspec.Meta(max_length=64)]

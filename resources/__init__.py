@@ -10,7 +10,7 @@ import re
 import tomllib
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import msgspec
 
@@ -49,28 +49,47 @@ def merge(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]
     return merged
 
 
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+Vector = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]  # [x, y, z]
+
+
+class ConfigSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A table of a config file: its keys' types and ranges in its annotations (read by `convert`)."""
+
+
+def _dotted(*parts: str) -> str:
+    return ".".join(part for part in parts if part)
+
+
+def located(exc: msgspec.ValidationError) -> tuple[str, str]:
+    """msgspec's validation error as (the field's dotted path, the problem); a missing field is
+    named itself, with the problem "missing"; a Struct's own check raises "key: problem"."""
+    problem, _, at = str(exc).partition(" - at `$")
+    field = at.rstrip("`").lstrip(".")
+    missing = re.fullmatch(r"Object missing required field `(.+)`", problem)
+    if missing:
+        return _dotted(field, missing[1]), "missing"
+    own = re.fullmatch(r"([\w.]+): (.+)", problem)
+    if own:
+        return _dotted(field, own[1]), own[2]
+    return field, problem[0].lower() + problem[1:]
+
+
 def convert(raw: dict[str, Any], kind: type[T], where: str = "") -> T:
-    """`raw` as `kind`, a msgspec Struct that states each key's type and range (an int is taken where a
-    float is asked for; nothing else is coerced) and whose __post_init__ raises "key: problem" for what
-    relates its keys. Anything else is a ConfigError naming the key."""
+    """`raw` as `kind`, a ConfigSection (an int is taken where a float is asked for; nothing else is
+    coerced) whose __post_init__ raises "key: problem" for what relates its keys. Anything else is a
+    ConfigError naming the key, `where` in front of it."""
     try:
         return msgspec.convert(raw, kind)
     except msgspec.ValidationError as exc:
-        problem, _, at = str(exc).partition(" - at `$")
-        key = ".".join(part for part in (where, at.rstrip("`").lstrip(".")) if part)
-        unknown = re.fullmatch(r"Object contains unknown field `(.+)`", problem)
+        field, problem = located(exc)
+        unknown = re.fullmatch(r"object contains unknown field `(.+)`", problem)
         if unknown:
-            name = ".".join(part for part in (key, unknown[1]) if part)
-            known = ", ".join(_fields_at(kind, key[len(where):].lstrip(".")))
-            raise ConfigError(f"unknown config key {name!r} (known here: {known})") from None
-        missing = re.fullmatch(r"Object missing required field `(.+)`", problem)
-        if missing:
-            raise ConfigError(f"config key {'.'.join(p for p in (key, missing[1]) if p)!r} is missing") from None
-        own = re.fullmatch(r"([\w.]+): (.+)", problem)  # a Struct's own check: "key: problem"
-        if own:
-            key, problem = ".".join(part for part in (key, own[1]) if part), own[2]
+            known = ", ".join(_fields_at(kind, field))
+            raise ConfigError(f"unknown config key {_dotted(where, field, unknown[1])!r} (known here: {known})") from None
         problem = problem.replace("`object`", "a table").replace("`array`", "a list")
-        raise ConfigError(f"config key {key!r}: {problem[0].lower()}{problem[1:]}") from None
+        raise ConfigError(f"config key {_dotted(where, field)!r}: {problem}") from None
 
 
 def _fields_at(kind: type, path: str) -> tuple[str, ...]:

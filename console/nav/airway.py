@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, Iterable
+from typing import Any, Iterable
 
 import msgspec
 import numpy as np
@@ -353,9 +352,6 @@ class Airway:
 
 # -- the file format: its types in msgspec Structs, its structure checked field by field ---------
 
-_Point = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]  # [x, y, z]
-
-
 class _BranchRecord(msgspec.Struct):
     id: int
     name: str
@@ -364,12 +360,12 @@ class _BranchRecord(msgspec.Struct):
     lobe: str | None
     parent: int | None
     children: list[int]
-    points: list[_Point]
+    points: list[resources.Vector]
     radii: list[float]
 
 
 class _NoduleRecord(msgspec.Struct):
-    center: _Point
+    center: resources.Vector
     radius: float
     branch: int
 
@@ -394,12 +390,8 @@ def _parse(data: Any, source: str) -> Airway:
     try:
         record = msgspec.convert(data, _AirwayRecord)
     except msgspec.ValidationError as exc:
-        problem, _, at = str(exc).partition(" - at `$")
-        field = at.rstrip("`").lstrip(".")
-        missing = re.fullmatch(r"Object missing required field `(.+)`", problem)
-        if missing:
-            fail(".".join(part for part in (field, missing[1]) if part), "missing")
-        fail(field or "(top level)", problem[0].lower() + problem[1:])
+        field, problem = resources.located(exc)
+        fail(field or "(top level)", problem)
     if record.version != VERSION:
         fail("version", f"unsupported version {record.version} (this build reads {VERSION})")
     if record.frame != FRAME:

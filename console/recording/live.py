@@ -27,7 +27,6 @@ from console.wire import protocol as p
 log = logging.getLogger(__name__)
 
 
-
 class FoxgloveLive:
     def __init__(self, port: int = FOXGLOVE_PORT, name: str = "BronchoConsole"):
         import foxglove

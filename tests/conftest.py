@@ -30,12 +30,14 @@ _robot_ids = itertools.count()
 
 def pytest_collection_modifyitems(items):
     """Which tests share a worker (`--dist loadgroup`): each module's together (its fixtures build once),
-    and every test of the real window (tests/ui) on one worker: one window at a time, as on a tablet.
-    Two consoles painting at once, each beside its simulator at raised priority on two cores, is a
-    load no tablet carries."""
+    and every test that paints a console on one worker: one window at a time, as on a tablet. That is
+    tests/ui, and tests/packaging, whose frozen self-test runs the headless tour. Two consoles painting
+    at once, each beside its simulator at raised priority on two cores, is a load no tablet carries:
+    once in CI the frozen tour beside the Plots page's first paint held that GUI thread past its stall limit."""
     for item in items:
         module = item.nodeid.split("::")[0]
-        item.add_marker(pytest.mark.xdist_group("window" if module.startswith("tests/ui/") else module))
+        paints = module.startswith(("tests/ui/", "tests/packaging/"))
+        item.add_marker(pytest.mark.xdist_group("window" if paints else module))
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -187,6 +187,9 @@ class MainWindow(QtWidgets.QMainWindow):
         body.addWidget(self._build_jog_pad(), 6)
         root.addLayout(body, 1)
 
+        # Once the window has kept a size for a moment, the hidden Plots page paints itself at it (warm_up).
+        self._warm_plots = QtCore.QTimer(self, singleShot=True, interval=200)
+        self._warm_plots.timeout.connect(lambda: self.plots_view.warm_up(self.left_views.size()))
         self._notice_timer = QtCore.QTimer(self, singleShot=True, interval=5000)
         self._notice_timer.timeout.connect(lambda: self.notice.setText(""))
         # The model may change at every poll; the view redraws on its own timer when it did.
@@ -486,6 +489,10 @@ class MainWindow(QtWidgets.QMainWindow):
         for b in self.jog_buttons.values():
             b.let_go()
         self.model.submit(c.ReleaseAllJogs())
+
+    def resizeEvent(self, e: QtGui.QResizeEvent) -> None:
+        super().resizeEvent(e)
+        self._warm_plots.start()
 
     def closeEvent(self, e: QtGui.QCloseEvent) -> None:
         self.trials_view.stop("the console window closed")

@@ -72,6 +72,7 @@ class PlotsView(QtWidgets.QFrame):
         self._next_redraw = 0.0  # perf_counter: not before (the last frame's cost / MAX_SHARE after it began)
         self.shown_axes: tuple[str, ...] = AXES
         self._units: dict[str, str] = {}
+        self._warmed_at = QtCore.QSize()
 
         box = QtWidgets.QVBoxLayout(self)
         box.setContentsMargins(10, 8, 10, 10)
@@ -211,6 +212,15 @@ class PlotsView(QtWidgets.QFrame):
             plot.enableAutoRange(axis="y")
 
     # -- drawing -------------------------------------------------------------------------------
+    def warm_up(self, size: QtCore.QSize) -> None:
+        """Paint the hidden page once at `size`, the size it will open at. Its first paint at a size lays out
+        the plots and caches their axes; done here, the first open costs the GUI thread what later ones do."""
+        if self.isVisible() or size == self._warmed_at:
+            return
+        self._warmed_at = size
+        self.resize(size)
+        self.grab()
+
     def showEvent(self, e) -> None:
         super().showEvent(e)
         self._timer.start()  # its first frame in a pass of the event loop of its own, after the page's first paint

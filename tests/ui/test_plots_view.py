@@ -33,6 +33,8 @@ def test_curves_follow_the_real_telemetry_and_redraw_at_most_30_times_a_second(w
     ready(m)
     pump(300)
     assert view.redraws == 0, "a hidden page is not redrawn"
+    # ... but it was painted once at the size it opens at (warm_up), so its first open costs no more than later ones
+    assert view.size() == window.left_views.size() and not view.isVisible()
     view = open_plots(window)
     start = m.axes["axial"].measured
     m.submit(c.JogPress("axial", 1))

@@ -7,8 +7,10 @@ process of its own, with its own zenoh session, at raised priority where the OS 
 
 It beats only while the GUI thread is alive: every poll of the GUI thread writes the time into
 shared memory (`gui_alive`), and once that is older than `stall_ms` the keeper falls silent, so a
-frozen console still stops the robot. A console that exits or is killed closes the pipe to the
-keeper, and the keeper ends.
+frozen console still stops the robot. Where the OS says (Linux), time the GUI thread was runnable
+but held back from a CPU does not count (a busy machine is not a frozen console), up to
+`STALL_WALL_FACTOR` × `stall_ms` of silence. A console that exits or is killed closes the pipe to
+the keeper, and the keeper ends.
 
 Sequence numbers: the keeper's are odd, the GUI process's even, so both streams stay strictly
 increasing and every echo in the slave's telemetry names one command of this console.
@@ -18,6 +20,8 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -28,8 +32,10 @@ log = logging.getLogger(__name__)
 
 _INTERVALS = 4096  # heartbeat intervals kept (over a minute at 50 Hz)
 _SENT = 256  # send times kept for matching echoes
+# However busy the machine, a GUI thread silent this many times stall_ms stops the heartbeats.
+STALL_WALL_FACTOR = 4.0
 # Slots of the shared state array.
-_GUI_ALIVE, _BEATS, _STALLED, _PRIORITY, _STARTED, _LAST_SEQ = range(6)
+_GUI_ALIVE, _BEATS, _STALLED, _PRIORITY, _STARTED, _LAST_SEQ, _GUI_PID, _GUI_TID = range(8)
 
 
 @dataclass(frozen=True)
@@ -51,13 +57,14 @@ class Heartbeats:
 
     def __init__(self, spec: HeartbeatSpec):
         ctx = multiprocessing.get_context("spawn")  # the same on Linux, Windows and frozen
-        self._state = ctx.RawArray("d", 6)
+        self._state = ctx.RawArray("d", 8)
         self._intervals = ctx.RawArray("d", _INTERVALS)
         self._sent_seq = ctx.RawArray("q", _SENT)
         self._sent_t = ctx.RawArray("d", _SENT)  # time.monotonic() at the send, for echo round trips
         self._sent_wall = ctx.RawArray("d", _SENT)  # the header's `sent`
         self._state[_GUI_ALIVE] = time.monotonic()
         self._state[_LAST_SEQ] = -1
+        self._state[_GUI_PID] = os.getpid()
         self._spec = spec
         self._read_seq = -1
         self._conn, child = ctx.Pipe()
@@ -69,6 +76,7 @@ class Heartbeats:
 
     def gui_alive(self) -> None:
         """The GUI thread is alive now (call it from every poll)."""
+        self._state[_GUI_TID] = threading.get_native_id()
         self._state[_GUI_ALIVE] = time.monotonic()
 
     @property
@@ -129,6 +137,45 @@ class Heartbeats:
             self._proc.join(timeout=1.0)
 
 
+class _GuiSilence:
+    """How long the GUI thread has been silent since its last poll, less the time it was runnable but
+    held back from a CPU (a busy machine, not a frozen console). Looked at on each beat that finds no
+    new poll: time on a CPU counts, and so does time off one while the thread is blocked (asleep, on
+    a lock, stopped); time runnable off a CPU does not. Where /proc does not say (Windows, macOS),
+    every second counts."""
+
+    def __init__(self, pid: int):
+        self._dir = f"/proc/{pid}/task"
+        self._polled_at = None
+        self._at, self._tid = 0.0, 0  # the last beat: when, and the thread that polled
+        self._cpu: float | None = None  # that thread's CPU time at the last look (None: no look yet)
+        self.counted = 0.0
+
+    def _look(self, tid: int) -> tuple[float, bool] | None:
+        """The thread's CPU time so far (s) and whether it is runnable now, or None."""
+        try:
+            with open(f"{self._dir}/{tid}/schedstat", "rb") as f:
+                cpu = int(f.read().split()[0]) * 1e-9
+            with open(f"{self._dir}/{tid}/stat", "rb") as f:
+                runnable = f.read().rpartition(b")")[2].split()[0] == b"R"
+        except (OSError, ValueError, IndexError):
+            return None
+        return cpu, runnable
+
+    def update(self, now: float, polled_at: float, tid: int) -> float:
+        if polled_at != self._polled_at:  # polled since the last beat (as nearly always): nothing to look at
+            self._polled_at, self.counted, self._cpu = polled_at, now - polled_at, None
+        else:
+            look = self._look(tid)
+            if look is None or self._cpu is None or tid != self._tid or not look[1]:
+                self.counted += now - self._at
+            else:
+                self.counted += look[0] - self._cpu
+            self._cpu = None if look is None else look[0]
+        self._at, self._tid = now, tid
+        return self.counted
+
+
 def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t, sent_wall) -> None:
     """The keeper process: heartbeats at spec.hz while the GUI thread is alive, until the pipe closes."""
     state[_PRIORITY] = 1.0 if raise_priority(realtime=True)[0] else 0.0
@@ -145,6 +192,7 @@ def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t, sent_wa
     gc.freeze()  # what exists now is never collected: no collection pause in the loop
     period = 1.0 / spec.hz
     stall_s = spec.stall_ms * 1e-3
+    silence = _GuiSilence(int(state[_GUI_PID]))
     seq, n, last = -1, 0, None
     next_t = time.monotonic()
     try:
@@ -155,7 +203,9 @@ def _keep(spec: HeartbeatSpec, conn, state, intervals, sent_seq, sent_t, sent_wa
             next_t += period
             if now - next_t > 1.0:  # the process was suspended: resynchronise
                 next_t = now
-            stalled = now - state[_GUI_ALIVE] > stall_s
+            alive_at = state[_GUI_ALIVE]
+            stalled = (silence.update(now, alive_at, int(state[_GUI_TID])) > stall_s
+                       or now - alive_at > STALL_WALL_FACTOR * stall_s)
             state[_STALLED] = 1.0 if stalled else 0.0
             if stalled:
                 last = None

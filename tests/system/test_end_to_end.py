@@ -160,6 +160,76 @@ def test_frozen_console_stops_its_heartbeats_and_the_robot(sim):
         m.close()
 
 
+def _busy_gui_thread(m, starved: bool) -> dict:
+    """Poll once from a thread of its own (the GUI thread from then on), then keep it busy without
+    polling: hashing, which leaves the GIL to the link's threads. `starved`: for 0.6 s the thread is
+    runnable but all but never runs (SCHED_IDLE, pinned to CPU 0 beside a burner there: a busy
+    machine, for this thread alone); then it is given back its CPUs and stops. Otherwise it runs until
+    its own CPU time passes twice gui_stall_ms (a console busy in its own work) or, should a busy
+    machine hold it back that long, past the wall limit."""
+    import hashlib
+    import threading
+
+    from console.wire.heartbeat import STALL_WALL_FACTOR
+
+    stall_s = m.cfg.gui_stall_ms * 1e-3
+    block = bytes(16 << 20)  # tens of ms a hash without the GIL: starved, the thread holds no lock
+    spun, pinned, released = {}, threading.Event(), threading.Event()
+
+    def gui():
+        m.poll()
+        t0, cpu0 = time.monotonic(), time.thread_time()
+        if starved:
+            spun["tid"] = threading.get_native_id()
+            os.sched_setaffinity(0, {0})
+            pinned.set()
+        while not (released.is_set() if starved else (time.thread_time() - cpu0 > 2 * stall_s or
+                                                          time.monotonic() - t0 > 1.2 * STALL_WALL_FACTOR * stall_s)):
+            hashlib.sha256(block).digest()
+        spun.update(wall=time.monotonic() - t0, cpu=time.thread_time() - cpu0)
+
+    burner = None
+    if starved:
+        burner = subprocess.Popen([sys.executable, "-c", "import os\nos.sched_setaffinity(0, {0})\n"
+                                   "print(flush=True)\nwhile True: pass"], stdout=subprocess.PIPE)
+        burner.stdout.readline()  # spinning on CPU 0
+    try:
+        thread = threading.Thread(target=gui)
+        thread.start()
+        if starved:
+            pinned.wait(5)
+            time.sleep(0.005)  # into a hash
+            os.sched_setscheduler(spun["tid"], os.SCHED_IDLE, os.sched_param(0))
+            time.sleep(0.6)
+            burner.kill()
+            os.sched_setscheduler(spun["tid"], os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setaffinity(spun["tid"], os.sched_getaffinity(0))
+            released.set()
+        thread.join()
+    finally:
+        if burner is not None:
+            burner.kill()
+            burner.wait()
+    return spun
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or os.geteuid() != 0,
+                    reason="Linux reports a thread's scheduling; giving a thread back its CPUs needs root (as in CI)")
+def test_a_busy_machine_is_not_a_frozen_console(sim):
+    m = ready_model(sim)
+    try:
+        spun = _busy_gui_thread(m, starved=True)
+        assert spun["wall"] > 0.6 and spun["cpu"] < 0.15, f"the thread was not held back: {spun}"
+        run_for(m, 0.5)  # the slave's status after the silence
+        assert m.state == "READY" and m.stalls == 0, (m.state, m.status.reason, m.stalls, spun)
+        # A console busy in its own work for as long is frozen to the robot
+        spun = _busy_gui_thread(m, starved=False)
+        wait_for(m, lambda: m.state == "PROTECTIVE_STOP", 2, f"a protective stop after {spun}")
+        assert "no heartbeat" in m.status.reason and m.stalls == 1
+    finally:
+        m.close()
+
+
 def test_killed_simulator_shows_disconnected_and_reconnects(sim):
     observer = RawPeer(sim, "observer")  # opened first: while it opens nobody polls the console's model
     m = ready_model(sim)

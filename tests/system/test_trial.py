@@ -46,8 +46,9 @@ def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_r
                                                 pytest.approx(error.max(), abs=1e-9))
         assert tr.error_rms == pytest.approx(np.sqrt(np.mean(error**2)), abs=1e-9)
         assert max(run.measured) == pytest.approx(pr.end, abs=0.05), "the whole stroke was travelled"
-        # ... and back, to rest where the jogs put it: a jog sent late on a busy machine moves the end a little
-        assert run.velocity[-1] == 0.0 and abs(error[-1]) < 0.01, "at rest where it was commanded"
+        # ... and back, to rest where the slave's jogs put it (on a busy machine a jog that arrives late
+        # moves the end a little)
+        assert run.velocity[-1] == 0.0 and abs(run.measured[-1] - run.slave_commanded[-1]) < 0.01, "at rest"
         assert run.measured[-1] == pytest.approx(pr.start, abs=0.01 * abs(pr.end - pr.start)), "back at the start"
         assert 0.0 <= run.link_delay_ms < tr.delay_ms
     rotation, axial = (r.tracking for r in trial.runs)

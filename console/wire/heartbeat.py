@@ -140,38 +140,40 @@ class Heartbeats:
 class _GuiSilence:
     """How long the GUI thread has been silent since its last poll, less the time it was runnable but
     held back from a CPU (a busy machine, not a frozen console). Looked at on each beat that finds no
-    new poll: time on a CPU counts, and so does time off one while the thread is blocked (asleep, on
-    a lock, stopped); time runnable off a CPU does not. Where /proc does not say (Windows, macOS),
-    every second counts."""
+    new poll, from Linux's /proc: between two looks that both find it runnable, only its CPU time
+    counts; otherwise all of the time but its waits for a CPU that ended meanwhile (time asleep, on a
+    lock or stopped counts). Where /proc does not say (Windows, macOS), every second counts."""
 
     def __init__(self, pid: int):
         self._dir = f"/proc/{pid}/task"
         self._polled_at = None
         self._at, self._tid = 0.0, 0  # the last beat: when, and the thread that polled
-        self._cpu: float | None = None  # that thread's CPU time at the last look (None: no look yet)
+        self._seen: tuple[float, float, bool] | None = None  # that thread at the last look (None: no look yet)
         self.counted = 0.0
 
-    def _look(self, tid: int) -> tuple[float, bool] | None:
-        """The thread's CPU time so far (s) and whether it is runnable now, or None."""
+    def _look(self, tid: int) -> tuple[float, float, bool] | None:
+        """The thread's CPU time and its ended waits for a CPU so far (s), and whether it is runnable now."""
         try:
             with open(f"{self._dir}/{tid}/schedstat", "rb") as f:
-                cpu = int(f.read().split()[0]) * 1e-9
+                cpu, wait = (int(x) * 1e-9 for x in f.read().split()[:2])
             with open(f"{self._dir}/{tid}/stat", "rb") as f:
                 runnable = f.read().rpartition(b")")[2].split()[0] == b"R"
         except (OSError, ValueError, IndexError):
             return None
-        return cpu, runnable
+        return cpu, wait, runnable
 
     def update(self, now: float, polled_at: float, tid: int) -> float:
         if polled_at != self._polled_at:  # polled since the last beat (as nearly always): nothing to look at
-            self._polled_at, self.counted, self._cpu = polled_at, now - polled_at, None
+            self._polled_at, self.counted, self._seen = polled_at, now - polled_at, None
         else:
-            look = self._look(tid)
-            if look is None or self._cpu is None or tid != self._tid or not look[1]:
-                self.counted += now - self._at
+            look, seen, dt = self._look(tid), self._seen, now - self._at
+            if look is None or seen is None or tid != self._tid:
+                self.counted += dt
+            elif look[2] and seen[2]:  # runnable throughout: running, or waiting for a CPU
+                self.counted += look[0] - seen[0]
             else:
-                self.counted += look[0] - self._cpu
-            self._cpu = None if look is None else look[0]
+                self.counted += min(dt, max(look[0] - seen[0], dt - (look[1] - seen[1])))
+            self._seen = look
         self._at, self._tid = now, tid
         return self.counted
 

@@ -193,23 +193,23 @@ def _busy_gui_thread(m, starved: bool) -> dict:
         burner = subprocess.Popen([sys.executable, "-c", "import os\nos.sched_setaffinity(0, {0})\n"
                                    "print(flush=True)\nwhile True: pass"], stdout=subprocess.PIPE)
         burner.stdout.readline()  # spinning on CPU 0
+    thread = threading.Thread(target=gui)
+    thread.start()
     try:
-        thread = threading.Thread(target=gui)
-        thread.start()
         if starved:
-            pinned.wait(5)
+            assert pinned.wait(5)
             time.sleep(0.005)  # into a hash
             os.sched_setscheduler(spun["tid"], os.SCHED_IDLE, os.sched_param(0))
             time.sleep(0.6)
-            burner.kill()
-            os.sched_setscheduler(spun["tid"], os.SCHED_OTHER, os.sched_param(0))
-            os.sched_setaffinity(spun["tid"], os.sched_getaffinity(0))
-            released.set()
-        thread.join()
     finally:
-        if burner is not None:
+        if starved:
             burner.kill()
             burner.wait()
+            if "tid" in spun:
+                os.sched_setscheduler(spun["tid"], os.SCHED_OTHER, os.sched_param(0))
+                os.sched_setaffinity(spun["tid"], os.sched_getaffinity(0))
+            released.set()
+        thread.join()
     return spun
 
 

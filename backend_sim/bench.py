@@ -42,7 +42,7 @@ def static_solve() -> dict:
         t = time.perf_counter()
         st = solve(params, loads(F), guess=guess)
         warm.append(time.perf_counter() - t)
-        guess = st.boundary
+        guess = st
         if len(warm) % 20 == 1:
             t = time.perf_counter()
             solve(params, loads(F))

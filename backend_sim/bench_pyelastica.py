@@ -78,7 +78,7 @@ def _ours(rod: RodConfig, bend_deg: float) -> dict:
     reference = solve(ref_params, loads)
     ref_s = time.perf_counter() - t0
     below = Loads(tip_force=loads.tip_force + np.array([0.0, 1e-3, 0.0]), gravity=loads.gravity, bend=loads.bend)
-    guess = solve(params, below).boundary
+    guess = solve(params, below)
     live = solve(params, loads)
     return {"reference_tip_mm": reference.tip_position, "reference_cold_s": ref_s,
             "cold_s": _median_s(lambda: solve(params, loads)),

@@ -191,7 +191,7 @@ class ScopeInLumen:
         self.max_force = max_force  # N: a numerical cap, 50x the limit; beyond it the section is left in the wall
         self.track = Track(airway, [0])
         self._free: dict[float, RodState] = {}
-        self._warm: np.ndarray | None = None
+        self._warm: tuple[int, RodState] | None = None  # (contact node, solution)
         self._last_force = 0.0
         self._cache: tuple | None = None
 
@@ -259,14 +259,10 @@ class ScopeInLumen:
     def _loaded_rod(self, beta: float, force: np.ndarray, at: float, k: int) -> RodState:
         """The rod under `force` at arc `at` (node k), warm-started from the last loaded solve when it
         had the same contact node, else from the free shape, with the force change balanced
-        on that shape (2-3 Newton iterations)."""
-        ref, ref_force = self._free_rod(beta), np.zeros(3)
-        if self._warm is not None and self._warm[0] == k:
-            ref, ref_force = self._warm[1], self._warm[2]
-        change = force - ref_force
-        guess = ref.boundary + np.concatenate([change, np.cross(ref.p[k], change)])
+        on that shape (the solver balances the new force on it)."""
+        guess = self._warm[1] if self._warm is not None and self._warm[0] == k else self._free_rod(beta)
         st = solve(self.rod, Loads(bend=beta, point_forces=[(at, force)]), guess=guess)
-        self._warm = (k, st, force)
+        self._warm = (k, st)
         return st
 
     def _section(self, s_base: float, alpha: float, beta: float) -> _Section:

@@ -21,8 +21,9 @@ iteration costs one vectorized integration.
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -82,8 +83,9 @@ class RodState:
     R: np.ndarray  # (N+1, 3, 3) frames
     n: np.ndarray  # (N+1, 3) internal force, N
     m: np.ndarray  # (N+1, 3) internal moment, N·mm
-    iterations: int
+    iterations: int  # Newton steps, over all load increments
     residual: float
+    load_steps: int = 1  # 1: Newton from the guess converged; more: the loads were applied in that many increments
 
     @property
     def tip_position(self) -> np.ndarray:
@@ -93,108 +95,260 @@ class RodState:
     def tip_frame(self) -> np.ndarray:
         return self.R[-1]
 
-    @property
-    def boundary(self) -> np.ndarray:
-        """(n(0), m(0)): the warm start for the next solve."""
-        return np.concatenate([self.n[0], self.m[0]])
-
 
 class NotConverged(RuntimeError):
     pass
 
 
-# hat(w)[..., i, j] = w[..., _HAT_IDX[i, j]] * _HAT_SIGN[i, j]: the cross-product matrix of a batch
-_HAT_IDX = np.array([[0, 2, 1], [2, 0, 0], [1, 0, 0]])
-_HAT_SIGN = np.array([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]])
+# (w @ _HAT).reshape(..., 3, 3) is ŵ, the cross-product matrix of w: one matrix product for a batch
+_HAT = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                 [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=float).reshape(3, 9)
 
 
-class _Rhs:
-    """dY/ds for a batch of packed states Y = [p(3), R(9, row-major), n(3), m(3)], in few numpy calls."""
+def _hat(w: np.ndarray) -> np.ndarray:
+    return (w @ _HAT).reshape(*w.shape[:-1], 3, 3)
+_EYE = np.eye(3)
+_WIDTH = 12  # the integrated state of an interval: R (9, row-major), m (3); n is known, p never feeds back
+_PER = 7  # rows per interval: the state, its frame turned about 3 axes, its moment changed along 3
+
+
+@functools.lru_cache(maxsize=32)
+def _layout(params: RodParams, cuts: tuple, bend: float, bend_from: float, section_stiffness: float,
+            precurvature: tuple) -> tuple:
+    """What a solve's loads do not change (cached across a ramp): nodes, step lengths and, per interval, the
+    compliance and offset rows (v, u); with each interval's row repeated for a batch of `per` rows."""
+    L, N = params.length, params.steps
+    s, h, driven = [0.0], [], []
+    for a, z in zip(cuts[:-1], cuts[1:]):
+        k = max(1, round(N * (z - a) / L))
+        s += [a + (z - a) * (i + 1) / k for i in range(k - 1)] + [z]
+        h += [(z - a) / k] * k
+        driven += [a >= bend_from] * k
+    drive = np.array([-bend / (L - bend_from), 0.0, 0.0])
+    shaft = np.stack([1.0 / params.shear_stiffness, 1.0 / params.bending_stiffness])
+    section = shaft * np.array([[1.0], [1.0 / section_stiffness]])
+    v_star, kappa0 = np.array([0.0, 0.0, 1.0]), np.array(precurvature)
+    driven = np.array(driven)[:, None, None]
+    compliance = np.where(driven, section, shaft)  # (M, 2, 3)
+    offset = np.where(driven, np.stack([v_star, kappa0 + drive]), np.stack([v_star, kappa0]))
+    h = np.array(h)
+    rows = {per: (np.repeat(h, per)[:, None], np.repeat(compliance, per, axis=0), np.repeat(offset, per, axis=0))
+            for per in (1, _PER)}
+    return np.array(s), h, compliance, offset, rows
+
+
+class _Grid:
+    """The nodes s_0 = 0 … s_M = L (one RK4 step per interval), what the loads make known on them, and the
+    RK4 step of a batch of intervals: `per` rows each, row block k starting at node k."""
 
     def __init__(self, params: RodParams, loads: Loads):
-        kappa0 = np.asarray(loads.precurvature, dtype=float)
-        drive = np.array([-loads.bend / (params.length - loads.bend_from), 0.0, 0.0])
-        # (compliance, offset) rows (v, u) for the passive shaft and for the driven section
-        shaft = np.stack([1.0 / params.shear_stiffness, 1.0 / params.bending_stiffness])
-        section = shaft * np.array([[1.0], [1.0 / loads.section_stiffness]])
-        self.parts = {False: (shaft, np.stack([np.array([0.0, 0.0, 1.0]), kappa0])),
-                      True: (section, np.stack([np.array([0.0, 0.0, 1.0]), kappa0 + drive]))}
-        self.compliance, self.offset = self.parts[True]
+        L = params.length
+        self.forces = [(min(max(s_i, 0.0), L), np.asarray(F, dtype=float)) for s_i, F in loads.point_forces]
+        cuts = tuple(sorted({0.0, L, loads.bend_from, *(s_i for s_i, _ in self.forces)}))
+        self.s, self.h, self.compliance, self.offset, self._rows = _layout(
+            params, cuts, float(loads.bend), float(loads.bend_from), float(loads.section_stiffness),
+            tuple(np.asarray(loads.precurvature, dtype=float)))
+        self.L = L
         self.f = params.density * params.area * np.asarray(loads.gravity, dtype=float) * 1e-3  # kg·mm/s² → N
+        self.tip_force = np.asarray(loads.tip_force, dtype=float)
+        self.tip_moment = np.asarray(loads.tip_moment, dtype=float)
+        # n(s⁺) = F_tip + f (L − s) + Σ F_i beyond s: statics alone fixes the internal force (a force at 0 is the clamp's)
+        n_right = self.tip_force + np.outer(L - self.s, self.f)
+        for s_i, F in self.forces:
+            n_right[self.s < s_i] += F
+        self.n_left = np.vstack([n_right[:1], n_right[:-1] - np.outer(self.h, self.f)])  # n(s⁻), n(0) at node 0
+        # n at each interval's stage points 0, h/2, h (in the first row of a [n, m] buffer), and n̂
+        stages = n_right[None, :-1] - np.array([0.0, 0.5, 1.0])[:, None, None] * self.h[None, :, None] * self.f
+        self._stages = {}
+        for per in (1, _PER):
+            n = np.repeat(stages, per, axis=1)
+            nm = np.zeros((*n.shape[:2], 2, 3))
+            nm[:, :, 0] = n
+            self._stages[per] = (nm, _hat(n))
 
-    def select(self, driven: bool) -> None:
-        self.compliance, self.offset = self.parts[driven]
+    def step(self, Z: np.ndarray, per: int):
+        """One RK4 step over each row's interval: the end states (frames drawn toward SO(3)) and Δp."""
+        h, compliance, offset = self._rows[per]
+        nm, n_hat = self._stages[per]
 
-    def __call__(self, Y: np.ndarray) -> np.ndarray:
-        b = Y.shape[0]
-        R = Y[:, 3:12].reshape(b, 3, 3)
-        vu = Y[:, 12:18].reshape(b, 2, 3) @ R  # rows (Rᵀn)ᵀ, (Rᵀm)ᵀ
-        vu *= self.compliance
-        vu += self.offset  # rows v, u in the body frame
-        glob = vu @ R.transpose(0, 2, 1)  # rows (R v)ᵀ = p', (R u)ᵀ = ω
-        hats = np.concatenate([glob[:, 1], Y[:, 12:15]], axis=1).reshape(b, 2, 3)[:, :, _HAT_IDX] * _HAT_SIGN
-        out = np.empty((b, 18))
-        out[:, 0:3] = glob[:, 0]
-        out[:, 3:12] = (hats[:, 0] @ R).reshape(b, 9)  # R' = R û = ω̂ R
-        out[:, 12:15] = -self.f
-        out[:, 15:18] = (hats[:, 1] @ glob[:, 0, :, None])[:, :, 0]  # m' = -p' × n = n × p'
-        return out
+        def derivative(Z, i):  # (R', m') packed like Z, and p'
+            b = Z.shape[0]
+            R = Z[:, :9].reshape(b, 3, 3)
+            nm[i][:, 1] = Z[:, 9:]
+            vu = nm[i] @ R  # rows (Rᵀn)ᵀ, (Rᵀm)ᵀ
+            vu *= compliance
+            vu += offset  # rows v, u in the body frame
+            dp = R @ vu[:, 0, :, None]  # p' = R v
+            out = np.empty((b, _WIDTH))
+            out[:, :9] = (R @ _hat(vu[:, 1])).reshape(b, 9)  # R' = R û
+            out[:, 9:] = (n_hat[i] @ dp)[:, :, 0]  # m' = -p' × n = n × p'
+            return out, dp[:, :, 0]
 
+        k1, q1 = derivative(Z, 0)
+        k2, q2 = derivative(Z + (h / 2) * k1, 1)
+        k3, q3 = derivative(Z + (h / 2) * k2, 1)
+        k4, q4 = derivative(Z + h * k3, 2)
+        end = Z + (h / 6) * (k1 + 2 * (k2 + k3) + k4)
+        end[:, :9] = _toward_rotations(end[:, :9].reshape(-1, 3, 3), 1).reshape(-1, 9)
+        return end, (h / 6) * (q1 + 2 * (q2 + q3) + q4)
 
-def _segments(params: RodParams, loads: Loads):
-    """RK4 steps of ~L/steps, breaking exactly at point loads (where n jumps) and where the driven section
-    starts: [(s0, s1, steps, jump at s0, driven)]."""
-    L, N = params.length, params.steps
-    cuts = sorted({0.0, L, loads.bend_from, *(min(max(s, 0.0), L) for s, _ in loads.point_forces)})
-    out = []
-    for a, z in zip(cuts[:-1], cuts[1:]):
-        jump = sum((np.asarray(F, float) for s, F in loads.point_forces if a > 0 and min(max(s, 0.0), L) == a),
-                   np.zeros(3))
-        out.append((a, z, max(1, round(N * (z - a) / L)), jump, a >= loads.bend_from))
-    tip_jump = sum((np.asarray(F, float) for s, F in loads.point_forces if s >= L), np.zeros(3))
-    return out, tip_jump
+    def moments(self, p: np.ndarray) -> np.ndarray:
+        """m at the nodes that balances the loads beyond each on the centerline p (M+1, 3): exact for a rod
+        in equilibrium with that shape (the gravity integral by the trapezoid rule)."""
+        m = self.tip_moment + (p[-1] - p) @ _hat(self.tip_force)  # x × F = x F̂ for rows x
+        for s_i, F in self.forces:
+            k = int(np.searchsorted(self.s, s_i - 1e-12))
+            m[: k] += (p[k] - p[:k]) @ _hat(F)
+        if self.f.any():
+            seg = 0.5 * (p[1:] + p[:-1]) * self.h[:, None]  # ∫ p over each interval
+            beyond = np.concatenate([np.cumsum(seg[::-1], axis=0)[::-1], np.zeros((1, 3))])  # ∫_s^L p
+            m += (beyond - (self.L - self.s)[:, None] * p) @ _hat(self.f)
+        return m
 
 
 def _toward_rotations(R: np.ndarray, sweeps: int) -> np.ndarray:
     """Newton–Schulz steps R ← R (3I − RᵀR)/2 toward the nearest rotations of a batch of frames: each squares
-    the distance from SO(3); a smooth map, so the shooting's finite-difference Jacobian and RK4's order stay."""
+    the distance from SO(3); a smooth map, so the Jacobian and RK4's order stay. One sweep after each step
+    (RK4 leaves a frame ~1e-5 off SO(3) at 160° of bend) keeps the drift ~1e-10; returned frames get two more."""
     for _ in range(sweeps):
         R = R @ (1.5 * _EYE - 0.5 * R.transpose(0, 2, 1) @ R)
     return R
 
 
-def _onto_rotations(Y: np.ndarray) -> None:
-    """After an RK4 step, which leaves the frames up to ~1e-5 off SO(3) at 160° of bend: one sweep, so the
-    drift cannot build up along the rod (it stays ~1e-10); the returned frames get two more."""
-    Y[:, 3:12] = _toward_rotations(Y[:, 3:12].reshape(-1, 3, 3), 1).reshape(-1, 9)
+def _rotations(w: np.ndarray) -> np.ndarray:
+    """exp(ŵ) for a batch of rotation vectors (Rodrigues: I + sin θ/θ Ŵ + (1 − cos θ)/θ² Ŵ², θ = |w|)."""
+    theta = np.sqrt((w * w).sum(axis=1))[:, None, None] / np.pi
+    W = _hat(w)
+    return _EYE + np.sinc(theta) * W + 0.5 * np.sinc(0.5 * theta) ** 2 * (W @ W)
 
 
-_EYE = np.eye(3)
+def _unloaded_shape(grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and centerline of the unloaded rod at the nodes: circular arcs at each interval's curvature."""
+    u, v = grid.offset[:, 1], grid.offset[:, 0]
+    steps = _rotations(grid.h[:, None] * u)
+    # ∫₀ʰ exp(σû) dσ v = h (I + (1 − cos θ)/θ² Û + (θ − sin θ)/θ³ Û²) v, Û = h û, θ = |h u|
+    U = _hat(grid.h[:, None] * u)
+    th = np.linalg.norm(grid.h[:, None] * u, axis=1)[:, None, None]
+    small = th < 1e-4
+    ts = np.where(small, 1.0, th)
+    c1 = np.where(small, 0.5 - th**2 / 24, (1 - np.cos(ts)) / ts**2)
+    c2 = np.where(small, 1 / 6 - th**2 / 120, (ts - np.sin(ts)) / ts**3)
+    chords = grid.h[:, None] * ((_EYE + c1 * U + c2 * (U @ U)) @ v[:, :, None])[:, :, 0]
+    R, p = [_EYE], [np.zeros(3)]
+    for rot, chord in zip(steps, chords):
+        p.append(p[-1] + R[-1] @ chord)
+        R.append(R[-1] @ rot)
+    return np.array(R), np.array(p)
 
 
-def _integrate(rhs: _Rhs, segments, n0: np.ndarray, m0: np.ndarray):
-    """Shoot from the clamp for a batch of (n0, m0): tip states (b, 18) and the path of shot 0."""
-    seg, tip_jump = segments
-    b = n0.shape[0]
-    Y = np.zeros((b, 18))
-    Y[:, 3:12] = np.eye(3).ravel()
-    Y[:, 12:15], Y[:, 15:18] = n0, m0
-    s_path, path = [0.0], [Y[0].copy()]
-    for a, z, k, jump, driven in seg:
-        rhs.select(driven)
-        Y[:, 12:15] -= jump
-        h = (z - a) / k
-        for i in range(k):
-            k1 = rhs(Y)
-            k2 = rhs(Y + (h / 2) * k1)
-            k3 = rhs(Y + (h / 2) * k2)
-            k4 = rhs(Y + h * k3)
-            Y = Y + (h / 6) * (k1 + 2 * (k2 + k3) + k4)
-            _onto_rotations(Y)
-            s_path.append(a + (i + 1) * h)
-            path.append(Y[0].copy())
-    Y[:, 12:15] -= tip_jump
-    return Y, (np.array(s_path), np.array(path))
+def _vee_log(A: np.ndarray) -> np.ndarray:
+    """The rotation vectors of a batch of rotations A (angles below 90°, as between neighbouring estimates)."""
+    w = _vee_skew(A)
+    sin = np.sqrt((w * w).sum(axis=-1, keepdims=True))
+    return w * np.where(sin > 1e-12, np.arcsin(np.minimum(sin, 1.0)) / np.maximum(sin, 1e-300), 1.0)
+
+
+def _right_jacobian_inv(w: np.ndarray) -> np.ndarray:
+    """J_r(w)⁻¹ for a batch of rotation vectors: log(exp(ŵ) exp(δ̂)) ≈ w + J_r(w)⁻¹ δ."""
+    theta = np.sqrt((w * w).sum(axis=1))[:, None, None]
+    W = _hat(w)
+    t = np.maximum(theta, 1e-8)
+    c = np.where(theta < 1e-4, 1 / 12 + theta**2 / 720, 1 / t**2 - (1 + np.cos(t)) / (2 * t * np.sin(t)))
+    return _EYE + 0.5 * W + c * (W @ W)
+
+
+def _vee_skew(A: np.ndarray) -> np.ndarray:
+    """The axial vectors of the skew parts of a batch of matrices: the rotation vector of a small rotation."""
+    return 0.5 * (A[..., _SKEW_A[0], _SKEW_A[1]] - A[..., _SKEW_B[0], _SKEW_B[1]])
+
+
+_SKEW_A, _SKEW_B = ([2, 0, 1], [1, 2, 0]), ([1, 2, 0], [2, 0, 1])
+MAX_TURN = 0.5  # rad: the largest turn of a node in one Newton step
+STALL_STEPS = 12  # shortened Newton steps in a row before the loads are applied in increments
+_TWIST = 1e-7  # rad: the frames' finite-difference turn
+_TWISTS = _rotations(_TWIST * np.eye(3))  # exp(ε ê_j), j = 1..3
+
+
+def _newton(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter: int):
+    """Multiple shooting: the frames and moments at every node are the unknowns (R(0) = I), each interval's RK4
+    step is one row block of a single batched integration with its finite-difference Jacobian (6 perturbed
+    rows: the frame turned about its own axes, the moment), and the Newton step comes from condensing the
+    interval Jacobians down to the 3×3 tip system. Frames are corrected by rotations, so they stay on SO(3).
+    A trial step is shot without the Jacobian rows; they are added only if it has not yet converged.
+    Returns R, m, the last shot, the Newton steps and the residual."""
+    M, L = len(grid.h), grid.L
+    force = max(1e-9, float(np.abs(grid.n_left).max()))
+    ms = max(force * L, float(np.abs(m).max()))  # moment scale
+    turn = min(1.0, max(1e-6, ms * L * float(grid.compliance[:, 1].max())))  # the loads' rotation scale, rad
+    eps = np.array([_TWIST] * 3 + [1e-7 * ms] * 3)
+    weights = np.array([1 / turn] * 3 + [1 / ms] * 3)
+
+    def shoot(R, m, jacobian: bool):
+        per = _PER if jacobian else 1
+        starts = np.empty((M, per, _WIDTH))
+        starts[:, 0, :9] = R[:-1].reshape(M, 9)
+        starts[:, :, 9:] = m[:-1, None]
+        if jacobian:
+            starts[:, 1:4, :9] = (R[:-1, None] @ _TWISTS).reshape(M, 3, 9)
+            starts[:, 4:, :9] = starts[:, :1, :9]
+            starts[:, 4 + np.arange(3), 9 + np.arange(3)] += eps[3:]
+        with np.errstate(over="ignore", invalid="ignore"):  # a wild trial may blow up; rejected below
+            end, dp = grid.step(starts.reshape(-1, _WIDTH), per)
+        end = end.reshape(M, per, _WIDTH)
+        ahead = end[:, 0]
+        frames = ahead[:, :9].reshape(M, 3, 3)
+        G = None  # G[k] = ∂(node k+1)/∂(node k) in (rotation vector, moment) coordinates
+        if jacobian:
+            G = np.empty((M, 6, 6))
+            turned = frames.transpose(0, 2, 1)[:, None] @ end[:, 1:, :9].reshape(M, 6, 3, 3)
+            G[:, :3] = _vee_skew(turned).transpose(0, 2, 1) / eps
+            G[:, 3:] = (end[:, 1:, 9:] - ahead[:, None, 9:]).transpose(0, 2, 1) / eps
+        defect = np.concatenate([_vee_log(R[1:].transpose(0, 2, 1) @ frames), ahead[:, 9:] - m[1:]], axis=1)
+        tip = ahead[-1, 9:] - grid.tip_moment
+        scaled = np.concatenate([(defect * weights).ravel(), tip / ms])
+        # the kinks add up along the rod: their sums bound what they move the tip
+        err = max(float(np.abs(defect * weights).sum(axis=0).max()), float(np.abs(tip).max()) / ms)
+        merit = float(scaled @ scaled)
+        if not np.isfinite(merit):
+            err = merit = np.inf
+        return (ahead, dp.reshape(M, per, 3)[:, 0], G, defect), err, merit
+
+    def newton_step(G, defect, m):
+        CE = np.zeros((M + 1, 6, 4))  # node change = C δm(0) + e, stacked [C | e]
+        CE[0, 3:, :3] = _EYE
+        if float(np.abs(defect[:, :3]).max()) > 1e-3:  # exp(δ_{k+1}) = exp(d_k) exp(G_k δ_k): δ_{k+1} ≈ d_k + J_r(d_k)⁻¹ G_k δ_k
+            G = G.copy()
+            G[:, :3] = _right_jacobian_inv(defect[:, :3]) @ G[:, :3]
+        for k in range(M):
+            CE[k + 1] = G[k] @ CE[k]
+            CE[k + 1, :, 3] += defect[k]
+        dm0 = np.linalg.solve(CE[-1, 3:, :3], grid.tip_moment - m[-1] - CE[-1, 3:, 3])
+        d = CE[:, :, :3] @ dm0 + CE[:, :, 3]
+        return d[:, :3], d[:, 3:]
+
+    shot, err, merit = shoot(R, m, jacobian=True)
+    if err < tol:
+        return R, m, shot, 1, err
+    damped = 0  # Newton steps in a row that had to be shortened: far from the solution, continuation does better
+    for it in range(2, max_iter + 2):
+        if not math.isfinite(float(shot[2].sum())) or damped >= STALL_STEPS:
+            break
+        dtheta, dm = newton_step(shot[2], shot[3], m)
+        lam = min(1.0, MAX_TURN / max(1e-300, float(np.abs(dtheta).max())))  # no node turns by more in a step
+        for _ in range(8):  # the full step, usually; else the largest half that lowers the squared residual
+            R_try, m_try = R @ _rotations(lam * dtheta), m + lam * dm
+            trial, trial_err, trial_merit = shoot(R_try, m_try, jacobian=False)
+            if trial_merit < merit:
+                break
+            lam /= 2
+        else:
+            break
+        damped = damped + 1 if lam < 1 else 0
+        R, m, shot, err = R_try, m_try, trial, trial_err
+        if err < tol:
+            return R, m, shot, it, err
+        shot, err, merit = shoot(R, m, jacobian=True)
+    raise NotConverged(f"rod shooting did not converge in {max_iter} iterations")
 
 
 def _scaled(loads: Loads, lam: float) -> Loads:
@@ -205,87 +359,50 @@ def _scaled(loads: Loads, lam: float) -> Loads:
                  bend_from=loads.bend_from, section_stiffness=loads.section_stiffness)
 
 
-def _unloaded_guess(params: RodParams, loads: Loads, rhs: _Rhs, segments) -> np.ndarray:
-    """n(0), m(0) that balance the loads on the rod's unloaded shape (exact for a rigid rod)."""
-    free = _Rhs(params, Loads(bend=loads.bend, precurvature=loads.precurvature, bend_from=loads.bend_from))
-    no_jumps = ([(a, z, k, np.zeros(3), d) for a, z, k, _, d in segments[0]], np.zeros(3))
-    _, (s, Y) = _integrate(free, no_jumps, np.zeros((1, 3)), np.zeros((1, 3)))
-    p = Y[:, :3]
-    F_tip = np.asarray(loads.tip_force, float)
-    n0 = F_tip + rhs.f * params.length
-    # m(0) = M_tip + p(L) × F_tip + Σ p(s_i) × F_i + ∫ p × f ds
-    w = np.gradient(s)  # trapezoid-like weights along the path
-    m0 = np.asarray(loads.tip_moment, float) + np.cross(p[-1], F_tip) + np.cross((p * w[:, None]).sum(0), rhs.f)
-    for s_i, F in loads.point_forces:
-        F = np.asarray(F, float)
-        n0 = n0 + F
-        m0 = m0 + np.cross([np.interp(s_i, s, p[:, j]) for j in range(3)], F)
-    return np.concatenate([n0, m0])
+def _start(grid: _Grid, guess: RodState | None) -> tuple[np.ndarray, np.ndarray]:
+    """Node frames and moments to start Newton from: the guess's shape (the unloaded arcs without one), at
+    the nodes, with the moments that balance these loads on it."""
+    if guess is None:
+        R, p = _unloaded_shape(grid)
+    elif guess.s is grid.s or (guess.s.shape == grid.s.shape and float(np.abs(guess.s - grid.s).max()) < 1e-9):
+        R, p = guess.R, guess.p
+    else:
+        at = lambda a: np.stack([np.interp(grid.s, guess.s, c) for c in a.reshape(len(guess.s), -1).T], axis=1)  # noqa: E731
+        R, p = _toward_rotations(at(guess.R).reshape(-1, 3, 3), 3), at(guess.p)
+    return R.copy(), grid.moments(p)
 
 
-def _newton(params: RodParams, loads: Loads, x: np.ndarray, tol: float, max_iter: int):
-    rhs, segments = _Rhs(params, loads), _segments(params, loads)
-    target = np.concatenate([loads.tip_force, loads.tip_moment]).astype(float)
-    L = params.length
-    force_scale = max(1e-9, float(np.abs(x[:3]).max()), float(np.abs(target[:3]).max()))
-    scale = np.array([force_scale] * 3 + [max(force_scale * L, float(np.abs(x[3:]).max()))] * 3)
-    eps = 1e-7 * scale
-
-    def shoot(x):  # residual at x, the Jacobian there (6 perturbed shots in the same pass) and the path
-        shots = np.vstack([x, x + np.diag(eps)])
-        with np.errstate(over="ignore", invalid="ignore"):  # a wild trial may blow up; rejected below
-            Y, path = _integrate(rhs, segments, shots[:, :3], shots[:, 3:])
-        res = (Y[:, 12:18] - target) / scale
-        err = float(np.abs(res[0]).max())
-        return res[0], (res[1:] - res[0]).T / (eps / scale), path, err if np.isfinite(err) else np.inf
-
-    r, J, path, err = shoot(x)
-    for it in range(1, max_iter + 1):
-        if err < tol:
-            return x, path, it, err
-        if not np.all(np.isfinite(J)):
-            break
-        dx = np.linalg.solve(J, r) * scale
-        trial = shoot(x - dx)
-        if trial[3] < err:  # the full Newton step, usually
-            x, (r, J, path, err) = x - dx, trial
-            continue
-        # Backtracking in one batched shot: the largest of 1/2, 1/4... that lowers the residual.
-        steps = 0.5 ** np.arange(1, 7)
-        trials = x - steps[:, None] * dx
-        with np.errstate(over="ignore", invalid="ignore"):
-            Yt, _ = _integrate(rhs, segments, trials[:, :3], trials[:, 3:])
-        errs = np.abs((Yt[:, 12:18] - target) / scale).max(axis=1)
-        better = np.flatnonzero(errs < err)
-        if better.size == 0:
-            break
-        x = trials[better[0]]
-        r, J, path, err = shoot(x)
-    raise NotConverged(f"rod shooting did not converge in {max_iter} iterations")
-
-
-def solve(params: RodParams, loads: Loads, guess: np.ndarray | None = None,
+def solve(params: RodParams, loads: Loads, guess: RodState | None = None,
           tol: float = 1e-6, max_iter: int = 30) -> RodState:
     """The static equilibrium of the clamped rod under `loads`.
 
-    `tol` bounds the tip-load residual relative to the loads (1e-6 moves the tip ~1e-8 L; Newton's next
-    step would square it). `guess` is (n(0), m(0)) stacked, e.g. `previous.boundary` for a warm start. Without one the loads are
-    balanced on the unloaded shape; if Newton fails from there, the loads are applied in increments.
+    `tol` bounds the tip-moment residual relative to the loads and the sums of the kinks left between
+    intervals (the tip then lies within ~tol of the loads' deflection from the converged one; Newton's next
+    step would square it). `guess` is an earlier solution, e.g. the previous one of a ramp (a warm start);
+    without one Newton starts from the unloaded arcs. If Newton fails there, the loads are applied in increments.
     """
-    if guess is None:
-        guess = _unloaded_guess(params, loads, _Rhs(params, loads), _segments(params, loads))
+    grid = _Grid(params, loads)
     try:
-        x, path, it, err = _newton(params, loads, np.asarray(guess, float), tol, max_iter)
-    except NotConverged:
-        x, total = np.asarray(guess, float), 0
-        for lam in np.linspace(0.125, 1.0, 8):  # load continuation
-            part = _scaled(loads, float(lam))
-            if total == 0:
-                x = _unloaded_guess(params, part, _Rhs(params, part), _segments(params, part))
-            x, path, it, err = _newton(params, part, x, tol, max_iter)
-            total += it
-        it = total
-    s, Y = path
-    n = len(s)
-    frames = _toward_rotations(Y[:, 3:12].reshape(n, 3, 3), 2)  # orthonormal to rounding (~3e-16)
-    return RodState(s, Y[:, :3], frames, Y[:, 12:15], Y[:, 15:18], it, err)
+        return _state(grid, *_newton(grid, *_start(grid, guess), tol, max_iter))
+    except NotConverged:  # load continuation from the unloaded shape, its increments halved where Newton fails
+        state, done, step, steps, load_steps = None, 0.0, 0.25, 0, 0
+        while done < 1.0:
+            lam = min(1.0, done + step)
+            part = _Grid(params, _scaled(loads, lam))
+            try:
+                state = _state(part, *_newton(part, *_start(part, state), tol, max_iter))
+            except NotConverged:
+                if step < 1 / 64:
+                    raise
+                step /= 2
+                continue
+            done, steps, load_steps = lam, steps + state.iterations, load_steps + 1
+        return replace(state, load_steps=load_steps, iterations=steps)
+
+
+def _state(grid: _Grid, R: np.ndarray, m: np.ndarray, shot, it: int, err: float) -> RodState:
+    ahead, dp = shot[0], shot[1]
+    frames = np.concatenate([R[:1], ahead[:, :9].reshape(-1, 3, 3)])
+    frames = _toward_rotations(frames, 2)  # orthonormal to rounding (~3e-16)
+    p = np.concatenate([np.zeros((1, 3)), np.cumsum(dp, axis=0)])
+    return RodState(grid.s, p, frames, grid.n_left.copy(), np.concatenate([m[:1], ahead[:, 9:]]), it, err)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.config import RodConfig
-from backend_sim.rod import Loads, RodParams, solve
+from backend_sim.rod import Loads, RodParams, RodState, solve
 
 
 def _rz(alpha: float) -> np.ndarray:
@@ -41,12 +41,12 @@ class TipModel:
         self.cfg = cfg
         self.params = RodParams(length=cfg.length, diameter=cfg.diameter, youngs_modulus=cfg.youngs_modulus,
                                 density=cfg.density, shear_coefficient=cfg.shear_coefficient, steps=cfg.steps)
-        self._warm: dict[str, np.ndarray] = {}
+        self._warm: dict[str, RodState] = {}
         self._cache: tuple | None = None  # (inputs, free tip, loaded tip, direction) of the last solve
 
     def _solve(self, kind: str, loads: Loads):
         st = solve(self.params, loads, guess=self._warm.get(kind))
-        self._warm[kind] = st.boundary
+        self._warm[kind] = st
         return st
 
     def sample(self, axial: float, rotation_deg: float, bend_deg: float,

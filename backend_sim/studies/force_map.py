@@ -88,7 +88,7 @@ def deformation_curve(cond: Condition, setup: Setup, modulus: float, softening: 
     for F in np.concatenate([[0.0], forces]):
         # tight tolerance: the identification differentiates these numbers by finite differences
         st = solve(rod, _loads(cond, setup, float(F), softening), guess=warm.get(float(F), guess), tol=1e-11)
-        warm[float(F)] = guess = st.boundary
+        warm[float(F)] = guess = st
         point = st.p[int(np.argmin(np.abs(st.s - setup.load_at)))]
         if origin is None:
             origin = point

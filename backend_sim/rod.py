@@ -264,7 +264,8 @@ def _vee_skew(A: np.ndarray) -> np.ndarray:
 
 _SKEW_A, _SKEW_B = ([2, 0, 1], [1, 2, 0]), ([1, 2, 0], [2, 0, 1])
 MAX_TURN = 0.5  # rad: the largest turn of a node in one Newton step
-STALL_STEPS = 12  # shortened Newton steps in a row before the loads are applied in increments
+STALL_STEPS = 12
+FAR = 0.1  # a residual from which one Newton step does not reach the tolerance  # shortened Newton steps in a row before the loads are applied in increments
 _TWIST = 1e-7  # rad: the frames' finite-difference turn
 _TWISTS = _rotations(_TWIST * np.eye(3))  # exp(ε ê_j), j = 1..3
 
@@ -274,7 +275,7 @@ def _newton(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter: int
     step is one row block of a single batched integration with its finite-difference Jacobian (6 perturbed
     rows: the frame turned about its own axes, the moment), and the Newton step comes from condensing the
     interval Jacobians down to the 3×3 tip system. Frames are corrected by rotations, so they stay on SO(3).
-    A trial step is shot without the Jacobian rows; they are added only if it has not yet converged.
+    A trial step near the solution is shot without the Jacobian rows; they are added only if it has not converged.
     Returns R, m, the last shot, the Newton steps and the residual."""
     M, L = len(grid.h), grid.L
     force = max(1e-9, float(np.abs(grid.n_left).max()))
@@ -334,20 +335,22 @@ def _newton(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter: int
         if not math.isfinite(float(shot[2].sum())) or damped >= STALL_STEPS:
             break
         dtheta, dm = newton_step(shot[2], shot[3], m)
+        far = err > FAR  # this step will not converge yet (Newton squares the residual): shoot its Jacobian too
         lam = min(1.0, MAX_TURN / max(1e-300, float(np.abs(dtheta).max())))  # no node turns by more in a step
         for _ in range(8):  # the full step, usually; else the largest half that lowers the squared residual
             R_try, m_try = R @ _rotations(lam * dtheta), m + lam * dm
-            trial, trial_err, trial_merit = shoot(R_try, m_try, jacobian=False)
+            trial, trial_err, trial_merit = shoot(R_try, m_try, jacobian=far)
             if trial_merit < merit:
                 break
             lam /= 2
         else:
             break
         damped = damped + 1 if lam < 1 else 0
-        R, m, shot, err = R_try, m_try, trial, trial_err
+        R, m, shot, err, merit = R_try, m_try, trial, trial_err, trial_merit
         if err < tol:
             return R, m, shot, it, err
-        shot, err, merit = shoot(R, m, jacobian=True)
+        if not far:
+            shot, err, merit = shoot(R, m, jacobian=True)
     raise NotConverged(f"rod shooting did not converge in {max_iter} iterations")
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from backend_sim.bench_pyelastica import pyelastica_equilibrium, pyelastica_release
 from backend_sim.config import SimConfig
-from backend_sim.rod import Loads, RodParams, solve
+from backend_sim.rod import Loads, NotConverged, RodParams, solve
 from backend_sim.tip import TipModel
 
 
@@ -37,12 +37,13 @@ def static_solve() -> dict:
     def loads(F: float) -> Loads:
         return Loads(tip_force=np.array([0.0, -F, 0.0]), gravity=gravity, bend=bend)
 
-    warm, cold, ref, guess, worst = [], [], [], None, 0.0
+    warm, cold, ref, guess, worst, drift = [], [], [], None, 0.0, 0.0
     for F in np.linspace(0.0, 0.2, 201):
         t = time.perf_counter()
         st = solve(params, loads(F), guess=guess)
         warm.append(time.perf_counter() - t)
         guess = st
+        drift = max(drift, float(np.abs(st.R.transpose(0, 2, 1) @ st.R - np.eye(3)).max()))
         if len(warm) % 20 == 1:
             t = time.perf_counter()
             solve(params, loads(F))
@@ -53,7 +54,9 @@ def static_solve() -> dict:
             worst = max(worst, float(np.linalg.norm(st.tip_position - exact.tip_position)) / params.length)
     out = {"case": "50 mm, bend 60°, gravity, tip force ramp 0→0.2 N (201 steps)", "steps": params.steps,
            "warm": _ms(warm), "cold": _ms(cold), "reference_200_steps_cold": _ms(ref),
-           "tip_error_vs_reference_over_L": float(f"{worst:.2e}"), "target_warm_median_ms": 5.0}
+           "tip_error_vs_reference_over_L": float(f"{worst:.2e}"), "target_tip_error_over_L": 1e-5,
+           "frames_max_off_orthonormal": float(f"{drift:.1e}"),
+           "target_warm_median_ms": 1.0, "target_cold_median_ms": 2.0}
     out["reference_over_cold"] = round(out["reference_200_steps_cold"]["median_ms"] / out["cold"]["median_ms"], 1)
     # The live model as the simulator runs it (free shape + loaded shape when in contact)
     tip = TipModel(rod)
@@ -64,6 +67,35 @@ def static_solve() -> dict:
         live.append(time.perf_counter() - t)
     out["simulator_tip_sample_in_contact"] = _ms(live)
     return out
+
+
+def cold_sweep() -> dict:
+    """Cold solves (no guess) over FL²/EI ≤ 10: the stiff and the simulator's effective modulus, straight and
+    pre-bent up to 180°, a tip force, a force at 0.6 L with gravity, or a tip moment, in six directions
+    across the rod. Counts the solves Newton finished from the unloaded shape, those that needed load
+    increments, and failures."""
+    rod = SimConfig.load().rod
+    direct, stepped, failed, times = [], [], 0, []
+    for modulus in (19e3, rod.youngs_modulus):
+        params = RodParams(length=rod.length, diameter=rod.diameter, youngs_modulus=modulus)
+        L, EI = params.length, params.bending_stiffness[0]
+        for k in np.linspace(1.0, 10.0, 10):
+            for bend in (0.0, 60.0, 120.0, 180.0):
+                for angle in np.radians([0.0, 45.0, 90.0, 135.0, 180.0, 270.0]):
+                    F = k * EI / L**2 * np.array([math.cos(angle), math.sin(angle), 0.0])
+                    for loads in (Loads(tip_force=F, bend=math.radians(bend)),
+                                  Loads(point_forces=[(0.6 * L, F)], gravity=np.array(rod.gravity), bend=math.radians(bend)),
+                                  Loads(tip_moment=0.5 * L * np.cross([0.0, 0.0, 1.0], F), bend=math.radians(bend))):
+                        t = time.perf_counter()
+                        try:
+                            st = solve(params, loads)
+                        except NotConverged:
+                            failed += 1
+                            continue
+                        (direct if st.load_steps == 1 else stepped).append(time.perf_counter() - t)
+    return {"cases": len(direct) + len(stepped) + failed, "newton_from_unloaded": len(direct),
+            "load_increments": len(stepped), "failed": failed, "newton_from_unloaded_ms": _ms(direct),
+            "load_increments_ms": _ms(stepped) if stepped else None, "target_failed": 0}
 
 
 def force_map_sweep() -> dict:
@@ -82,7 +114,7 @@ def mechanics() -> dict:
     from backend_sim import camera, em_tracker
     from backend_sim.studies import energy, workspace
 
-    return {"rod_static_solve": static_solve(), "force_map_sweep": force_map_sweep(),
+    return {"rod_static_solve": static_solve(), "rod_cold_sweep": cold_sweep(), "force_map_sweep": force_map_sweep(),
             "workspace": workspace.benchmark(), "rod_dynamics": energy.benchmark(), "camera": camera.benchmark(),
             "camera_native_400": camera.benchmark(internal=400),
             "em_tracker": em_tracker.benchmark(),

@@ -81,3 +81,46 @@ def test_frames_stay_rotations_at_the_full_bend_under_load():
     drift = max(float(np.abs(R.T @ R - np.eye(3)).max()) for R in st.R)
     assert drift < 1e-12 and np.linalg.det(st.tip_frame) == pytest.approx(1.0, abs=1e-12)
     assert np.linalg.norm(st.tip_position - fine.tip_position) < 5e-5 * rod.length
+
+
+@pytest.mark.parametrize("bend_deg", [0.0, 90.0])
+def test_cold_solves_up_to_fl2_ei_10_finish_by_newton_from_the_unloaded_shape(bend_deg):
+    rod = RodParams()
+    L, EI = rod.length, rod.bending_stiffness[0]
+    for k in (2.0, 6.0, 10.0):
+        for angle in np.radians([0.0, 90.0, 180.0]) if bend_deg else np.radians([0.0, 135.0, 270.0]):
+            F = k * EI / L**2 * np.array([math.cos(angle), math.sin(angle), 0.0])
+            for loads in (Loads(tip_force=F, bend=math.radians(bend_deg)),
+                          Loads(tip_moment=0.5 * L * np.cross([0.0, 0.0, 1.0], F), bend=math.radians(bend_deg))):
+                st = solve(rod, loads)
+                assert st.load_steps == 1 and st.residual < 1e-6, (k, angle, loads)
+                # in equilibrium: the tip carries the applied load, and a further Newton solve does not move it
+                assert np.allclose(st.n[-1], loads.tip_force, atol=1e-12)
+                again = solve(rod, loads, guess=st, tol=1e-10)
+                assert np.linalg.norm(again.tip_position - st.tip_position) < 1e-6 * L
+
+
+def test_a_bent_rod_pushed_back_hard_takes_load_increments_to_the_same_equilibrium_as_a_ramp():
+    # 120° of bend toward +y with FL²/EI = 4 along -y: Newton from the unloaded arc stalls (the tip swings
+    # through ~100°); the solve applies the load in increments instead, and lands where a fine warm ramp does
+    rod = RodParams()
+    L, EI = rod.length, rod.bending_stiffness[0]
+    loads = lambda lam: Loads(tip_force=np.array([0.0, -4.0 * lam * EI / L**2, 0.0]), bend=math.radians(120))  # noqa: E731
+    st = solve(rod, loads(1.0))
+    assert st.load_steps > 1
+    ramp = None
+    for lam in np.linspace(0.05, 1.0, 20):
+        ramp = solve(rod, loads(lam), guess=ramp)
+        assert ramp.load_steps == 1
+    assert np.linalg.norm(st.tip_position - ramp.tip_position) < 1e-6 * L
+    assert math.degrees(math.atan2(st.tip_frame[1, 2], st.tip_frame[2, 2])) < 20.0, "the tip swung back over 100°"
+
+
+def test_a_warm_start_from_another_grid_lands_on_the_cold_solution():
+    rod = RodParams(youngs_modulus=104.0)
+    free = solve(rod, Loads(bend=math.radians(60)))  # nodes every 5 mm
+    loads = Loads(bend=math.radians(60), point_forces=[(37.3, np.array([0.0, -0.1, 0.02]))])  # nodes cut at 37.3 mm
+    warm, cold = solve(rod, loads, guess=free), solve(rod, loads)
+    assert not np.allclose(warm.s, free.s)
+    assert np.linalg.norm(warm.tip_position - cold.tip_position) < 1e-7 * rod.length
+    assert warm.iterations <= cold.iterations

@@ -378,7 +378,7 @@ def tip_angle(st: State) -> float:
 
 
 def simulate(rod: PlanarRod, start: State, duration: float, retardation: float = 0.0, dt_max: float | None = None,
-             max_rotation: float = 0.2, progress: str = "") -> Trajectory:
+             max_rotation: float = 0.2, progress: str = "", progress_every: float | None = None) -> Trajectory:
     """Free motion from `start` (κ0 = 0) for `duration` s with adaptive steps.
 
     The step is the largest that keeps every element's rotation per step near `max_rotation`
@@ -386,7 +386,8 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
     at dt_max (default: 1/20 of the first-mode period). The release sets off a whip of the higher
     modes that needs small steps; once damping has calmed it the steps grow to dt_max. Energy
     conservation does not depend on the step: every step conserves (or, damped, dissipates) exactly.
-    With a `progress` label, logs how far it has come every PROGRESS_EVERY_S of wall time.
+    With a `progress` label, logs how far it has come every `progress_every` s of wall time
+    (default PROGRESS_EVERY_S).
     """
     if dt_max is None:
         dt_max = 1.0 / (20 * rod.modes()[0][0])
@@ -398,12 +399,13 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
         e = rod.energy(st)
         rows.append((t, e["elastic"], e["kinetic"], e["gravitational"], st.tip[0], st.tip[1], tip_angle(st)))
 
+    every = PROGRESS_EVERY_S if progress_every is None else progress_every
     wall = time.perf_counter()
-    next_report = wall + PROGRESS_EVERY_S
+    next_report = wall + every
     record()
     while t < duration * (1 - 1e-12):
         if progress and time.perf_counter() >= next_report:
-            next_report += PROGRESS_EVERY_S
+            next_report += every
             log.info("%s: %.3g of %g s simulated (%.0f %%) in %.0f s", progress, t, duration, 100 * t / duration,
                      time.perf_counter() - wall)
         h = min(dt, duration - t)

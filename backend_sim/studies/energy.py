@@ -57,7 +57,7 @@ class Case:
     duration: float  # s
 
 
-def run_case(case: Case) -> dict:
+def run_case(case: Case, progress_every: float | None = None) -> dict:
     """Static bend, release, free motion; the trajectory and its figures of merit."""
     params = RodParams(youngs_modulus=case.modulus)
     rod = PlanarRod(params, ELEMENTS)
@@ -65,7 +65,8 @@ def run_case(case: Case) -> dict:
     rest = rod.equilibrium(0.0)
     e_min = sum(rod.energy(rest).values())
     f1 = rod.modes()[0][0]
-    tr = simulate(rod, bent, case.duration, rod.retardation_for(case.damping_ratio), progress=f"energy {case.key}")
+    tr = simulate(rod, bent, case.duration, rod.retardation_for(case.damping_ratio), progress=f"energy {case.key}",
+                  progress_every=progress_every)
     releasable = tr.total[0] - e_min
     out = {"case": case, "trajectory": tr, "e_min": e_min, "releasable": releasable, "f1_model": f1,
            "f1_euler_bernoulli": euler_bernoulli_f1(params), "bent": bent.p, "rest": rest.p}
@@ -118,19 +119,18 @@ def _thin(n: int, limit: int = MAX_ROWS) -> np.ndarray:
     return np.arange(0, n, max(1, math.ceil(n / limit)))
 
 
-def run(quick: bool = False) -> Result:
+def run(quick: bool = False, progress_every: float | None = None) -> Result:
+    """The study; the cases run in two worker processes (the undamped 10 s is the long pole, the other
+    three share the second core), each logging its progress every `progress_every` s (default 5) to stderr."""
     wall = time.perf_counter()
     todo = cases(quick)
     log.info("energy: %d cases (%s)", len(todo), ", ".join(f"{c.key} {c.duration:g} s" for c in todo))
-    if quick:
-        results = [_logged(run_case(c), i, len(todo), wall) for i, c in enumerate(todo)]
-    else:  # the undamped 10 s is the long pole; the other three share the second core
-        with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn"), initializer=stderr_only,
-                                 initargs=(logging.getLogger().level,)) as pool:
-            running = [pool.submit(run_case, c) for c in todo]
-            for i, done in enumerate(as_completed(running)):
-                _logged(done.result(), i, len(todo), wall)
-            results = [r.result() for r in running]
+    with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn"), initializer=stderr_only,
+                             initargs=(logging.getLogger().level,)) as pool:
+        running = [pool.submit(run_case, c, progress_every) for c in todo]
+        for i, done in enumerate(as_completed(running)):
+            _logged(done.result(), i, len(todo), wall)
+        results = [r.result() for r in running]
     wall = time.perf_counter() - wall
     by_key = {r["case"].key: r for r in results}
     und, dam = by_key["undamped"], by_key["damped"]

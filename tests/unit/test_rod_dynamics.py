@@ -118,6 +118,18 @@ def test_a_long_simulation_logs_its_progress(monkeypatch, caplog):
     assert "(0 %)" in lines[0] and float(lines[-1].split()[1]) < 0.01
 
 
+def test_the_energy_studys_worker_processes_log_their_progress_to_stderr(caplog, capfd):
+    from backend_sim.studies import energy
+
+    caplog.set_level("INFO")  # the workers take the parent's level
+    energy.run(quick=True, progress_every=0.0)
+    err = capfd.readouterr().err
+    for key, duration in (("undamped", 0.03), ("damped", 0.15)):  # written by the workers, formatted
+        lines = [line for line in err.splitlines() if f"of {duration:g} s simulated" in line]
+        assert lines and all(f" INFO backend_sim.rod_dynamics: energy {key}: " in line for line in lines), err[-2000:]
+    assert "energy: undamped done" in caplog.text and "energy: damped done" in caplog.text  # the parent's lines
+
+
 def test_experiment_energy_cli_writes_csv_summary_and_plots(tmp_path):
     env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
     out = tmp_path / "energy"
@@ -126,7 +138,8 @@ def test_experiment_energy_cli_writes_csv_summary_and_plots(tmp_path):
     assert proc.returncode == 0, proc.stderr
     # it says what it is doing while it runs, one line per case as it ends
     assert "energy: 2 cases (undamped 0.03 s, damped 0.15 s)" in proc.stderr
-    assert "energy: undamped done (1/2)" in proc.stderr and "energy: damped done (2/2)" in proc.stderr
+    assert "energy: undamped done (" in proc.stderr and "energy: damped done (" in proc.stderr
+    assert "done (1/2)" in proc.stderr and "done (2/2)" in proc.stderr  # in the order they end
     rows = np.loadtxt(out / "energy-undamped.csv", delimiter=",", skiprows=1)
     assert rows.shape[1] == 9 and rows[-1, 0] > rows[0, 0]
     assert np.ptp(rows[:, 4]) < 1e-6 * rows[0, 1], "undamped total energy constant in the CSV"

@@ -258,8 +258,7 @@ class ScopeInLumen:
 
     def _loaded_rod(self, beta: float, force: np.ndarray, at: float, k: int) -> RodState:
         """The rod under `force` at arc `at` (node k), warm-started from the last loaded solve when it
-        had the same contact node, else from the free shape, with the force change balanced
-        on that shape (the solver balances the new force on it)."""
+        had the same contact node, else from the free shape (the solver balances the new force on it)."""
         guess = self._warm[1] if self._warm is not None and self._warm[0] == k else self._free_rod(beta)
         st = solve(self.rod, Loads(bend=beta, point_forces=[(at, force)]), guess=guess)
         self._warm = (k, st)

@@ -12,11 +12,10 @@ curvature β/(L − s0) about d1 on the driven section s ≥ s0 (s0 = 0 by defau
 the tip toward +d2 by β (the seed's bend with α = 0). Point forces at any s, a tip force and moment,
 and distributed gravity in any direction are loads.
 
-The clamped end p(0) = 0, R(0) = I is integrated with RK4 (each step's frames drawn back toward the
-rotations, the returned ones onto them); n(0), m(0) are found by Newton shooting
-so that n(L), m(L) equal the tip load. The Jacobian comes from 6 perturbed shots integrated in the
-same batched pass (the line search, when needed, tries its step lengths in one pass too), so a Newton
-iteration costs one vectorized integration.
+n follows from the loads alone, so the tip force holds by construction; the frames and moments at the
+RK4 nodes (the clamp's frame fixed at R(0) = I) are found by multiple shooting so that m(L) equals the
+tip moment: every interval's RK4 step, with its finite-difference Jacobian, is one row block of a single
+batched integration, and Newton's step is condensed to a 3×3 system (`_newton`; docs/rod.md).
 """
 
 from __future__ import annotations
@@ -107,6 +106,8 @@ _HAT = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1,
 
 def _hat(w: np.ndarray) -> np.ndarray:
     return (w @ _HAT).reshape(*w.shape[:-1], 3, 3)
+
+
 _EYE = np.eye(3)
 _WIDTH = 12  # the integrated state of an interval: R (9, row-major), m (3); n is known, p never feeds back
 _PER = 7  # rows per interval: the state, its frame turned about 3 axes, its moment changed along 3
@@ -134,7 +135,10 @@ def _layout(params: RodParams, cuts: tuple, bend: float, bend_from: float, secti
     h = np.array(h)
     rows = {per: (np.repeat(h, per)[:, None], np.repeat(compliance, per, axis=0), np.repeat(offset, per, axis=0))
             for per in (1, _PER)}
-    return np.array(s), h, compliance, offset, rows
+    shared = [np.array(s), h, compliance, offset, *(a for r in rows.values() for a in r)]
+    for a in shared:  # shared by every solve of this layout (and its RodState.s): read-only
+        a.flags.writeable = False
+    return shared[0], h, compliance, offset, rows
 
 
 class _Grid:
@@ -264,8 +268,8 @@ def _vee_skew(A: np.ndarray) -> np.ndarray:
 
 _SKEW_A, _SKEW_B = ([2, 0, 1], [1, 2, 0]), ([1, 2, 0], [2, 0, 1])
 MAX_TURN = 0.5  # rad: the largest turn of a node in one Newton step
-STALL_STEPS = 12
-FAR = 0.1  # a residual from which one Newton step does not reach the tolerance  # shortened Newton steps in a row before the loads are applied in increments
+STALL_STEPS = 12  # shortened Newton steps in a row before the loads are applied in increments
+FAR = 0.1  # a residual from which one Newton step does not reach the tolerance
 _TWIST = 1e-7  # rad: the frames' finite-difference turn
 _TWISTS = _rotations(_TWIST * np.eye(3))  # exp(ε ê_j), j = 1..3
 

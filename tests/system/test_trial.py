@@ -45,7 +45,12 @@ def test_a_quick_trial_reports_ranges_computed_from_its_data_and_its_recording_r
         assert (tr.error_min, tr.error_max) == (pytest.approx(error.min(), abs=1e-9),
                                                 pytest.approx(error.max(), abs=1e-9))
         assert tr.error_rms == pytest.approx(np.sqrt(np.mean(error**2)), abs=1e-9)
-        assert max(run.measured) == pytest.approx(pr.end, abs=0.05), "the whole stroke was travelled"
+        # the whole stroke was travelled: to where the slave was told, and that is the profile's end, short by
+        # at most 10 ms of travel (a jog that arrives after its predecessor expired holds the axis meanwhile:
+        # 0.07 mm once in a CI run on this shared machine)
+        assert max(run.measured) == pytest.approx(max(run.slave_commanded), abs=0.05)
+        late = 0.010 * max(abs(v) for v in run.velocity)
+        assert pr.end - late - 0.05 <= max(run.measured) <= pr.end + 0.05, "the whole stroke was travelled"
         # ... and back, to rest where the slave's jogs put it (on a busy machine a jog that arrives late
         # moves the end a little)
         assert run.velocity[-1] == 0.0 and abs(run.measured[-1] - run.slave_commanded[-1]) < 0.01, "at rest"

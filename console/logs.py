@@ -65,11 +65,7 @@ def setup(role: str, level: str = "INFO") -> Path | None:
     root.setLevel(level)
     for h in list(root.handlers):
         root.removeHandler(h)
-    fmt = logging.Formatter(FORMAT)
-    if sys.stderr is not None:  # None in a windowed Windows executable: the log file only
-        stderr = logging.StreamHandler(sys.stderr)
-        stderr.setFormatter(fmt)
-        root.addHandler(stderr)
+    _to_stderr(root)
     logfile = user_log_dir() / f"{role}.log"
     try:
         logfile.parent.mkdir(parents=True, exist_ok=True)
@@ -77,7 +73,7 @@ def setup(role: str, level: str = "INFO") -> Path | None:
     except OSError as exc:
         logging.getLogger(__name__).warning("no log file (%s): logging to stderr only", exc)
         return None
-    handler.setFormatter(fmt)
+    handler.setFormatter(logging.Formatter(FORMAT))
     root.addHandler(handler)
     return logfile
 
@@ -86,7 +82,11 @@ def stderr_only(level: int | str) -> None:
     """A worker process's logging (a study's pool): to stderr at `level`; its parent keeps the log file."""
     root = logging.getLogger()
     root.setLevel(level)
-    if sys.stderr is not None:
+    _to_stderr(root)
+
+
+def _to_stderr(root: logging.Logger) -> None:
+    if sys.stderr is not None:  # None in a windowed Windows executable: the log file only
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(logging.Formatter(FORMAT))
         root.addHandler(handler)

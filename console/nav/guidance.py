@@ -46,7 +46,8 @@ import numpy as np
 
 from console.nav.airway import Airway
 from console.nav.lens import Lens, camera_frame, check_position
-from console.nav.planning import STRAIGHT_TIP_DEG, Plan, entered_child, forceps_branches, plan as make_plan, way_in_across
+from console.nav.planning import (STRAIGHT_TIP_DEG, Plan, entered_child, forceps_branches, plan as make_plan,
+                                  rotation_from_z, way_in_across)
 
 # Actions
 ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT = (
@@ -312,13 +313,10 @@ def _aim(axis, plane, bend_now: float, want: np.ndarray, prev_sign: int, steerin
 
 
 def _turned(d: np.ndarray, deg: float, n: int = 6) -> np.ndarray:
-    """n unit directions `deg` from d, evenly around it."""
-    e1 = _cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 = e1 / _norm(e1)
-    e2 = _cross(d, e1)
-    phi = (np.arange(n) * 2 * math.pi / n)[:, None]
-    t = math.radians(deg)
-    return math.cos(t) * d + math.sin(t) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    """n unit directions `deg` from the unit vector d, evenly around it."""
+    phi, t = np.arange(n) * 2 * math.pi / n, math.radians(deg)
+    cone = np.stack([math.sin(t) * np.cos(phi), math.sin(t) * np.sin(phi), np.full(n, math.cos(t))], axis=1)
+    return cone @ rotation_from_z(d).T
 
 
 def _wrap(a: float) -> float:
@@ -405,11 +403,12 @@ class _Ctx:
         across = self.plane - (self.plane @ a) * a
         free = math.cos(math.radians(self.bend_now)) * a + math.sin(math.radians(self.bend_now)) * across / _norm(across)
         straight_on = entered_child(self.airway, tb, a) == child.id
-        if _enters(self.airway, tb, child.id, free) and straight_on:
+        enters = _enters(self.airway, tb, child.id, free)
+        if enters and straight_on:
             if abs(self.bend_now) <= ENTER_BEND_DEG + ENTER_MARGIN_DEG:
                 return self._answer(tb, s, True, None, "scope", ADVANCE, f"Advance into {child.name}", child.id,
                                     to_div, route=route, steering_for=child.id)
-        elif _enters(self.airway, tb, child.id, free):
+        elif enters:
             # A tight airway's wall holds the tip straighter than the drive bends it, and the tip as it is
             # picks the airway: the bend goes up a degree at a time until the pose shows it pointing in.
             tilt = self.d - (self.d @ a) * a

@@ -301,7 +301,7 @@ def forceps_heading(airway: Airway, divisions, axis) -> np.ndarray | None:
     rows = np.array(rows)
     rows /= np.linalg.norm(rows, axis=1, keepdims=True)  # the siblings' directions differ: never 0
     axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    R = _rotation_from_z(axis)
+    R = rotation_from_z(axis)
     cap, tilt = _cap_directions()
     h = cap @ R.T
     # (c − o)·h > 0 is "c rather than o"; over |c − o| it is the sine of the angle h can turn before the choice flips
@@ -322,7 +322,7 @@ def forceps_heading(airway: Airway, divisions, axis) -> np.ndarray | None:
     return fine[ok[0]] if ok.size else h[k]
 
 
-def _rotation_from_z(axis: np.ndarray) -> np.ndarray:
+def rotation_from_z(axis: np.ndarray) -> np.ndarray:
     """A rotation taking +z to the unit vector `axis`."""
     z = np.array([0.0, 0.0, 1.0])
     v, c = np.cross(z, axis), float(z @ axis)

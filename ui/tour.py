@@ -301,12 +301,13 @@ def run_scenario(name: str, window, model: ConsoleModel, out: Path | None) -> in
     else:
         tour = Tour(window, model, out, drive_airways=name != "controls")
     passed = tour.run()
+    round_trip = model.round_trip_ms  # the tour's: the saves below hold the GUI thread, and the echoes with it
     for shot, pixmap in tour.shots:
         pixmap.save(str(out / shot))
         pump(1)  # each save takes tens of ms: keep the heartbeat going between them
     report = {
         "scenario": name, "passed": passed, "robot": model.cfg.robot_id, "endpoint": model.cfg.connect,
-        "round_trip_ms_median": model.round_trip_ms,
+        "round_trip_ms_median": round_trip,
         "steps": [asdict(r) for r in tour.results],
         **tour.report(),
     }

@@ -75,7 +75,7 @@ def cold_sweep() -> dict:
     across the rod. Counts the solves Newton finished from the unloaded shape, those that needed load
     increments, and failures."""
     rod = SimConfig.load().rod
-    direct, stepped, failed, times = [], [], 0, []
+    direct, stepped, failed = [], [], 0
     for modulus in (19e3, rod.youngs_modulus):
         params = RodParams(length=rod.length, diameter=rod.diameter, youngs_modulus=modulus)
         L, EI = params.length, params.bending_stiffness[0]

@@ -56,6 +56,7 @@ class SimServer:
         self._suppressed = 0
         self.controller = Controller(cfg, time.monotonic())
         self._contact: tuple[tuple[float, float, float], float] = ((0.0, 0.0, 0.0), -1.0)  # set by the loop
+        self._beats = _HeartbeatWitness()
 
     # -- zenoh callbacks: decode and hand on, nothing else -------------------------------------
     # Whatever the decoder raises is a rejection: a ProtocolError as designed, anything else a decoder
@@ -122,6 +123,8 @@ class SimServer:
                     def reply(r: p.ActionReply, q=query) -> None:
                         q.reply(q.key_expr, p.encode(r))
                         q.drop()
+                if isinstance(a, p.Heartbeat):
+                    self._beats.arrived(arrival, a.header, c)
                 c.submit(arrival, a, reply)
             elif kind == "reject":
                 c.reject(a)
@@ -200,11 +203,13 @@ class SimServer:
             if now - last_wake > _DEAF_AFTER_S:  # this process was held up: it could not listen meanwhile
                 time.sleep(0.001)  # the zenoh threads hand on what waited for the GIL
                 c.credit_deaf_time(now - last_wake)
+                self._beats.deaf(now, now - last_wake)
                 now = time.monotonic()
             last_wake = now
             self._drain()
             c.apply_due(now)
             ticks.run_due(now)
+            self._beats.check(now, c)
             # Fixed-rate samples, plus extra ones right after a command or a change; the extra ones do not
             # shift the fixed schedule.
             if joints_every.due(now) or c.telemetry_due:
@@ -223,6 +228,52 @@ class SimServer:
             delay = ticks.next - time.monotonic()
             if delay > 0:
                 self._wake.wait(delay)
+
+
+class _HeartbeatWitness:
+    """What the loop saw of the holder's heartbeats, told in the log when the watchdog stops the robot
+    and again at the next heartbeat: whether the master fell silent (its next heartbeat was sent late)
+    or its heartbeats were held up on the way (sent on time, arrived late). The sent stamps are the
+    master's clock, so the delays are exact on one machine and approximate across two."""
+
+    def __init__(self):
+        self._last: tuple[float, float, int] | None = None  # the holder's last heartbeat: arrival, sent, seq
+        self._deaf: deque = deque(maxlen=32)  # (when, seconds) this process was held up
+        self._stopped_at: float | None = None  # the watchdog stop not yet followed by a heartbeat
+
+    def deaf(self, now: float, seconds: float) -> None:
+        self._deaf.append((now, seconds))
+
+    def arrived(self, arrival: float, header: p.Header, c: Controller) -> None:
+        if header.master != c.holder:
+            return
+        if self._stopped_at is not None and self._last is not None:
+            _, sent, seq = self._last
+            log.warning("watchdog: the next heartbeat (seq %d, %d after the last one heard) was sent %.0f ms "
+                        "after it and arrived %.0f ms after the stop, %.1f ms after it was sent",
+                        header.seq, (header.seq - seq) // 2, (header.sent - sent) * 1e3,
+                        (arrival - self._stopped_at) * 1e3, (_wall(arrival) - header.sent) * 1e3)
+            self._stopped_at = None
+        self._last = (arrival, header.sent, header.seq)
+
+    def check(self, now: float, c: Controller) -> None:
+        """After the ticks: did the watchdog just stop the robot?"""
+        if (self._stopped_at is None and c.state == p.State.PROTECTIVE_STOP and c.reason.startswith("no heartbeat")
+                and self._last is not None and self._last[0] < now):
+            self._stopped_at = now
+            arrival, sent, seq = self._last
+            deaf = [s for t, s in self._deaf if t > arrival]
+            log.warning("watchdog: %s; the last heartbeat heard (seq %d) arrived %.0f ms before this loop pass, "
+                        "%.1f ms after it was sent; this process was held up %d times since (%.0f ms credited)",
+                        c.reason, seq, (now - arrival) * 1e3, (_wall(arrival) - sent) * 1e3, len(deaf),
+                        sum(deaf) * 1e3)
+        elif c.state != p.State.PROTECTIVE_STOP:
+            self._stopped_at = None
+
+
+def _wall(monotonic: float) -> float:
+    """A time.monotonic() stamp on the wall clock (as a master's `sent`)."""
+    return monotonic + (time.time() - time.monotonic())
 
 
 class _Ticks:

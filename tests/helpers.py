@@ -67,9 +67,20 @@ def wait_for(model: ConsoleModel | tuple | None, cond: Callable[[], bool], timeo
         if cond():
             return time.monotonic() - t0
         if time.monotonic() - t0 > timeout:
-            states = ", ".join(f"{m.state}: {m.status.reason}" if m.status else m.state for m in models) or "?"
+            states = ", ".join(f"{m.state}: {m.status.reason}{_heartbeats_seen(m)}" if m.status else m.state
+                               for m in models) or "?"
             raise AssertionError(f"timed out after {timeout} s waiting for {what} (state {states})")
         time.sleep(0.005)
+
+
+def _heartbeats_seen(model: ConsoleModel) -> str:
+    """For a watchdog stop: what the console's keeper sent meanwhile (its longest recent interval and
+    whether it fell silent for a stalled GUI thread), to tell a silent console from a slow link."""
+    if model.state != "PROTECTIVE_STOP" or model.heartbeats is None:
+        return ""
+    recent = model.heartbeat_intervals_ms(250)
+    longest = f"{max(recent):.0f} ms" if recent else "none"
+    return f"; the keeper's longest of its last {len(recent)} intervals {longest}, GUI stalls {model.stalls}"
 
 
 def run_for(model: ConsoleModel | tuple, seconds: float) -> None:

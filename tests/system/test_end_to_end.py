@@ -1,6 +1,7 @@
 """The console model and the simulator as a real process, over real zenoh on loopback."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -150,14 +151,29 @@ def test_heartbeat_loss_trips_a_protective_stop(sim):
         peer.close()
 
 
-def test_frozen_console_stops_its_heartbeats_and_the_robot(sim):
+def test_frozen_console_stops_its_heartbeats_and_the_robot(capfd, robot_id):
+    sim = SimProcess(robot_id)
+    sim.start()  # its stderr into capfd
     m = ready_model(sim, gui_stall_ms=150.0)
     try:
         time.sleep(0.6)  # the GUI thread stops polling: the ticker goes silent, the slave stops
         wait_for(m, lambda: m.state == "PROTECTIVE_STOP", 2)
         assert "no heartbeat" in m.status.reason
+        beats = m.heartbeats.beats
+        wait_for(m, lambda: m.heartbeats.beats > beats + 5, 5, "the heartbeats again")  # polled: it thawed
     finally:
         m.close()
+        sim.stop()
+    # The simulator's log tells a silent console from a slow link: the keeper's next heartbeat (the
+    # next sequence number) was sent late, and arrived at once.
+    log = capfd.readouterr().err
+    stop = re.search(r"watchdog: no heartbeat from \S+ for \d+ ms; the last heartbeat heard \(seq (\d+)\) "
+                     r"arrived \d+ ms before this loop pass, ([\d.]+) ms after it was sent", log)
+    assert stop, log
+    nxt = re.search(r"watchdog: the next heartbeat \(seq (\d+), 1 after the last one heard\) was sent (\d+) ms "
+                    r"after it and arrived \d+ ms after the stop, ([\d.]+) ms after it was sent", log)
+    assert nxt and int(nxt[1]) == int(stop[1]) + 2, log
+    assert int(nxt[2]) >= 400 and float(nxt[3]) < 50 and float(stop[2]) < 50, log
 
 
 def _busy_gui_thread(m, starved: bool) -> dict:

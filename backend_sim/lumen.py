@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -60,7 +60,10 @@ from backend_sim.rod import Loads, RodParams, RodState, solve
 from console.nav.airway import Airway
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
-STRAIGHT_TIP_DEG = 2.0  # a tip tangent within this of the airway's axis at a division goes on straight
+STRAIGHT_TIP_DEG = 2.0
+DEBUG = False
+CONTACT_PASSES = 30  # rod solves at most per update while the wall's forces settle
+MAX_CONTACT_MOVE = 3.0  # mm: a pass moves no node further than this (the linear model's reach)  # a tip tangent within this of the airway's axis at a division goes on straight
 
 
 def _rz(alpha: float) -> np.ndarray:
@@ -79,6 +82,52 @@ def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     k = axis / s
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def _compliance(st: RodState, idx: np.ndarray, out: np.ndarray, rod: RodParams, softer_from: float,
+                softer: float) -> np.ndarray:
+    """C[a, b]: how far the gap at node idx[a] opens per newton pushed inward at node idx[b] (mm/N), the
+    rod linearised about `st`: a force F at p_j bends the rod before it with the moment (p_j - p) × F, and a
+    curvature change δu at s moves p_i by δu × (p_i - p) for s < s_i (bending and torsion; shear and the
+    loads' own stiffening left out). `out`: the outward normals, rod frame; from `softer_from` on the rod's
+    compliance is `softer` times its own. Symmetric (Maxwell-Betti), positive definite off the clamp."""
+    p, t, s = st.p, st.R[:, :, 2], st.s
+    A = np.cross(p[idx, None, :] - p[None, :, :], out[idx, None, :])  # (m, nodes, 3)
+    At = np.einsum("akx,kx->ak", A, t)
+    tt = At[:, None, :] * At[None, :, :]
+    bend = np.einsum("akx,bkx->abk", A, A) - tt
+    EI, _, GJ = rod.bending_stiffness
+    scale = np.where(0.5 * (s[:-1] + s[1:]) >= softer_from, softer, 1.0) * 0.5 * np.diff(s)
+    per_interval = scale * ((bend[..., :-1] + bend[..., 1:]) / EI + (tt[..., :-1] + tt[..., 1:]) / GJ)
+    upto = np.concatenate([np.zeros((len(idx), len(idx), 1)), np.cumsum(per_interval, axis=2)], axis=2)
+    m = np.minimum.outer(idx, idx)
+    return np.take_along_axis(upto, m[..., None], axis=2)[..., 0]
+
+
+def _lcp(C: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """f >= 0 with w = q + C f >= 0 and f·w = 0, for C symmetric positive definite: the minimum of
+    f·C f / 2 + q·f over f >= 0, by Lawson and Hanson's active-set method (finite; one pass per contact
+    that comes on or off)."""
+    n = len(q)
+    f, free = np.zeros(n), np.zeros(n, dtype=bool)
+    tol = 1e-12 * (1.0 + np.abs(q).max())
+    for _ in range(3 * n + 3):
+        w = q + C @ f
+        if free.all() or w[~free].min() >= -tol:
+            return f
+        free[np.flatnonzero(~free)[np.argmin(w[~free])]] = True
+        while True:
+            z = np.zeros(n)
+            z[free] = np.linalg.solve(C[np.ix_(free, free)], -q[free])
+            if z[free].min() > 0:
+                f = z
+                break
+            shrink = free & (z <= 0)
+            alpha = np.min(f[shrink] / (f[shrink] - z[shrink]))
+            f = f + alpha * (z - f)
+            free &= f > tol
+            f[~free] = 0.0
+    raise RuntimeError("contact forces: the complementarity problem did not resolve")
 
 
 class Track:
@@ -137,6 +186,15 @@ class Track:
 
 
 @dataclass(frozen=True)
+class WallContact:
+    """Where the wall holds the scope: neighbouring rod nodes on the wall, their forces summed."""
+
+    at: float  # mm from the section's base, force-weighted (negative: on the distal shaft)
+    position: np.ndarray  # (3,) the scope's centerline there, airway frame
+    force: np.ndarray  # (3,) N, the wall's force on the scope, airway frame
+
+
+@dataclass(frozen=True)
 class LumenState:
     inserted_mm: float  # scope length past the top of the trachea, after any stop
     blocked: bool
@@ -149,9 +207,11 @@ class LumenState:
     tip_direction: np.ndarray  # (3,) unit tangent
     tip_up: np.ndarray  # (3,) unit: the section's +bend side (rod d2), for the camera's roll
     section: np.ndarray  # (n, 3) the bending section's centerline, base → tip
-    contact_force: np.ndarray  # (3,) N, the wall's force on the section, airway frame
-    force: float  # N
-    contact_at: float  # mm along the section from its base (−1 without contact)
+    shaft: np.ndarray  # (k, 3) the distal shaft's centerline, its clamp → the section's base
+    contacts: tuple["WallContact", ...]  # every wall contact on the shaft and the section, base → tip
+    contact_force: np.ndarray  # (3,) N, the most loaded contact's force on the scope, airway frame
+    force: float  # N, its size: what the 0.2 N rule looks at
+    contact_at: float  # mm from the section's base (negative: on the shaft; nan without contact)
     deflection: float  # mm, tip displacement by the contact vs the free shape
     level: str  # "ok", "warning", "limit"
     forceps_protrusion_mm: float  # past the tip, along its path (0 inside the channel)
@@ -167,14 +227,57 @@ class LumenState:
 
 @dataclass
 class _Section:
-    local: np.ndarray  # (n, 3) developed-lumen frame at the base
+    local: np.ndarray  # (n, 3) the rod's nodes, distal shaft then bending section, in the developed lumen at
+    #                    the section's base (the shaft's nodes at z < 0)
+    first: int  # the index of the section's base node in `local`
     tip_tangent: np.ndarray  # local
     tip_up: np.ndarray  # local
-    force: np.ndarray  # local, N
-    contact_node: int  # -1 without contact
-    contact_at: float
+    forces: np.ndarray  # (n, 3) the wall's force on each node, local, N (zero off the wall)
     deflection: float
     solves: int
+
+    def patches(self) -> list[tuple[np.ndarray, float]]:
+        """The wall contacts: runs of neighbouring nodes on the wall, each as (its total force, local;
+        its force-weighted arc from the section's base, mm)."""
+        on = np.linalg.norm(self.forces, axis=1) > 0
+        out, k = [], 0
+        while k < len(on):
+            if not on[k]:
+                k += 1
+                continue
+            j = k
+            while j < len(on) and on[j]:
+                j += 1
+            F = self.forces[k:j]
+            w = np.linalg.norm(F, axis=1)
+            out.append((F.sum(axis=0), float(w @ self.local[k:j, 2] / w.sum())))
+            k = j
+        return out
+
+
+class _Wall:
+    """The lumen's wall around the rod for one update: the rod's nodes in the developed lumen (the frame
+    at the section's base, z along the route), their gaps to the wall and its outward normals there."""
+
+    def __init__(self, track: Track, s_base: float, Rz: np.ndarray, shaft_length: float, scope_radius: float):
+        self.track, self.s_base, self.Rz, self.shaft_length = track, s_base, Rz, shaft_length
+        self.scope_radius = scope_radius
+
+    def gaps(self, st: RodState, out: np.ndarray | None = None, held: np.ndarray | None = None):
+        """(local positions, gaps in mm, outward normals). The normal is the radial direction through the
+        node, except at `held` nodes (loaded) near the axis, where it keeps `out` (the one it was pushed
+        along): there the radial direction is ill-defined, and a node pushed past the axis must count
+        as further from that wall, not as touching the opposite one."""
+        local = st.p @ self.Rz.T - (0.0, 0.0, self.shaft_length)
+        clearance = np.maximum(self.track.radius(self.s_base + local[:, 2]) - self.scope_radius, 0.0)
+        off = np.hypot(local[:, 0], local[:, 1])
+        normal = np.zeros_like(local)
+        normal[:, :2] = local[:, :2] / np.maximum(off, 1e-12)[:, None]
+        normal[off < 1e-9] = (1.0, 0.0, 0.0)
+        if out is not None:
+            keep = held & (off < 0.5 * clearance + 1e-3)
+            normal[keep] = out[keep]
+        return local, clearance - np.einsum("kx,kx->k", local, normal), normal
 
 
 class ScopeInLumen:
@@ -183,16 +286,25 @@ class ScopeInLumen:
     def __init__(self, airway: Airway, rod_params: RodParams, *, scope_diameter: float = 5.2,
                  forceps_diameter: float = 1.8, channel_length: float = 600.0, entry_offset: float = 100.0,
                  fit_margin: float = 0.0, force_warning: float = 0.15, force_limit: float = 0.2,
-                 wall_tol: float = 0.02, max_force: float = 10.0):
-        self.airway, self.rod = airway, rod_params
+                 wall_tol: float = 0.02, max_force: float = 10.0, shaft_length: float = 40.0,
+                 shaft_stiffness: float = 2.0):
+        self.airway, self.section_params = airway, rod_params
+        # The rod solved in the lumen: the distal shaft (passive, straight, `shaft_stiffness` times the
+        # section's EI), then the driven bending section; clamped on the route shaft_length behind the section.
+        L = rod_params.length
+        self.shaft_length = shaft_length
+        self.rod = replace(rod_params, length=shaft_length + L,
+                           youngs_modulus=rod_params.youngs_modulus * shaft_stiffness,
+                           steps=max(1, round(rod_params.steps * (shaft_length + L) / L)))
+        self._drive = dict(bend_from=shaft_length, section_stiffness=1.0 / shaft_stiffness)
+        self._softer = shaft_stiffness  # the section's compliance relative to the shaft's
         self.scope_diameter, self.forceps_diameter = scope_diameter, forceps_diameter
         self.channel_length, self.entry_offset, self.fit_margin = channel_length, entry_offset, fit_margin
         self.force_warning, self.force_limit, self.wall_tol = force_warning, force_limit, wall_tol
         self.max_force = max_force  # N: a numerical cap, 50x the limit; beyond it the section is left in the wall
         self.track = Track(airway, [0])
         self._free: dict[float, RodState] = {}
-        self._warm: tuple[int, RodState] | None = None  # (contact node, solution)
-        self._last_force = 0.0
+        self._warm: tuple[np.ndarray, RodState] | None = None  # the last contact solve: node forces (rod frame), state
         self._cache: tuple | None = None
 
     @classmethod
@@ -253,63 +365,68 @@ class ScopeInLumen:
         if beta not in self._free:
             if len(self._free) > 64:
                 self._free.clear()
-            self._free[beta] = solve(self.rod, Loads(bend=beta))
+            self._free[beta] = solve(self.rod, Loads(bend=beta, **self._drive))
         return self._free[beta]
 
-    def _loaded_rod(self, beta: float, force: np.ndarray, at: float, k: int) -> RodState:
-        """The rod under `force` at arc `at` (node k), warm-started from the last loaded solve when it
-        had the same contact node, else from the free shape (the solver balances the new force on it)."""
-        guess = self._warm[1] if self._warm is not None and self._warm[0] == k else self._free_rod(beta)
-        st = solve(self.rod, Loads(bend=beta, point_forces=[(at, force)]), guess=guess)
-        self._warm = (k, st)
-        return st
-
     def _section(self, s_base: float, alpha: float, beta: float) -> _Section:
-        Rz = _rz(alpha)
+        """The rod against the wall: unilateral contact at every node of the distal shaft and the section
+        (`_settle`), from the last update's forces and shape, or from the free shape if that fails."""
+        Rz, Ls = _rz(alpha), self.shaft_length
         free = self._free_rod(beta)
-        local = free.p @ Rz.T
-        clearance = np.maximum(self.track.radius(s_base + local[:, 2]) - 0.5 * self.scope_diameter, 0.0)
-        off = np.hypot(local[:, 0], local[:, 1])
-        depth = off - clearance
-        k = int(np.argmax(depth))
-        if depth[k] <= self.wall_tol:
-            self._last_force = 0.0
-            return _Section(local, Rz @ free.R[-1][:, 2], Rz @ free.R[-1][:, 1], np.zeros(3), -1, -1.0, 0.0, 1)
-        normal_rod = -np.array([free.p[k, 0], free.p[k, 1], 0.0]) / off[k]  # inward, fixed during the search
-        at, wall = float(free.s[k]), float(clearance[k])
+        wall = _Wall(self.track, s_base, Rz, Ls, 0.5 * self.scope_diameter)
+        local, g, out = wall.gaps(free)
+        f, st, solves = np.zeros(len(g)), free, 1
+        if g.min() < -self.wall_tol:
+            tries = [(f, free)]
+            if self._warm is not None and len(self._warm[0]) == len(g) and self._warm[0].any():
+                tries.insert(0, self._warm)  # the last update's forces and shape: at 50 Hz nearly these
+            for f0, st0 in tries:
+                settled, f, st, (local, g, out), passes = self._settle(wall, f0.copy(), st0, beta)
+                solves += passes
+                if settled:
+                    break
+            self._warm = (f, st)
+        first = int(np.searchsorted(free.s, Ls - 1e-9))
+        return _Section(local, first, Rz @ st.R[-1][:, 2], Rz @ st.R[-1][:, 1], -(f[:, None] * out),
+                        float(np.linalg.norm(st.p[-1] - free.p[-1])), solves)
 
-        def penetration(f: float) -> tuple[float, RodState]:
-            """How far node k is beyond the wall, along the outward normal (a node pushed past the axis
-            counts as inside) and against the clearance where it was free: monotone in f."""
-            st = self._loaded_rod(beta, f * normal_rod, at, k)
-            return -float(np.dot(st.p[k], normal_rod)) - wall, st
-
-        # Safeguarded secant search on the force magnitude, bracketed by (0, free depth); the first
-        # guess is the last update's force (warm start at 50 Hz) or a straight cantilever's compliance.
-        compliance = at**3 / (3 * self.rod.bending_stiffness[0])
-        lo, hi = 0.0, math.inf  # penetration > 0 at lo, < 0 at hi
-        f_prev, g_prev = 0.0, float(depth[k])
-        f = self._last_force if self._last_force > 0 else g_prev / compliance
-        solves = 1
-        for _ in range(10):
-            g, st = penetration(f)
-            solves += 1
-            if abs(g) <= self.wall_tol:
-                break
-            lo, hi = (f, hi) if g > 0 else (lo, f)
-            slope = (g - g_prev) / (f - f_prev)
-            f_prev, g_prev = f, g
-            f = f - g / slope if slope < 0 else f + g * compliance
-            if not lo < f < hi:
-                f = 0.5 * (lo + hi) if math.isfinite(hi) else 2.0 * lo
-            if f >= self.max_force:  # the wall holds whatever it takes; the rod model stops here
-                f = self.max_force
-                g, st = penetration(f)
+    def _settle(self, wall: "_Wall", f: np.ndarray, st: RodState, beta: float):
+        """Passes from node forces `f` (N, inward) on the shape `st`: each solves the rod under the forces,
+        measures every node's gap, and solves the complementarity problem (forces >= 0, gaps >= 0, no force
+        across a gap) of the gaps linearised about that shape (`_compliance`, rescaled by what the last pass
+        saw: the loads' own stiffening, the normals turning) for the next forces; until every node is out of
+        the wall and every loaded one on it within wall_tol. (settled, f, state, gaps, solves)."""
+        free = self._free_rod(beta)
+        out = wall.gaps(st)[2]
+        scale, last, solves = 1.0, None, 0
+        for _ in range(CONTACT_PASSES):
+            loaded = np.flatnonzero(f)
+            if len(loaded):
+                F = -(f[loaded, None] * out[loaded]) @ wall.Rz  # inward, rod frame
+                st = solve(self.rod, Loads(bend=beta, point_forces=list(zip(free.s[loaded], F)), **self._drive),
+                           guess=st)
                 solves += 1
+            else:
+                st = free
+            gaps = local, g, out = wall.gaps(st, out, f > 0)
+            idx = np.flatnonzero(np.isfinite(g[1:])) + 1  # where there is a wall (the clamp does not move)
+            on = f > 0
+            if not len(idx) or (g[idx].min() >= -self.wall_tol and (not on.any() or g[on].max() <= self.wall_tol)):
+                return True, f, st, gaps, solves
+            if f.max() >= self.max_force:  # the wall holds whatever it takes; the rod model stops here
                 break
-        self._last_force = f
-        return _Section(st.p @ Rz.T, Rz @ st.R[-1][:, 2], Rz @ st.R[-1][:, 1], Rz @ (f * normal_rod),
-                        k, at, float(np.linalg.norm(st.p[-1] - free.p[-1])), solves)
+            C = _compliance(st, idx, out @ wall.Rz, self.rod, wall.shaft_length, self._softer)
+            if last is not None and np.array_equal(last[0], idx):
+                df = f[idx] - last[1]
+                predicted = df @ (last[3] @ df)
+                if predicted > 1e-12:
+                    scale = float(np.clip(df @ (g[idx] - last[2]) / predicted * scale, 0.3, 5.0))
+            C *= scale
+            last = (idx, f[idx].copy(), g[idx].copy(), C)
+            step = _lcp(C, g[idx] - C @ f[idx]) - f[idx]  # the gaps linear in the forces: g + C (f' - f)
+            moved = np.abs(C @ step).max()  # the largest change of a gap the linear model expects
+            f[idx] = np.clip(f[idx] + step * min(1.0, MAX_CONTACT_MOVE / max(moved, 1e-12)), 0.0, self.max_force)
+        return False, f, st, gaps, solves
 
     # -- forceps -------------------------------------------------------------------------------
 
@@ -348,7 +465,7 @@ class ScopeInLumen:
     def update(self, axial_mm: float, rotation_deg: float, bend_deg: float, forceps_mm: float = 0.0) -> LumenState:
         t0 = time.perf_counter()
         alpha, beta = math.radians(rotation_deg), math.radians(bend_deg)
-        L = self.rod.length
+        L = self.section_params.length
         inserted = float(axial_mm) - self.entry_offset
         ids = list(self.track.ids)
         while len(ids) > 1 and inserted < self.track.last_start:  # retracted above the division
@@ -377,11 +494,15 @@ class ScopeInLumen:
             self._set_route(self.track.ids + [child])
 
         s_base = reached - L
-        section = self.track.to_world(s_base, sec.local)
+        rod = self.track.to_world(s_base, sec.local)
+        section, shaft = rod[sec.first:], rod[: sec.first + 1]
         s_tip = s_base + sec.local[-1, 2]
         E_tip = self.track.frame(s_tip)
         tip, direction, up = section[-1], E_tip @ sec.tip_tangent, E_tip @ sec.tip_up
-        force_vec = self.track.frame(s_base + sec.local[max(sec.contact_node, 0), 2]) @ sec.force
+        contacts = tuple(WallContact(at, self.track.to_world(s_base, np.array([[0.0, 0.0, at]]))[0],
+                                     self.track.frame(s_base + at) @ F) for F, at in sec.patches())
+        top = max(contacts, key=lambda c: float(np.linalg.norm(c.force)), default=None)
+        force_vec = top.force if top is not None else np.zeros(3)
         force = float(np.linalg.norm(force_vec))
         level = "limit" if force >= self.force_limit else "warning" if force >= self.force_warning else "ok"
 
@@ -396,7 +517,8 @@ class ScopeInLumen:
             route=tuple(self.airway.branches[i].name for i in self.track.ids),
             branch=tip_branch.name, generation=tip_branch.generation,
             tip_position=tip, tip_direction=direction / np.linalg.norm(direction), tip_up=up / np.linalg.norm(up),
-            section=section, contact_force=force_vec, force=force, contact_at=sec.contact_at,
+            section=section, shaft=shaft, contacts=contacts, contact_force=force_vec, force=force,
+            contact_at=top.at if top is not None else math.nan,
             deflection=sec.deflection, level=level,
             forceps_protrusion_mm=float(np.linalg.norm(np.diff(f_path, axis=0), axis=1).sum()),
             forceps_tip=f_tip, forceps_path=f_path, forceps_branch=f_branch, forceps_stopped=f_stopped,

@@ -50,20 +50,25 @@ off-axis point there jumps by offset × the corner's angle.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from backend_sim.rod import Loads, RodParams, RodState, solve
+from backend_sim.rod import Loads, NotConverged, RodParams, RodState, solve
 from console.nav.airway import Airway
+
+log = logging.getLogger(__name__)
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
 STRAIGHT_TIP_DEG = 2.0
 DEBUG = False
-CONTACT_PASSES = 30  # rod solves at most per update while the wall's forces settle
-MAX_CONTACT_MOVE = 3.0  # mm: a pass moves no node further than this (the linear model's reach)  # a tip tangent within this of the airway's axis at a division goes on straight
+CONTACT_PASSES = 12  # rod solves at most per step while the wall's forces settle
+MAX_CONTACT_MOVE = 3.0  # mm: a pass moves no node further than this (the linear model's reach)
+JUNCTION_MM = 2.5  # the radius's step between two branches is spread over this on either side
+CONTACT_STEP_DEG = 5.0  # the wall's forces are followed through changes of the bend in steps of at most this  # a tip tangent within this of the airway's axis at a division goes on straight
 
 
 def _rz(alpha: float) -> np.ndarray:
@@ -157,6 +162,7 @@ class Track:
         self.frames = np.array(frames)
         self.length = float(self.s0[-1] + self.seg_len[-1])  # arc at the last branch's end
         self.last_start = self.length - airway.branches[ids[-1]].length
+        self._radius: tuple[np.ndarray, np.ndarray] | None = None  # the radius's knots, made when first asked
 
     def _seg(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         k = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
@@ -167,10 +173,24 @@ class Track:
         return self.a[k] + u[..., None] * self.tangent[k]
 
     def radius(self, s) -> np.ndarray:
-        k, u = self._seg(np.asarray(s, dtype=float))
-        w = np.clip(u / self.seg_len[k], 0.0, 1.0)
-        with np.errstate(invalid="ignore"):  # inf − inf on the lead-in
-            return np.where(np.isinf(self.r0[k]), np.inf, self.r0[k] + w * (self.r1[k] - self.r0[k]))
+        """The lumen's radius at arc s (inf on the lead-in). Where one branch ends and the next begins the
+        radius steps; the step is spread over JUNCTION_MM on either side, so the wall is a short cone there,
+        not a ledge (which no real airway has, and on which the contact passes chatter)."""
+        if self._radius is None:
+            ends = self.s0[1:] + self.seg_len[1:]
+            knots_s, knots_r = [self.s0[1]], [self.r0[1]]
+            for k in range(1, len(self.s0)):
+                if k > 1 and self.owner[k] != self.owner[k - 1]:  # a junction at s0[k]
+                    blend = min(JUNCTION_MM, 0.5 * self.seg_len[k - 1], 0.5 * self.seg_len[k])
+                    knots_s[-1] = self.s0[k] - blend
+                    knots_r[-1] = self.r1[k - 1] + (self.r0[k - 1] - self.r1[k - 1]) * blend / self.seg_len[k - 1]
+                    knots_s.append(self.s0[k] + blend)
+                    knots_r.append(self.r0[k] + (self.r1[k] - self.r0[k]) * blend / self.seg_len[k])
+                knots_s.append(ends[k - 1])
+                knots_r.append(self.r1[k])
+            self._radius = (np.array(knots_s), np.array(knots_r))
+        s = np.asarray(s, dtype=float)
+        return np.where(s < 0.0, np.inf, np.interp(s, *self._radius))
 
     def frame(self, s) -> np.ndarray:
         return self.frames[self._seg(np.asarray(s, dtype=float))[0]]
@@ -264,20 +284,22 @@ class _Wall:
         self.scope_radius = scope_radius
 
     def gaps(self, st: RodState, out: np.ndarray | None = None, held: np.ndarray | None = None):
-        """(local positions, gaps in mm, outward normals). The normal is the radial direction through the
-        node, except at `held` nodes (loaded) near the axis, where it keeps `out` (the one it was pushed
-        along): there the radial direction is ill-defined, and a node pushed past the axis must count
-        as further from that wall, not as touching the opposite one."""
+        """(local positions, gaps in mm, outward normals). The drive bends the rod in one plane and the lumen
+        is round, so the wall's forces lie in that plane and so does the rod: the normal at a node is the
+        bend's direction or its opposite, whichever side of the axis the node is on. A `held` node (loaded)
+        near the axis keeps the side in `out` it was pushed from: a node pushed past the axis must count as
+        further from that wall, not as touching the opposite one."""
         local = st.p @ self.Rz.T - (0.0, 0.0, self.shaft_length)
         clearance = np.maximum(self.track.radius(self.s_base + local[:, 2]) - self.scope_radius, 0.0)
-        off = np.hypot(local[:, 0], local[:, 1])
-        normal = np.zeros_like(local)
-        normal[:, :2] = local[:, :2] / np.maximum(off, 1e-12)[:, None]
-        normal[off < 1e-9] = (1.0, 0.0, 0.0)
+        bend = self.Rz[:, 1]  # the rod's +y (its bend) in the local frame: (sin α, cos α, 0)
+        along = local @ bend
+        side = np.where(along < 0.0, -1.0, 1.0)
         if out is not None:
-            keep = held & (off < 0.5 * clearance + 1e-3)
-            normal[keep] = out[keep]
-        return local, clearance - np.einsum("kx,kx->k", local, normal), normal
+            keep = held & (np.abs(along) < 0.5 * clearance + 1e-3)
+            side[keep] = np.sign(out[keep] @ bend)
+        off = np.hypot(along, local @ self.Rz[:, 0])
+        gap = clearance - np.where(side * along > 0, off, side * along)
+        return local, gap, side[:, None] * bend
 
 
 class ScopeInLumen:
@@ -304,7 +326,7 @@ class ScopeInLumen:
         self.max_force = max_force  # N: a numerical cap, 50x the limit; beyond it the section is left in the wall
         self.track = Track(airway, [0])
         self._free: dict[float, RodState] = {}
-        self._warm: tuple[np.ndarray, RodState] | None = None  # the last contact solve: node forces (rod frame), state
+        self._warm: tuple | None = None  # the last update in contact: rotation, bend (rad), node forces, rod state
         self._cache: tuple | None = None
 
     @classmethod
@@ -369,23 +391,34 @@ class ScopeInLumen:
         return self._free[beta]
 
     def _section(self, s_base: float, alpha: float, beta: float) -> _Section:
-        """The rod against the wall: unilateral contact at every node of the distal shaft and the section
-        (`_settle`), from the last update's forces and shape, or from the free shape if that fails."""
+        """The rod against the wall: unilateral contact at every node of the distal shaft and the section.
+        The wall's forces depend on the way the rod got there (a rod pressed far into a narrow airway can
+        rest in more than one shape), so they are followed from the last update's (or, without one, from
+        the straight rod) in steps of at most CONTACT_STEP_DEG of bend or of the bend's plane turning."""
         Rz, Ls = _rz(alpha), self.shaft_length
         free = self._free_rod(beta)
         wall = _Wall(self.track, s_base, Rz, Ls, 0.5 * self.scope_diameter)
         local, g, out = wall.gaps(free)
         f, st, solves = np.zeros(len(g)), free, 1
         if g.min() < -self.wall_tol:
-            tries = [(f, free)]
-            if self._warm is not None and len(self._warm[0]) == len(g) and self._warm[0].any():
-                tries.insert(0, self._warm)  # the last update's forces and shape: at 50 Hz nearly these
-            for f0, st0 in tries:
-                settled, f, st, (local, g, out), passes = self._settle(wall, f0.copy(), st0, beta)
+            warm = self._warm
+            if warm is None or len(warm[2]) != len(g):
+                warm = (alpha, 0.0, f, self._free_rod(0.0))  # straight, the rod lies on the route's axis
+            a0, b0, f, st = warm
+            turn = math.atan2(math.sin(alpha - a0), math.cos(alpha - a0))
+            steps = max(1, math.ceil(max(abs(beta - b0), max(abs(beta), abs(b0)) * abs(turn))
+                                     / math.radians(CONTACT_STEP_DEG)))
+            settled = True
+            for k in range(1, steps + 1):
+                a_k, b_k = a0 + turn * k / steps, b0 + (beta - b0) * k / steps
+                here = wall if k == steps else _Wall(self.track, s_base, _rz(a_k), Ls, 0.5 * self.scope_diameter)
+                settled, f, st, (local, g, out), passes = self._settle(here, f.copy(), st, b_k)
                 solves += passes
-                if settled:
-                    break
-            self._warm = (f, st)
+            if not settled:
+                log.debug("wall contact not settled at bend %.1f deg, rotation %.1f deg", math.degrees(beta),
+                          math.degrees(alpha))
+        # A contact the passes could not settle is not followed further: the next update starts straight.
+        self._warm = (alpha, beta, f, st) if f.any() and (g.min() >= -MAX_CONTACT_MOVE) else None
         first = int(np.searchsorted(free.s, Ls - 1e-9))
         return _Section(local, first, Rz @ st.R[-1][:, 2], Rz @ st.R[-1][:, 1], -(f[:, None] * out),
                         float(np.linalg.norm(st.p[-1] - free.p[-1])), solves)
@@ -396,25 +429,37 @@ class ScopeInLumen:
         across a gap) of the gaps linearised about that shape (`_compliance`, rescaled by what the last pass
         saw: the loads' own stiffening, the normals turning) for the next forces; until every node is out of
         the wall and every loaded one on it within wall_tol. (settled, f, state, gaps, solves)."""
-        free = self._free_rod(beta)
+        nodes = self._free_rod(0.0).s
         out = wall.gaps(st)[2]
-        scale, last, solves = 1.0, None, 0
+        scale, last, solves, best, before = 1.0, None, 0, None, None
         for _ in range(CONTACT_PASSES):
             loaded = np.flatnonzero(f)
             if len(loaded):
                 F = -(f[loaded, None] * out[loaded]) @ wall.Rz  # inward, rod frame
-                st = solve(self.rod, Loads(bend=beta, point_forces=list(zip(free.s[loaded], F)), **self._drive),
-                           guess=st)
+                try:
+                    shape = solve(self.rod, Loads(bend=beta, point_forces=list(zip(nodes[loaded], F)),
+                                                  **self._drive), guess=st, continuation=False)
+                except NotConverged:
+                    shape = None
                 solves += 1
             else:
-                st = free
-            gaps = local, g, out = wall.gaps(st, out, f > 0)
-            idx = np.flatnonzero(np.isfinite(g[1:])) + 1  # where there is a wall (the clamp does not move)
+                shape = self._free_rod(beta)
+            gaps = local, g, out_new = wall.gaps(shape, out, f > 0) if shape is not None else (None, None, None)
+            idx = np.flatnonzero(np.isfinite(g[1:])) + 1 if shape is not None else None  # walls (not the clamp)
             on = f > 0
-            if not len(idx) or (g[idx].min() >= -self.wall_tol and (not on.any() or g[on].max() <= self.wall_tol)):
+            miss = (max(-g[idx].min(), g[on].max() if on.any() else 0.0) if shape is not None and len(idx)
+                    else 0.0 if shape is not None else math.inf)
+            if DEBUG: print("  pass", solves, "miss", round(miss, 4), "f", np.round(f[f > 0], 3), np.flatnonzero(f))
+            if shape is None or (before is not None and miss > 2.0 * before[0] + MAX_CONTACT_MOVE):
+                if before is None:  # no solve from the start: nothing to step back to
+                    break
+                f = 0.5 * (before[1] + f)  # the step went too far (the rod snapped through, or buckled, or
+                continue  # Newton failed on it): half of it, from where it was
+            st, out = shape, out_new
+            if best is None or miss < best[0]:
+                best = (miss, f.copy(), st, gaps)
+            if not len(idx) or miss <= self.wall_tol:
                 return True, f, st, gaps, solves
-            if f.max() >= self.max_force:  # the wall holds whatever it takes; the rod model stops here
-                break
             C = _compliance(st, idx, out @ wall.Rz, self.rod, wall.shaft_length, self._softer)
             if last is not None and np.array_equal(last[0], idx):
                 df = f[idx] - last[1]
@@ -423,9 +468,14 @@ class ScopeInLumen:
                     scale = float(np.clip(df @ (g[idx] - last[2]) / predicted * scale, 0.3, 5.0))
             C *= scale
             last = (idx, f[idx].copy(), g[idx].copy(), C)
+            before = (miss, f.copy())
             step = _lcp(C, g[idx] - C @ f[idx]) - f[idx]  # the gaps linear in the forces: g + C (f' - f)
             moved = np.abs(C @ step).max()  # the largest change of a gap the linear model expects
+            f = f.copy()
             f[idx] = np.clip(f[idx] + step * min(1.0, MAX_CONTACT_MOVE / max(moved, 1e-12)), 0.0, self.max_force)
+        if best is None:
+            return False, f, st, wall.gaps(st), solves
+        _, f, st, gaps = best
         return False, f, st, gaps, solves
 
     # -- forceps -------------------------------------------------------------------------------

@@ -380,18 +380,22 @@ def _start(grid: _Grid, guess: RodState | None) -> tuple[np.ndarray, np.ndarray]
 
 
 def solve(params: RodParams, loads: Loads, guess: RodState | None = None,
-          tol: float = 1e-6, max_iter: int = 30) -> RodState:
+          tol: float = 1e-6, max_iter: int = 30, continuation: bool = True) -> RodState:
     """The static equilibrium of the clamped rod under `loads`.
 
     `tol` bounds the tip-moment residual relative to the loads and the sums of the kinks left between
     intervals (the tip then lies within ~tol of the loads' deflection from the converged one; Newton's next
     step would square it). `guess` is an earlier solution, e.g. the previous one of a ramp (a warm start);
-    without one Newton starts from the unloaded arcs. If Newton fails there, the loads are applied in increments.
+    without one Newton starts from the unloaded arcs. If Newton fails there, the loads are applied in increments
+    from the unloaded shape, unless `continuation` is False (then NotConverged: that way may end on another
+    equilibrium than the one near the guess).
     """
     grid = _Grid(params, loads)
     try:
         return _state(grid, *_newton(grid, *_start(grid, guess), tol, max_iter))
     except NotConverged:  # load continuation from the unloaded shape, its increments halved where Newton fails
+        if not continuation:
+            raise
         state, done, step, steps, load_steps = None, 0.0, 0.25, 0, 0
         while done < 1.0:
             lam = min(1.0, done + step)

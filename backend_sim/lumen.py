@@ -68,7 +68,9 @@ DEBUG = False
 CONTACT_PASSES = 12  # rod solves at most per step while the wall's forces settle
 MAX_CONTACT_MOVE = 3.0  # mm: a pass moves no node further than this (the linear model's reach)
 JUNCTION_MM = 2.5  # the radius's step between two branches is spread over this on either side
-CONTACT_STEP_DEG = 5.0  # the wall's forces are followed through changes of the bend in steps of at most this  # a tip tangent within this of the airway's axis at a division goes on straight
+CONTACT_STEP_DEG = 5.0  # the wall's forces are followed through changes of the bend in steps of at most this
+MIN_CONTACT_STEP_DEG = 0.1  # ... halved where they do not settle, down to this
+CONTACT_SOLVES = 120  # rod solves at most per update (~0.1 s)  # a tip tangent within this of the airway's axis at a division goes on straight
 
 
 def _rz(alpha: float) -> np.ndarray:
@@ -231,7 +233,6 @@ class LumenState:
     contacts: tuple["WallContact", ...]  # every wall contact on the shaft and the section, base → tip
     contact_force: np.ndarray  # (3,) N, the most loaded contact's force on the scope, airway frame
     force: float  # N, its size: what the 0.2 N rule looks at
-    contact_at: float  # mm from the section's base (negative: on the shaft; nan without contact)
     deflection: float  # mm, tip displacement by the contact vs the free shape
     level: str  # "ok", "warning", "limit"
     forceps_protrusion_mm: float  # past the tip, along its path (0 inside the channel)
@@ -255,18 +256,19 @@ class _Section:
     forces: np.ndarray  # (n, 3) the wall's force on each node, local, N (zero off the wall)
     deflection: float
     solves: int
+    held: float | None = None  # deg: the bend the wall let the section reach, when short of the drive's
 
     def patches(self) -> list[tuple[np.ndarray, float]]:
-        """The wall contacts: runs of neighbouring nodes on the wall, each as (its total force, local;
-        its force-weighted arc from the section's base, mm)."""
+        """The wall contacts: runs of neighbouring nodes on the same side's wall, each as (its total force,
+        local; its force-weighted arc from the section's base, mm)."""
         on = np.linalg.norm(self.forces, axis=1) > 0
         out, k = [], 0
         while k < len(on):
             if not on[k]:
                 k += 1
                 continue
-            j = k
-            while j < len(on) and on[j]:
+            j = k + 1
+            while j < len(on) and on[j] and self.forces[j] @ self.forces[k] > 0:  # neighbours on the same wall
                 j += 1
             F = self.forces[k:j]
             w = np.linalg.norm(F, axis=1)
@@ -287,16 +289,15 @@ class _Wall:
         """(local positions, gaps in mm, outward normals). The drive bends the rod in one plane and the lumen
         is round, so the wall's forces lie in that plane and so does the rod: the normal at a node is the
         bend's direction or its opposite, whichever side of the axis the node is on. A `held` node (loaded)
-        near the axis keeps the side in `out` it was pushed from: a node pushed past the axis must count as
-        further from that wall, not as touching the opposite one."""
+        keeps the side in `out` it is pushed from: pushed past the axis it counts as further from that
+        wall (its force must ease), not as touching the opposite one."""
         local = st.p @ self.Rz.T - (0.0, 0.0, self.shaft_length)
         clearance = np.maximum(self.track.radius(self.s_base + local[:, 2]) - self.scope_radius, 0.0)
         bend = self.Rz[:, 1]  # the rod's +y (its bend) in the local frame: (sin α, cos α, 0)
         along = local @ bend
         side = np.where(along < 0.0, -1.0, 1.0)
         if out is not None:
-            keep = held & (np.abs(along) < 0.5 * clearance + 1e-3)
-            side[keep] = np.sign(out[keep] @ bend)
+            side[held] = np.sign(out[held] @ bend)
         off = np.hypot(along, local @ self.Rz[:, 0])
         gap = clearance - np.where(side * along > 0, off, side * along)
         return local, gap, side[:, None] * bend
@@ -394,34 +395,46 @@ class ScopeInLumen:
         """The rod against the wall: unilateral contact at every node of the distal shaft and the section.
         The wall's forces depend on the way the rod got there (a rod pressed far into a narrow airway can
         rest in more than one shape), so they are followed from the last update's (or, without one, from
-        the straight rod) in steps of at most CONTACT_STEP_DEG of bend or of the bend's plane turning."""
-        Rz, Ls = _rz(alpha), self.shaft_length
+        the straight rod) in steps of at most CONTACT_STEP_DEG of bend or of the bend's plane turning,
+        halved where the contact does not settle. Where even small steps do not (the drive against a
+        wall that leaves it no room), the section stays at the bend it reached: `_Section.held`."""
+        Ls, radius = self.shaft_length, 0.5 * self.scope_diameter
         free = self._free_rod(beta)
-        wall = _Wall(self.track, s_base, Rz, Ls, 0.5 * self.scope_diameter)
+        wall = _Wall(self.track, s_base, _rz(alpha), Ls, radius)
         local, g, out = wall.gaps(free)
-        f, st, solves = np.zeros(len(g)), free, 1
+        f, st, solves, at = np.zeros(len(g)), free, 1, (alpha, beta)
         if g.min() < -self.wall_tol:
-            warm = self._warm
-            if warm is None or len(warm[2]) != len(g):
-                warm = (alpha, 0.0, f, self._free_rod(0.0))  # straight, the rod lies on the route's axis
-            a0, b0, f, st = warm
-            turn = math.atan2(math.sin(alpha - a0), math.cos(alpha - a0))
-            steps = max(1, math.ceil(max(abs(beta - b0), max(abs(beta), abs(b0)) * abs(turn))
-                                     / math.radians(CONTACT_STEP_DEG)))
-            settled = True
-            for k in range(1, steps + 1):
-                a_k, b_k = a0 + turn * k / steps, b0 + (beta - b0) * k / steps
-                here = wall if k == steps else _Wall(self.track, s_base, _rz(a_k), Ls, 0.5 * self.scope_diameter)
-                settled, f, st, (local, g, out), passes = self._settle(here, f.copy(), st, b_k)
-                solves += passes
-            if not settled:
-                log.debug("wall contact not settled at bend %.1f deg, rotation %.1f deg", math.degrees(beta),
-                          math.degrees(alpha))
-        # A contact the passes could not settle is not followed further: the next update starts straight.
-        self._warm = (alpha, beta, f, st) if f.any() and (g.min() >= -MAX_CONTACT_MOVE) else None
+            starts = [(alpha, 0.0, f, self._free_rod(0.0))]  # straight, the rod lies on the route's axis
+            if self._warm is not None and len(self._warm[2]) == len(g):
+                starts.insert(0, self._warm)
+            for a0, b0, f, st in starts:
+                turn = math.atan2(math.sin(alpha - a0), math.cos(alpha - a0))
+                span = max(abs(beta - b0), max(abs(beta), abs(b0)) * abs(turn))  # rad the section sweeps
+                done, du, at = 0.0, min(1.0, math.radians(CONTACT_STEP_DEG) / max(span, 1e-12)), (a0, b0)
+                while done < 1.0 and solves < CONTACT_SOLVES:
+                    u = min(1.0, done + du)
+                    a_u, b_u = a0 + turn * u, b0 + (beta - b0) * u
+                    here = wall if u == 1.0 else _Wall(self.track, s_base, _rz(a_u), Ls, radius)
+                    ok, f_u, st_u, gaps, passes = self._settle(here, f.copy(), st, b_u)
+                    solves += passes
+                    if ok:
+                        done, f, st, at, (local, g, out) = u, f_u, st_u, (a_u, b_u), gaps
+                        du *= 2.0
+                    elif du * span < math.radians(MIN_CONTACT_STEP_DEG) or f_u.max() >= self.max_force:
+                        break  # no room for the drive here, or the wall holds whatever it takes
+                    else:
+                        du *= 0.5
+                if done > 0.0 or not f.any():
+                    break
+            if at != (alpha, beta):
+                log.debug("wall contact: the section holds at bend %.2f deg, rotation %.2f deg (asked %.2f, %.2f)",
+                          *np.degrees([at[1], at[0], beta, alpha]))
+        self._warm = (*at, f, st) if f.any() else None
+        Rz = _rz(at[0])
         first = int(np.searchsorted(free.s, Ls - 1e-9))
         return _Section(local, first, Rz @ st.R[-1][:, 2], Rz @ st.R[-1][:, 1], -(f[:, None] * out),
-                        float(np.linalg.norm(st.p[-1] - free.p[-1])), solves)
+                        float(np.linalg.norm(st.p[-1] - free.p[-1])), solves,
+                        held=math.degrees(at[1]) if at != (alpha, beta) else None)
 
     def _settle(self, wall: "_Wall", f: np.ndarray, st: RodState, beta: float):
         """Passes from node forces `f` (N, inward) on the shape `st`: each solves the rod under the forces,
@@ -568,7 +581,6 @@ class ScopeInLumen:
             branch=tip_branch.name, generation=tip_branch.generation,
             tip_position=tip, tip_direction=direction / np.linalg.norm(direction), tip_up=up / np.linalg.norm(up),
             section=section, shaft=shaft, contacts=contacts, contact_force=force_vec, force=force,
-            contact_at=top.at if top is not None else math.nan,
             deflection=sec.deflection, level=level,
             forceps_protrusion_mm=float(np.linalg.norm(np.diff(f_path, axis=0), axis=1).sum()),
             forceps_tip=f_tip, forceps_path=f_path, forceps_branch=f_branch, forceps_stopped=f_stopped,

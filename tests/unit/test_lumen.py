@@ -206,7 +206,7 @@ def test_a_hard_bend_in_the_trachea_is_held_by_the_wall(airway):
     for bend in (-60.0, 60.0):
         s = sc.update(ENTRY + 90.0, 30.0, bend)
         assert_finite(s)
-        assert s.level == "limit" and s.contact_at == pytest.approx(sc.rod.length)  # the tip on the wall
+        assert s.level == "limit" and s.contacts[-1].at == pytest.approx(sc.section_params.length)  # the tip on the wall
         assert math.hypot(*s.tip_position[:2]) <= clearance + sc.wall_tol + 1e-9
 
 

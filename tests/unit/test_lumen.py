@@ -108,17 +108,18 @@ def test_a_gentle_bend_toward_the_upper_lobe_takes_the_scope_in_below_the_force_
         sc.update(rmb_end - 10.0, rot, 0.0)
         assert drive(sc, rmb_end - 10.0, rmb_end + 5.0, rot, bend, step=0.5).route[-1] == "BI"
     # a bend big enough to point the free tip nearer the RUL's way in than the BI's presses the RMB's wall
-    assert sc.update(rmb_end - 10.0, rotation, 45.0).force > 1.0
+    # past the limit
+    assert sc.update(rmb_end - 10.0, rotation, 45.0).force > sc.force_limit
 
 
 def test_where_the_wall_holds_the_tip_the_held_tip_picks_the_airway(airway):
-    # the 6.3 mm lingular bronchus leaves 0.5 mm around the scope: a 4° bend toward LB4 is held under the
-    # 2° at which a tip counts as straight, and the scope goes on into the straightest child, LB5;
-    # 5° tilts the held tip enough and takes it into LB4, still under the force limit
+    # the 6.3 mm lingular bronchus leaves 0.5 mm around the scope: a 2.5° bend toward LB4 is held under
+    # the 2° at which a tip counts as straight, and the scope goes on into the straightest child, LB5;
+    # 3° tilts the held tip enough and takes it into LB4, both far under the force limit
     path = airway.path(0, airway.branch("lingular bronchus").id)
     end = ENTRY + sum(airway.branches[i].length for i in path)
     routes = {}
-    for bend in (4.0, 5.0):
+    for bend in (2.5, 3.0):
         sc = scope(airway)
         state = drive_to(sc, airway, path[-1], axial_max=end - 12.0)
         assert state.route[-1] == "lingular bronchus"
@@ -128,7 +129,7 @@ def test_where_the_wall_holds_the_tip_the_held_tip_picks_the_airway(airway):
         routes[bend] = state.route[-1]
         assert 0.0 < max(forces) < 0.2
         assert state.branch == state.route[-1]  # the tip is in it
-    assert routes == {4.0: "LB5", 5.0: "LB4"}
+    assert routes == {2.5: "LB5", 3.0: "LB4"}
 
 
 def test_on_the_way_to_the_nodule_the_scope_stops_at_the_first_airway_narrower_than_itself(airway):
@@ -153,17 +154,20 @@ def test_wall_force_in_a_narrow_airway_rises_with_the_bend_and_reaches_the_limit
     state = drive_to(sc, airway, airway.nodule.branch)  # stopped in RB2, a 5.6 mm airway
     axial = state.axial_limit_mm - 1.0
     forces, levels = [], []
-    for bend in (0.0, 1.0, 3.0, 5.0, 10.0, 20.0):
+    # the tip rests on the wall, gently, until the section's far side meets the opposite wall (~8°, 0.09 N);
+    # from there the two hold the section straight and the force climbs ~0.3 N a degree
+    for bend in np.arange(0.0, 12.0, 0.1):
         s = sc.update(axial, 0.0, bend)
         assert_finite(s)
         forces.append(s.force)
         levels.append(s.level)
         if s.force > 0:
-            # the wall pushes the section back toward the axis: against the free bend's side
-            assert np.dot(s.contact_force, s.tip_up) < 0
+            # at the tip the wall pushes the section back toward the axis: against the free bend's side
+            assert s.contacts[-1].at > sc.section_params.length - 5.0
+            assert np.dot(s.contacts[-1].force, s.tip_up) < 0
             assert s.deflection > 0
     assert forces[0] == 0.0 and levels[0] == "ok"
-    assert all(b > a for a, b in zip(forces[1:], forces[2:])), forces
+    assert all(b > a for a, b in zip(forces, forces[1:]) if a > 0) and forces[10] > 0, forces
     assert levels == ["ok" if f < 0.15 else "warning" if f < 0.2 else "limit" for f in forces]
     assert "warning" in levels and levels[-1] == "limit" and forces[-1] > 0.2
 
@@ -206,7 +210,7 @@ def test_a_hard_bend_in_the_trachea_is_held_by_the_wall(airway):
     for bend in (-60.0, 60.0):
         s = sc.update(ENTRY + 90.0, 30.0, bend)
         assert_finite(s)
-        assert s.level == "limit" and s.contacts[-1].at == pytest.approx(sc.section_params.length)  # the tip on the wall
+        assert s.level == "limit" and s.contacts[-1].at > sc.section_params.length - 5.0  # the tip on the wall
         assert math.hypot(*s.tip_position[:2]) <= clearance + sc.wall_tol + 1e-9
 
 

@@ -296,7 +296,7 @@ def _plan_points(plan) -> list[Point]:
     along = np.append(np.arange(0.0, s[-1], PLAN_STEP_MM), s[-1])
     route = np.column_stack([np.interp(along, s, plan.route_points[:, j]) for j in range(3)])
     rows = [Point(f"route {i}", tuple(p), 0.0, (40, 200, 90, 255), "route") for i, p in enumerate(route)]
-    rows.append(Point("scope stop", tuple(plan.scope_stop_point), plan.scope_diameter, (40, 140, 230, 255), "stop"))
+    rows.append(Point("scope stop", tuple(plan.aim_point), plan.scope_diameter, (40, 140, 230, 255), "stop"))
     rows.append(Point("forceps end", tuple(plan.forceps_end_point), plan.forceps_diameter, (230, 160, 40, 255),
                       "stop"))
     return rows

@@ -101,10 +101,10 @@ class NavPanel(QtWidgets.QFrame):
         if nav.plan_version != self._plan_version:
             self._plan_version = nav.plan_version
             plan = nav.plan
-            scope = plan.route_points[plan.route_s <= plan.scope_stop_s]
-            forceps = plan.route_points[(plan.route_s >= plan.scope_stop_s) & (plan.route_s <= plan.reach_s)]
+            scope = plan.route_points[plan.route_s <= plan.aim_s]
+            forceps = plan.route_points[(plan.route_s >= plan.aim_s) & (plan.route_s <= plan.reach_s)]
             for view in self._maps():
-                view.set_plan(scope, forceps if len(forceps) > 1 else None, plan.scope_stop_point)
+                view.set_plan(scope, forceps if len(forceps) > 1 else None, plan.aim_point)
                 view.set_target(plan.target, max(plan.target_radius, 1.5))
         frame = nav.frame
         self.where.setText(self._where(frame))  # (a tracker gone stale brings no new frame)

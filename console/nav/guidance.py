@@ -162,7 +162,7 @@ def guide(airway: Airway, plan: Plan, position, direction, up, *, forceps_protru
     if idx < 0:
         return ctx.off_path(tb, s)
     tip_s = plan.s_of(tb, s)
-    to_stop = plan.scope_stop_s - tip_s
+    to_stop = plan.aim_s - tip_s
     at_stop = idx > plan.stop_index or (idx == plan.stop_index and (
         to_stop <= STOP_TOL_MM or (previous is not None and previous.stage == "forceps"
                                    and to_stop <= STOP_TOL_MM + FORCEPS_HOLD_MM)))
@@ -366,11 +366,14 @@ class _Ctx:
         if self.protrusion > FORCEPS_OUT_MM:
             nxt = plan.path[idx + 1] if idx < plan.stop_index else None
             return self._answer(tb, s, True, None, "scope", WITHDRAW, self._withdraw_all(), nxt,
-                                plan.scope_stop_s - tip_s, route=route)
+                                plan.aim_s - tip_s, route=route)
         if idx == plan.stop_index:  # on the way to the stop
-            to_stop = plan.scope_stop_s - tip_s
+            to_stop = plan.aim_s - tip_s
             nxt = plan.path[idx + 1] if idx + 1 < len(plan.path) else None
             where = f"the end of {bs[tb].name}" if plan.scope_stop_reason != "at the target" else "the target"
+            if plan.aim_s < plan.scope_stop_s:  # a tight airway: the bend needs the room before it
+                back = plan.scope_stop_s - plan.aim_s
+                where = f"{back:.0f} mm before {where}, where the bend has room to aim the forceps"
             text = f"Advance {to_stop:.0f} mm to {where} (the scope stops there)"
             if straighten:
                 text = "Straighten (" + _bend_words(0.0, self.bend_now) + f") and advance {to_stop:.0f} mm to {where}"
@@ -488,7 +491,7 @@ class _Ctx:
             # tracked heading (0.3° of EM noise) must not turn the advice into "withdraw"
             way, on_plan = list(plan.path), True
         f_tip = _walk(self.airway, way, tb, s, self.protrusion)
-        to_stop = plan.scope_stop_s - tip_s
+        to_stop = plan.aim_s - tip_s
         if not on_plan:
             div_s = plan.start_s[wrong]
             nxt = plan.path[wrong]
@@ -664,7 +667,7 @@ def guidance_bench(samples: int = 2000, seed: int = 5) -> dict:
     it = iter(picks)
     snap_t = timed(lambda: snap(airway, "coronal", next(it)), len(picks))
 
-    s = np.linspace(10.0, p.scope_stop_s, samples)
+    s = np.linspace(10.0, p.aim_s, samples)
     pos = p.point_at(s)
     ahead = p.point_at(s + 2.0) - pos
     ahead /= np.linalg.norm(ahead, axis=1, keepdims=True)

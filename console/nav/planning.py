@@ -40,6 +40,11 @@ from console.nav.airway import Airway
 from console.wire.robot import DEFAULTS
 
 PROJECTIONS = {"coronal": (0, 2), "sagittal": (1, 2), "axial": (0, 1)}  # the airway axes each map view shows
+# An airway that leaves the scope less than this across holds a bent section straight (the two walls press the
+# section's end from both sides): the forceps are aimed from AIM_BACK_MM short of its end (at most its middle),
+# where the section has the wider airway before it to bend in.
+AIM_ROOM_MM = 1.0
+AIM_BACK_MM = 5.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,6 +65,9 @@ class Plan:
     scope_stop_s: float  # where the scope tip stops: that airway's end, or the target if nearer
     scope_stop_point: np.ndarray  # (3,)
     scope_stop_reason: str  # "RB2a (4.4 mm) is narrower than the 5.2 mm scope", or "at the target"
+    aim_s: float  # where the scope tip stops to aim and deliver the forceps: scope_stop_s, or AIM_BACK_MM short
+    #               of it in an airway that leaves the scope under AIM_ROOM_MM across
+    aim_point: np.ndarray  # (3,)
     forceps_end_s: float  # how far the forceps can go: the end of the last airway on the path they fit
     forceps_end_point: np.ndarray  # (3,)
     forceps_stop_reason: str  # "" when they reach the target
@@ -85,8 +93,9 @@ class Plan:
 
     @property
     def forceps_mm(self) -> float:
-        """Forceps travel beyond the scope's stop needed to touch the target (if they get there)."""
-        return self.reach_s - self.scope_stop_s
+        """Forceps travel beyond the scope's tip, stopped to aim them, needed to touch the target (if they get
+        there)."""
+        return self.reach_s - self.aim_s
 
     @property
     def reaches_target(self) -> bool:
@@ -117,6 +126,7 @@ class Plan:
         return {"target": np.round(self.target, 2).tolist(), "target_radius": self.target_radius,
                 "path": list(self.names), "scope_stops_in": self.stop_name,
                 "scope_stop_s": round(self.scope_stop_s, 1), "scope_stop_reason": self.scope_stop_reason,
+                "aim_s": round(self.aim_s, 1),
                 "forceps_mm": round(self.forceps_mm, 1), "forceps_stop_reason": self.forceps_stop_reason,
                 "route_mm": round(self.length_mm, 1), "gap_mm": round(self.gap_mm, 1),
                 "forceps_heading": None if self.forceps_heading is None else np.round(self.forceps_heading, 3).tolist()}
@@ -167,6 +177,9 @@ def plan(airway: Airway, target_point=None, scope_diameter: float = DEFAULTS["sc
         stop_reason = f"{nxt.name} ({nxt.diameter:.1f} mm) is narrower than the {scope_diameter:.1f} mm scope"
     else:
         stop_s, stop_reason = reach_s, "at the target"
+    aim_s = stop_s
+    if stop_s < reach_s and bs[stop].diameter - scope_diameter < AIM_ROOM_MM:  # back, at most to the middle
+        aim_s = max(stop_s - AIM_BACK_MM, 0.5 * (start_s[stop] + stop_s))
 
     last = stop
     while last + 1 < len(bs) and bs[last + 1].diameter >= forceps_diameter:
@@ -188,6 +201,7 @@ def plan(airway: Airway, target_point=None, scope_diameter: float = DEFAULTS["sc
         target=target, target_radius=radius, branch=goal, path=path, names=tuple(b.name for b in bs),
         start_s=start_s, entry_point=entry_point, entry_s=entry_s, reach_s=reach_s, gap_mm=gap,
         stop_index=stop, scope_stop_s=stop_s, scope_stop_point=interp(stop_s), scope_stop_reason=stop_reason,
+        aim_s=aim_s, aim_point=interp(aim_s),
         forceps_end_s=forceps_end_s, forceps_end_point=interp(forceps_end_s), forceps_stop_reason=forceps_reason,
         forceps_heading=heading, route_s=route_s, route_points=route_points, route_branch=route_branch,
         scope_diameter=float(scope_diameter), forceps_diameter=float(forceps_diameter))

@@ -182,13 +182,14 @@ def test_at_the_scope_stop_the_forceps_take_over(airway, nodule_plan):
 
 
 def test_at_the_stop_the_advised_rotation_lets_the_least_bend_aim_the_forceps(airway, nodule_plan):
-    """Wedged in RB2 (5.6 mm) the 5.2 mm scope's tip is held by the wall: the force grows with the bend
-    (~0.04 N a degree) and the tip tilts ~1/4 of it, the same at every rotation. So the rotation is
-    what the aim can choose: after the advised one, the least bend that sends the simulator's forceps
-    down the path tilts the tip no more than the least tilt any heading needs (before: 0.5° more,
-    17.7° of bend and 0.68 N for 15.9° and 0.61 N)."""
+    """RB2 (5.6 mm) leaves the 5.2 mm scope 0.4 mm: at its end the walls hold a bent section from both
+    sides (10° of bend press 1 N). So the plan aims from 4.5 mm short of the end, the section's base in the
+    wider RUL: there the tip tilts ~0.55° a degree of bend at ~0.01 N a degree, the same at every
+    rotation, and the rotation is what the aim can choose. After the advised one, the least bend that
+    sends the simulator's forceps down the path (7.6°, 0.08 N) tilts the tip no more than the least
+    tilt any heading needs; a degree more gives the heading its room."""
     p = nodule_plan
-    axial = ENTRY + p.scope_stop_s
+    axial = ENTRY + p.aim_s
     sc, st, rotation = straight_pose(airway, p, axial)
     r = answer(airway, p, st)
     assert r.action == STEER and r.rotate_deg != 0.0 and r.bend_dir != 0
@@ -216,7 +217,7 @@ def test_at_the_stop_the_advised_rotation_lets_the_least_bend_aim_the_forceps(ai
         done = answer(airway, p, st, bend=r.bend_dir * (hi + more))
         if done.forceps_on_plan:
             break
-    assert ok and done.action == DELIVER and more <= 3.0, more
+    assert ok and done.action == DELIVER and more <= 2.0 and st.force < FORCE_LIMIT, (more, st.force)
 
 
 # -- closed loop: a new operator doing what the screen says -----------------------------------------
@@ -300,33 +301,38 @@ def test_following_the_instructions_reaches_the_scope_stop_and_then_the_nodule(a
     assert st.touches_nodule and st.nodule_distance < 0  # the simulator agrees: the forceps are in it
     assert r.forceps_to_target_mm <= 0.0 and r.forceps_on_plan
     assert st.route == nodule_plan.names[:nodule_plan.stop_index + 1] and st.forceps_branch == "RB2a.2.2.1"
-    # the scope got to its stop before the forceps came out
+    # the scope got to where it aims from (short of RB2's end, where the bend has room) before the forceps came
+    # out, as the guidance saw it (the tracker's noise: 0.5 mm RMS)
     first_out = next(s for s in op.states if s.forceps_protrusion_mm > 0)
-    assert nodule_plan.scope_stop_s - first_out.inserted_mm <= STOP_TOL_MM
+    assert nodule_plan.aim_s < nodule_plan.scope_stop_s
+    assert abs(nodule_plan.aim_s - first_out.inserted_mm) <= STOP_TOL_MM + (0.0 if noise is None else 1.0)
     said = [text for _, text in op.log]
     for phrase in ("Advance toward RMB", "advance into RUL", "advance into RB2", "Deliver the forceps", "At target"):
         assert any(phrase in t for t in said), phrase
     # never off the plan on the way
     assert all(not t.startswith("Retract") for t in said)
-    # gentle bends: the wall never holds the scope back (the slave would refuse to advance at 0.2 N)
+    # gentle bends: the wall never holds the scope back (the slave would refuse to advance at 0.2 N), and the
+    # forceps are aimed and delivered below the limit too
     assert op.refused == 0 and len(op.advancing) > 300
     assert max(op.advancing) < 0.15  # below the warning level, too
+    assert max(s.force for s in op.states) < FORCE_LIMIT
     assert any("bend up to 4°" in t or "bend down to -4°" in t for t in said)
 
 
 @pytest.mark.parametrize("noise", [None, 7, 8], ids=["exact-pose", "em-noise-7", "em-noise-8"])
-def test_where_the_wall_holds_the_tip_the_advice_bends_until_the_tip_shows_the_way_in(airway, noise):
-    # the 6.3 mm lingular bronchus holds the tip under the 2° that enter LB4 at the usual 4° of bend: the
-    # simulator's scope would go on into LB5. The advice watches the tilt the pose shows and asks for
-    # more, a degree at a time, until the tip points in (5°), and the scope goes where it said.
+def test_into_lb4_the_usual_gentle_bend_tilts_the_held_tip_enough_and_the_scope_goes_where_the_advice_said(
+        airway, noise):
+    # the 6.3 mm lingular bronchus leaves the 5.2 mm scope 0.55 mm: the wall holds the tip, but the distal
+    # shaft lets the section tilt (2.7° at the usual 4° of bend, over the 2° that enter LB4), so the
+    # advice needs no second round, and the scope goes where it said
     lb4 = airway.branch("LB4")
     p = plan(airway, target_point=lb4.point_at(0.8 * lb4.length))
     op = Operator(airway, p, rng=None if noise is None else np.random.default_rng(noise))
     st, r = op.run(3000)
     assert st.route == ("trachea", "LMB", "LUL", "lingular bronchus", "LB4") and st.branch == "LB4"
     said = [text for _, text in op.log]
-    assert any("(the wall holds the tip straight) and advance into LB4" in t for t in said), said
-    assert not any(t.startswith("Retract") for t in said)
+    assert any("advance into LB4" in t for t in said), said
+    assert not any("the wall holds the tip straight" in t or t.startswith("Retract") for t in said), said
     assert op.refused == 0 and max(op.advancing) < FORCE_LIMIT
 
 
@@ -348,13 +354,15 @@ def lingular_pose(airway, bend):
 
 
 def test_the_held_tip_advice_waits_for_the_average_bends_at_most_to_its_cap_and_then_says_so(airway):
-    guide_ = Guide(airway, lingular_pose(airway, 4.0)[0], steering=ROBOT)
-    p, st = lingular_pose(airway, 5.0)  # the pose shows 2.12°, near the 2.1° it needs: a few samples first
+    # A tighter airway, holding the tip straighter than this phantom's do, is stood in for by the lingular
+    # pose at less bend than the guidance is told is set: 2.9° shows ~2.11°, 2.45° ~1.87°
+    guide_ = Guide(airway, lingular_pose(airway, 2.45)[0], steering=ROBOT)
+    p, st = lingular_pose(airway, 2.9)  # told 5°: near the 2.1° it needs, so a few samples first
     said = [guide_.update(st.tip_position, st.tip_direction, st.tip_up, 0.0, 5.0 + 0.01 * (k % 2)).action
             for k in range(12)]  # a bend that jitters by 0.01° is still the same bend
     assert said[0] == STEER and said[-1] == ADVANCE
-    # held at 1.86° with 6° asked (the cap, ~0.2 N): no more bend and no going round again from 4°
-    p, st = lingular_pose(airway, 4.0)
+    # held at ~1.87° with 6° asked (the cap): no more bend and no going round again from 4°
+    p, st = lingular_pose(airway, 2.45)
     guide_ = Guide(airway, p, steering=ROBOT)
     last = [guide_.update(st.tip_position, st.tip_direction, st.tip_up, 0.0, 6.0) for _ in range(12)][-1]
     assert last.action == AT_LIMIT and "LB4 cannot be entered from here" in last.instruction, last.instruction

@@ -187,7 +187,9 @@ def tip_handler(cfg: SimConfig):
                     bend=bend, contact_force=st.contact_force.tolist(), force=st.force, deflection=st.deflection,
                     solve_ms=st.solve_ms, shape=np.round(st.section, 4).tolist(), frame="airway", branch=st.branch,
                     advance_limit=limit, reason=st.reason, forceps_protrusion=st.forceps_protrusion_mm,
-                    forceps_tip=st.forceps_tip.tolist(), touches_nodule=st.touches_nodule), st.tip_position
+                    forceps_tip=st.forceps_tip.tolist(), touches_nodule=st.touches_nodule,
+                    contacts=[p.WallContact(at=round(c.at, 3), position=np.round(c.position, 4).tolist(),
+                                            force=np.round(c.force, 6).tolist()) for c in st.contacts]), st.tip_position
     return in_airway
 
 

@@ -109,8 +109,8 @@ class AxisRow(_Readout):
 
 
 class TipRow(_Readout):
-    """The slave's rod model: contact force on the tip against the warning and limit, the deflection it
-    causes, and the tip position."""
+    """The slave's rod model: the most loaded wall contact's force against the warning and limit, how many
+    contacts the wall makes, the deflection they cause, and the tip position."""
 
     def __init__(self, grid: QtWidgets.QGridLayout, row: int):
         super().__init__(grid, row, "Tip contact force", "N", ForceBar())
@@ -127,7 +127,9 @@ class TipRow(_Readout):
         self.value.setText(f"{tip.force:.3f}")
         x, y, z = tip.position
         where = f"in {tip.branch}    " if tip.branch else ""
-        self.detail.setText(f"{where}deflection {tip.deflection:.2f} mm    tip ({x:.1f}, {y:.1f}, {z:.1f}) mm    "
+        n = len(tip.contacts)
+        wall = f"{n} wall contact{'' if n == 1 else 's'}    " if n else ""
+        self.detail.setText(f"{where}{wall}deflection {tip.deflection:.2f} mm    tip ({x:.1f}, {y:.1f}, {z:.1f}) mm    "
                             f"warn {robot.force_warning:g} / limit {robot.force_limit:g} N")
         self.bar.set_force(tip.force, robot.force_warning, robot.force_limit, level)
         self.flag.setText({"ok": "", "warning": "WARNING", "limit": "LIMIT"}[level])

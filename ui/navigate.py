@@ -1,7 +1,7 @@
 """The headless `navigate` scenario: register the EM tracker on the landmarks, follow the guidance by
 touch from the trachea to the target, deliver the forceps into the nodule and take a biopsy (open and
 close the jaws). Every action goes through the widgets; the report carries the distance to the target
-over time.
+and the wall's force on the scope over time, and the run fails if that force ever reached the slave's limit.
 
 The scripted operator's eyes: while registering, it recognises where the tip is from the simulator's
 tip readout (the camera shows the same); from then on it looks only at the console's guidance, which
@@ -14,12 +14,14 @@ import math
 import time
 
 import numpy as np
+from PySide6.QtCore import QTimer
 
 from console.nav import guidance as gd
 from ui.tour import Tour, pump, wait_until
 
 BRAKE_MM = {"normal": 0.6, "fine": 0.1}  # about how far a released axial jog runs on at that speed
 STEP_TIMEOUT_S = 20.0
+FORCE_SAMPLE_MS = 50  # the wall force is read from the slave's tip state this often for the report
 
 
 class Navigate(Tour):
@@ -30,6 +32,25 @@ class Navigate(Tour):
         self.distance: list[dict] = []  # over time: tip and forceps to the target
         self.protective_stops: list[str] = []  # the slave's reasons, each re-enabled by touch as an operator would
         self._t0 = time.monotonic()
+        self.forces: list[dict] = []  # over time: the wall's force on the scope (the slave's rod model)
+        self._sampler = QTimer()
+        self._sampler.timeout.connect(self._sample_force)
+        self._sampler.start(FORCE_SAMPLE_MS)
+
+    def _sample_force(self) -> None:
+        tip = self.model.tip
+        if tip is not None:
+            self.forces.append({"t": round(time.monotonic() - self._t0, 2), "force_n": round(tip.force, 4),
+                                "branch": tip.branch})
+
+    def force_below_limit(self) -> tuple[bool, str]:
+        limit = self.model.robot.force_limit if self.model.robot else math.inf
+        top = max(self.forces, key=lambda f: f["force_n"], default=None)
+        if top is None:
+            return False, "no tip state from the slave"
+        return top["force_n"] < limit, (f"the wall's force on the scope at most {top['force_n']:.3f} N (at "
+                                        f"{top['t']:.1f} s, in {top['branch']}), limit {limit} N, "
+                                        f"{len(self.forces)} samples")
 
     def hold_until(self, axis, direction, done, timeout_s) -> bool:
         self.recover()
@@ -213,6 +234,8 @@ class Navigate(Tour):
         self.step("to_scope_stop", lambda: self.follow((gd.DELIVER, gd.AT_TARGET), 150.0), camera=True)
         self.step("deliver_forceps", lambda: self.follow((gd.AT_TARGET,), 90.0), camera=True)
         self.step("biopsy", self.biopsy, camera=True)
+        self._sampler.stop()
+        self.step("force_below_limit", self.force_below_limit)
         return all(r.passed for r in self.results)
 
     def report(self) -> dict:
@@ -223,5 +246,7 @@ class Navigate(Tour):
                 "distance_to_target": self.distance,
                 "tip_to_target_mm": {"start": first.get("tip_to_target_mm"), "end": last.get("tip_to_target_mm")},
                 "forceps_to_target_mm_end": last.get("forceps_to_target_mm"),
+                "force_over_time": self.forces,
+                "force_max_n": max((f["force_n"] for f in self.forces), default=None),
                 "nav_update_ms_median": (round(float(np.median(self.model.navigation.update_ms)), 3)
                                          if self.model.navigation.update_ms else math.nan)}

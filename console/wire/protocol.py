@@ -246,6 +246,14 @@ class AxisInfo(msgspec.Struct):
     home: float
 
 
+class WallContact(msgspec.Struct):
+    """Where the airway wall holds the scope (the simulator: neighbouring rod nodes on one wall, summed)."""
+
+    at: float  # mm from the bending section's base (negative: on the distal shaft behind it)
+    position: list[float]  # the scope's centerline there, mm, in the TipState's frame
+    force: list[float]  # N, the wall's force on the scope
+
+
 class TipState(msgspec.Struct):
     """The bending section's tip from the slave's rod model (the simulator: its Cosserat rod)."""
 
@@ -255,8 +263,8 @@ class TipState(msgspec.Struct):
     position: list[float]  # tip position, mm, robot base frame (the seed's kinematics frame)
     direction: list[float]  # unit tip tangent, robot base frame
     bend: float  # the drive's bend the shape was solved for, deg
-    contact_force: list[float]  # N, robot base frame, acting on the tip
-    force: float  # |contact_force|, N
+    contact_force: list[float]  # N, the most loaded wall contact's force on the scope (frame: `frame`)
+    force: float  # |contact_force|, N: what the slave's force limit looks at
     deflection: float  # tip displacement the contact force causes, mm
     solve_ms: float  # time the model took for this sample
     shape: list[list[float]] = []  # the section's centerline base → tip, mm
@@ -268,6 +276,7 @@ class TipState(msgspec.Struct):
     forceps_protrusion: float = 0.0  # mm beyond the tip
     forceps_tip: list[float] = []
     touches_nodule: bool = False
+    contacts: list[WallContact] = []  # every wall contact on the distal shaft and the section, base → tip
 
 
 class CameraFrame(msgspec.Struct):

@@ -90,6 +90,8 @@ class LumenConfig(ConfigSection):
     entry_offset: float  # mm of axial travel before the tip passes the top of the trachea (< 0: starts inside)
     channel_length: NonNegative  # mm of forceps delivery inside the working channel
     forceps_diameter: NonNegative  # mm
+    shaft_length: Positive  # mm of the distal shaft behind the bending section that the wall may deflect
+    shaft_stiffness: Positive  # its EI over the bending section's
 
 
 class EmConfig(ConfigSection):

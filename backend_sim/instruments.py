@@ -178,7 +178,8 @@ def tip_handler(cfg: SimConfig):
 
     lumen = ScopeInLumen.from_config(Airway.load(), cfg.rod, channel_length=cfg.lumen.channel_length,
                                      entry_offset=cfg.lumen.entry_offset,
-                                     forceps_diameter=cfg.lumen.forceps_diameter)
+                                     forceps_diameter=cfg.lumen.forceps_diameter,
+                                     shaft_length=cfg.lumen.shaft_length, shaft_stiffness=cfg.lumen.shaft_stiffness)
 
     def in_airway(axial, rotation, bend, forceps, force, at):
         st = lumen.update(axial, rotation, bend, forceps)

@@ -1,37 +1,44 @@
 """The bronchoscope in the airway lumen: where the insertion tube goes, which branch it enters, where
-it is stopped, the wall contact on its bending section, and the forceps beyond its tip. Pure numpy
-(Qt-free, no zenoh); the simulator calls `ScopeInLumen.update` at ~50 Hz.
+it is stopped, the wall's contacts along its distal shaft and bending section, and the forceps beyond
+its tip. Pure numpy (Qt-free, no zenoh); the simulator calls `ScopeInLumen.update` at ~50 Hz.
 
-Model and choices:
+Model and choices (docs/lumen.md has the figures):
 - Frame: the airway frame of console.nav.airway (mm; +x patient left, +y anterior, +z caudal). The robot's
   axial axis enters along the trachea (+z) at the origin: the scope's inserted length is
   axial − `entry_offset` (default 100 mm of mouth and tube before the top of the trachea).
 - The route is a list of branches from the trachea. The insertion tube follows the lumen: the scope
   lies along the route's centerline, carrying a twist-free (parallel-transported) frame (e1, e2, t)
   that is (x, y, z) in the trachea. Above the trachea the route continues straight up.
-- The bending section (the rod's length, 50 mm) has its base at (inserted − length) on the route,
-  clamped along the tangent there. Its shape is the Cosserat rod (backend_sim.rod) as in
-  backend_sim.tip: the drive bends it toward rod +y, and rotation α turns that to (sin α, cos α) in
-  (e1, e2), so rotation 0 bends toward e2, anterior (+y) in the trachea, −90° toward the patient's
-  right. The rod is solved in a straightened lumen ("developed" along the route): a rod point at
-  (x, y, z) lies at route arc (base + z), offset by x e1 + y e2. The lumen's own turns therefore cost
-  no force; the wall acts only against the commanded bend.
-- Wall contact: the clearance at each rod node is the lumen radius at its arc minus the scope's
-  radius. Where the free shape goes further off the axis than that, one point force (inward, at the
-  deepest node, fixed direction) is applied and its magnitude found by a 1-D (Illinois) search with the
-  rod solve inside, until that node sits on the wall within `wall_tol` (capped at `max_force`). Level: "ok" below
-  `force_warning`, "warning", "limit" from `force_limit` (docs/architecture.md §3: 0.15 N / 0.2 N).
+- The rod (backend_sim.rod) is the distal shaft (`shaft_length`, passive and straight, `shaft_stiffness`
+  times the section's EI) and then the bending section (50 mm), clamped along the route shaft_length
+  behind the section's base, which is (inserted − 50) on the route. The drive bends the section toward
+  rod +y, and rotation α turns that to (sin α, cos α) in (e1, e2), so rotation 0 bends toward e2,
+  anterior (+y) in the trachea, −90° toward the patient's right. The rod is solved in a straightened
+  lumen ("developed" along the route): a rod point at (x, y, z) lies at route arc (base + z), offset by
+  x e1 + y e2. The lumen's own turns therefore cost no force; the wall acts against the commanded bend.
+- Wall contact, unilateral, at every node of the rod: a node's gap is the lumen radius at its arc
+  (junctions between branches spread over ±JUNCTION_MM) less the scope's radius, less its distance from
+  the axis. The drive bends the rod in one plane and the lumen is round, so the wall's forces lie in that
+  plane: inward, along the bend's direction or against it. Each pass solves the rod under the node forces
+  and then the linear complementarity problem (forces ≥ 0, gaps ≥ 0, no force across a gap) of the gaps
+  linearised in the forces (the rod's compliance about its present shape, `_compliance`), until every
+  node is out of the wall and every loaded one on it within `wall_tol`. The forces are followed from the
+  last update's, through changes of the bend in steps (a rod pressed into a narrow airway can rest in
+  more than one shape); where the drive finds no room (the force cap `max_force`, or steps that do not
+  settle) the section stays at the bend it reached. Neighbouring loaded nodes on one wall are one
+  contact; `force` is the most loaded one's, and its level "ok" below `force_warning`, "warning",
+  "limit" from `force_limit` (docs/architecture.md §3: 0.15 N / 0.2 N): the slave's rule.
 - Branches: when the inserted length reaches the end of the route's last branch, the tip's tangent as
   the rod and the wall leave it picks the child (`_entered`): within 2° of the airway's axis, the
   straightest child; else the child whose way in lies closest in azimuth about the axis to the tip's
   tilt (the tip catches that orifice's rim and is guided in as the scope advances). The bend's size
   does not matter beyond that, so a gentle one (4°) does it at little force: the RUL leaves the RMB at
   94°, and a bend that points the free tip nearer to it than to the BI (~45°) presses the RMB's wall
-  with > 1 N. Where the wall holds the tip, it is the held tangent that counts: in the 6.3 mm lingular
-  bronchus a 4° bend toward LB4 leaves the tip under 2° and the scope goes on into LB5; 5° takes it
-  into LB4. This is the simulator's own model: the console's guidance predicts the choice with a rule
-  of its own (console/nav/planning.py) from the commanded bend; the tests hold the two side by side
-  at the main bronchi, the RUL and LB4.
+  past the limit. Where the wall holds the tip, it is the held tangent that counts: in the 6.3 mm
+  lingular bronchus a 2.5° bend toward LB4 leaves the tip under 2° and the scope goes on into LB5; 3°
+  takes it into LB4. This is the simulator's own model: the console's guidance predicts the choice with
+  a rule of its own (console/nav/planning.py) from the commanded bend; the tests hold the two side by
+  side at the main bronchi, the RUL and LB4.
   Retracting above a branch's start leaves it (the next advance chooses again). A child narrower
   (mean diameter) than scope_diameter + fit_margin, or an airway with no children, stops the
   advance at the division: the state says blocked, why, and the largest axial reachable. While
@@ -41,11 +48,12 @@ Model and choices:
   with the tip's heading (`_forceps_ids`); it does not enter airways narrower than
   `forceps_diameter`, and stops at an airway's end. `touches_nodule` when its tip is inside the nodule.
 
-Limits: one contact point, so beyond ~90° of bend in a segmental airway the section's middle goes
-through the far wall and from ~130° the force reaches the cap (level "limit" either way); the
-developed lumen ignores the carina ridge and the lumen's curvature (a real section is also loaded where the airway turns); gravity on the section is neglected (it
-moves the tip ~0.05 mm with the effective stiffness); the frame jumps at the route's corners, so an
-off-axis point there jumps by offset × the corner's angle.
+Limits: contact at the rod's nodes (every 5 mm), so between two nodes the rod may bulge past a tight
+wall by up to the sagitta of its curve there; frictionless; the developed lumen ignores the carina
+ridge, side openings and the lumen's curvature (a real section is also loaded where the airway turns);
+the rod behind the shaft's clamp lies on the centerline; gravity on the rod is neglected (it moves the
+tip ~0.05 mm with the effective stiffness); the frame jumps at the route's corners, so an off-axis point
+there jumps by offset × the corner's angle.
 """
 
 from __future__ import annotations
@@ -63,14 +71,13 @@ from console.nav.airway import Airway
 log = logging.getLogger(__name__)
 
 ABOVE_TRACHEA_MM = 1000.0  # length of the straight, wall-free lead-in the route has above the origin
-STRAIGHT_TIP_DEG = 2.0
-DEBUG = False
+STRAIGHT_TIP_DEG = 2.0  # a tip tangent within this of the airway's axis at a division goes on straight
 CONTACT_PASSES = 12  # rod solves at most per step while the wall's forces settle
 MAX_CONTACT_MOVE = 3.0  # mm: a pass moves no node further than this (the linear model's reach)
 JUNCTION_MM = 2.5  # the radius's step between two branches is spread over this on either side
 CONTACT_STEP_DEG = 5.0  # the wall's forces are followed through changes of the bend in steps of at most this
 MIN_CONTACT_STEP_DEG = 0.1  # ... halved where they do not settle, down to this
-CONTACT_SOLVES = 120  # rod solves at most per update (~0.1 s)  # a tip tangent within this of the airway's axis at a division goes on straight
+CONTACT_SOLVES = 60  # rod solves at most per update (~60 ms on this machine): past it the section holds
 
 
 def _rz(alpha: float) -> np.ndarray:
@@ -258,9 +265,9 @@ class _Section:
     solves: int
     held: float | None = None  # deg: the bend the wall let the section reach, when short of the drive's
 
-    def patches(self) -> list[tuple[np.ndarray, float]]:
-        """The wall contacts: runs of neighbouring nodes on the same side's wall, each as (its total force,
-        local; its force-weighted arc from the section's base, mm)."""
+    def patches(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The wall contacts: runs of neighbouring nodes on the same side's wall, each as (its total force;
+        its force-weighted node position), local."""
         on = np.linalg.norm(self.forces, axis=1) > 0
         out, k = [], 0
         while k < len(on):
@@ -272,7 +279,7 @@ class _Section:
                 j += 1
             F = self.forces[k:j]
             w = np.linalg.norm(F, axis=1)
-            out.append((F.sum(axis=0), float(w @ self.local[k:j, 2] / w.sum())))
+            out.append((F.sum(axis=0), w @ self.local[k:j] / w.sum()))
             k = j
         return out
 
@@ -440,8 +447,9 @@ class ScopeInLumen:
         """Passes from node forces `f` (N, inward) on the shape `st`: each solves the rod under the forces,
         measures every node's gap, and solves the complementarity problem (forces >= 0, gaps >= 0, no force
         across a gap) of the gaps linearised about that shape (`_compliance`, rescaled by what the last pass
-        saw: the loads' own stiffening, the normals turning) for the next forces; until every node is out of
-        the wall and every loaded one on it within wall_tol. (settled, f, state, gaps, solves)."""
+        saw of the loads' own stiffening) for the next forces; until every node is out of the wall and every
+        loaded one on it within wall_tol. A pass that makes things much worse is halved back. (settled, f,
+        state, gaps, solves), the best pass when it does not settle."""
         nodes = self._free_rod(0.0).s
         out = wall.gaps(st)[2]
         scale, last, solves, best, before = 1.0, None, 0, None, None
@@ -457,12 +465,12 @@ class ScopeInLumen:
                 solves += 1
             else:
                 shape = self._free_rod(beta)
-            gaps = local, g, out_new = wall.gaps(shape, out, f > 0) if shape is not None else (None, None, None)
-            idx = np.flatnonzero(np.isfinite(g[1:])) + 1 if shape is not None else None  # walls (not the clamp)
-            on = f > 0
-            miss = (max(-g[idx].min(), g[on].max() if on.any() else 0.0) if shape is not None and len(idx)
-                    else 0.0 if shape is not None else math.inf)
-            if DEBUG: print("  pass", solves, "miss", round(miss, 4), "f", np.round(f[f > 0], 3), np.flatnonzero(f))
+            miss = math.inf  # how far the worst node is from where it should be: in the wall, or off it loaded
+            if shape is not None:
+                gaps = local, g, out_new = wall.gaps(shape, out, f > 0)
+                idx = np.flatnonzero(np.isfinite(g[1:])) + 1  # where there is a wall (the clamp does not move)
+                on = f > 0
+                miss = max(-g[idx].min(), g[on].max() if on.any() else 0.0) if len(idx) else 0.0
             if shape is None or (before is not None and miss > 2.0 * before[0] + MAX_CONTACT_MOVE):
                 if before is None:  # no solve from the start: nothing to step back to
                     break
@@ -562,8 +570,8 @@ class ScopeInLumen:
         s_tip = s_base + sec.local[-1, 2]
         E_tip = self.track.frame(s_tip)
         tip, direction, up = section[-1], E_tip @ sec.tip_tangent, E_tip @ sec.tip_up
-        contacts = tuple(WallContact(at, self.track.to_world(s_base, np.array([[0.0, 0.0, at]]))[0],
-                                     self.track.frame(s_base + at) @ F) for F, at in sec.patches())
+        contacts = tuple(WallContact(float(at[2]), self.track.to_world(s_base, at[None])[0],
+                                     self.track.frame(s_base + at[2]) @ F) for F, at in sec.patches())
         top = max(contacts, key=lambda c: float(np.linalg.norm(c.force)), default=None)
         force_vec = top.force if top is not None else np.zeros(3)
         force = float(np.linalg.norm(force_vec))

@@ -29,8 +29,9 @@ up a degree at a time until it points in (docs/navigation.md). Also the arrow
 in the image toward where to go (`arrow_deg`, 0 = up, + clockwise).
 
 The forceps leave the tip along its heading and at every division take the airway most in line with
-it (predicted by console.nav.planning.forceps_branches): at the scope's stop the advice aims
-the tip until the forceps' predicted way is the planned one, then says how far to deliver them.
+it (predicted by console.nav.planning.forceps_branches): where the scope stops to aim them (the plan's
+`aim_s`: short of a tight airway's end, where the bend has room) the advice aims the tip until the
+forceps' predicted way is the planned one, then says how far to deliver them.
 
 Image coordinates are console.nav.lens's: normalised, x right, y down, (0, 0) the centre, 1 the image
 circle's rim. Distances are in mm to the target's surface (negative inside).
@@ -55,7 +56,7 @@ ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT = (
 
 APPROACH_MM = 10.0  # steer for the next airway from this far before its division ...
 HOLD_MM = 30.0  # ... and keep at it until this much further back (bending pulls the tip back)
-STOP_TOL_MM = 3.0  # this close to the scope's stop, the forceps take over ...
+STOP_TOL_MM = 3.0  # this close to where the scope stops to aim (aim_s), the forceps take over ...
 FORCEPS_HOLD_MM = 25.0  # ... until the tip is this far back from it
 RETRACT_CLEAR_MM = 5.0  # retract this far above the wrong airway's division
 HYSTERESIS_MM = 1.0  # another airway must be this much nearer to take over from the current one
@@ -69,8 +70,8 @@ TILT_SMOOTHING = 0.1  # where the wall holds the tip, the tilt the pose shows is
 #                       advances, and once advancing it may fall ENTER_MARGIN_DEG under it
 HELD_MARGIN_DEG = 0.1
 SAME_BEND_DEG = 0.25  # bends this close count as the same one for that average
-HELD_BEND_MAX_DEG = 6.0  # the most bend asked for to tilt a held tip: ~0.2 N in the 6.3 mm lingular bronchus,
-#                          where the slave refuses to advance
+HELD_BEND_MAX_DEG = 6.0  # the most bend asked for to tilt a held tip (8° presses the tightest airways the scope
+#                          fits with up to 0.42 N, over the slave's limit; docs/lumen.md)
 ENTER_AZIMUTH_MARGIN_DEG = 10.0  # the bend's room in azimuth to a sibling's sector
 ROTATE_TOL_DEG = 10.0
 STRAIGHT_TOL_DEG = STRAIGHT_TIP_DEG / 2  # a bend above this is straightened for advancing and retracting
@@ -110,12 +111,12 @@ class Guidance:
     s: float  # arc along it
     on_path: bool
     back_to: str | None  # off the path: the planned airway to retract into
-    stage: str  # "scope" (driving the scope) or "forceps" (at the scope's stop)
+    stage: str  # "scope" (driving the scope) or "forceps" (where the scope stops to aim them)
     action: str  # ADVANCE, STEER, RETRACT, WITHDRAW, DELIVER, AT_TARGET, AT_LIMIT
     instruction: str  # one line for the operator
     next_branch: int | None  # the airway to go into next (scope or forceps), None at the end
     next_name: str | None
-    division_mm: float  # along the airway from the tip to the next division, or to the scope's stop
+    division_mm: float  # along the airway from the tip to the next division, or to where the scope stops
     rotate_deg: float  # rotation to apply, + = CW (0: none needed)
     bend_to_deg: float | None  # bend axis value to set; None when the advice is only a direction
     bend_dir: int  # +1 bend up, -1 bend down, 0 hold

@@ -6,6 +6,7 @@ and units (mm; +x patient left, +y anterior, +z caudal).
     p = plan(airway, point)                  # to any point (e.g. picked on the map, see `snap`)
     p.names                                  # ('trachea', 'RMB', 'RUL', 'RB2', 'RB2a', ...)
     p.stop_name, p.scope_stop_s              # 'RB2', 178.3: the scope stops at RB2's end
+    p.aim_s                                  # 173.8: and aims the forceps from 4.5 mm short of it (RB2 is tight)
     p.route_points                           # (n, 3) polyline trachea → target, for drawing
 
 Rules: the console's predictions of what the simulator's scope in the lumen (backend_sim/lumen.py, its
@@ -18,6 +19,8 @@ the forceps at the nodule).
 - The scope goes down the path while the next airway's mean diameter (`Branch.diameter`) is at least
   the scope's; it stops at the division before the first narrower one (or at the target, if that is
   nearer).
+- Where the stop's airway leaves the scope under AIM_ROOM_MM across, the walls would hold a bent section
+  straight at its end: the scope stops AIM_BACK_MM short to aim the forceps (`aim_s`).
 - The forceps go on from there into airways at least as wide as themselves, to the target or to the
   division before the first narrower airway. At every division they take the child most in line
   with the tip's heading (`forceps_branches`): the plan gives a heading

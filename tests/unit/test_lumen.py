@@ -1,12 +1,15 @@
 """The scope in the airway lumen (backend_sim.lumen) on the default phantom."""
 
+import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from backend_sim.config import SimConfig
-from backend_sim.lumen import LumenState, ScopeInLumen
+from backend_sim.lumen import LumenState, ScopeInLumen, _compliance, _lcp
+from backend_sim.rod import Loads, solve
 from console.nav.airway import Airway
 from console.nav.planning import plan
 
@@ -220,3 +223,96 @@ def test_the_extreme_bends_report_the_limit_and_stay_finite(airway, bend):
     s = sc.update(ENTRY + 90.0, 30.0, bend)
     assert_finite(s)
     assert s.level == "limit" and s.force > 0.2
+
+
+# -- the wall along the whole rod -------------------------------------------------------------------
+
+
+def narrowed(airway, name: str, diameter: float):
+    """The phantom with one airway's lumen scaled to `diameter` (mean), the rest as it is."""
+    b = airway.branch(name)
+    k = diameter / b.diameter
+    return Airway([replace(x, radii=x.radii * k) if x.id == b.id else x for x in airway.branches], airway.nodule)
+
+
+def test_the_rods_compliance_is_what_the_solver_does_under_a_small_force(airway):
+    # C[a, b]: how far node a's gap opens per newton pushed at node b, linearised; against the full solver
+    # with 1 mN, in the bend's plane and across it, straight and bent
+    sc = scope(airway)
+    for beta in (0.0, math.radians(40.0), math.radians(90.0)):
+        free = solve(sc.rod, Loads(bend=beta, **sc._drive))
+        for normal in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
+            out = np.tile(normal, (len(free.s), 1))
+            idx = np.array([6, 12, len(free.s) - 1])  # on the shaft, the section's middle, its tip
+            C = _compliance(free, idx, out, sc.rod, sc.shaft_length, sc._softer)
+            assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+            fd = np.zeros_like(C)
+            for b, j in enumerate(idx):
+                pushed = solve(sc.rod, Loads(bend=beta, point_forces=[(free.s[j], -1e-3 * out[j])], **sc._drive),
+                               guess=free, tol=1e-10)
+                fd[:, b] = -np.einsum("ax,ax->a", pushed.p[idx] - free.p[idx], out[idx]) / 1e-3
+            assert C == pytest.approx(fd, rel=3e-3)  # shear, left out of C, is the rest
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_the_contact_forces_solve_their_complementarity_problem(seed):
+    # forces >= 0, gaps w = q + C f >= 0, no force across a gap: the one solution, found by trying every
+    # set of loaded nodes
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 7))
+    A = rng.normal(size=(n, n))
+    C, q = A @ A.T + 0.1 * np.eye(n), rng.normal(size=n)
+    f = _lcp(C, q)
+    w = q + C @ f
+    assert np.all(f >= 0) and np.all(w >= -1e-9) and abs(f @ w) < 1e-9
+    for mask in itertools.product([False, True], repeat=n):
+        on = np.array(mask)
+        g = np.zeros(n)
+        if on.any():
+            g[on] = np.linalg.solve(C[np.ix_(on, on)], -q[on])
+        if np.all(g >= -1e-12) and np.all(q + C @ g >= -1e-9):
+            assert g == pytest.approx(f, abs=1e-9)
+
+
+def test_a_hard_bend_in_the_trachea_meets_the_far_wall_with_the_sections_middle(airway):
+    # 90° in the 18 mm trachea: the tip on the bend's side, the section's middle on the far wall; every
+    # node inside the lumen, every loaded one on its wall
+    sc = scope(airway)
+    clearance = airway.branch("trachea").radii.min() - 2.6
+    s = sc.update(ENTRY + 110.0, 0.0, 90.0)
+    assert len(s.contacts) == 2 and s.level == "limit"
+    middle, tip = s.contacts
+    assert 5.0 < middle.at < 25.0 and tip.at > 40.0
+    assert np.dot(middle.force, tip.force) < 0 and np.dot(tip.force, s.tip_up) < 0  # opposite walls
+    for c in s.contacts:
+        assert math.hypot(*c.position[:2]) == pytest.approx(clearance, abs=0.6)  # the wall there (it tapers)
+    radius = sc.track.radius(sc.track.length - 50.0 + np.arange(0.0, 50.1, 5.0)) - 2.6
+    assert np.all(np.hypot(s.section[::5, 0], s.section[::5, 1]) <= radius[: len(s.section[::5])] + sc.wall_tol)
+
+
+def test_in_a_tube_barely_wider_than_the_scope_a_hard_bend_rests_on_both_walls_in_turn(airway):
+    # a 5.6 mm trachea: bent 40°, the rod rests on one wall and the other by turns, four times, from the
+    # distal shaft behind the section to its tip; the nodes stay inside
+    narrow = narrowed(airway, "trachea", 5.6)
+    sc = scope(narrow)
+    s = sc.update(ENTRY + 110.0, 0.0, 40.0)
+    assert len(s.contacts) == 4 and s.contacts[0].at < 0.0  # on the shaft
+    sides = [int(np.sign(np.dot(c.force, s.tip_up))) for c in s.contacts]
+    assert sides == [-1, 1, 1, -1], sides  # the shaft and the tip on the bend's side of the wall, the middle opposite
+    clearance = 0.5 * (narrow.branch("trachea").radii.max() * 2) - 2.6
+    assert np.all(np.hypot(s.shaft[:, 0], s.shaft[:, 1]) <= clearance + sc.wall_tol + 1e-9)
+    assert np.all(np.hypot(s.section[:, 0], s.section[:, 1]) <= clearance + 0.3)  # between nodes it may bulge
+    # wider, the same bend rests on the tip and the section's middle only
+    assert all(c.at > 0 for c in scope(narrowed(airway, "trachea", 7.0)).update(ENTRY + 110.0, 0.0, 40.0).contacts)
+
+
+def test_a_jump_of_the_command_lands_where_a_slow_sweep_does(airway):
+    # the wall's forces are followed through the change: a jump in one update and 50 Hz at 40°/s agree
+    for start, end in ((0.0, 90.0), (90.0, 20.0)):
+        slow, fast = scope(airway), scope(airway)
+        for sc in (slow, fast):
+            sc.update(ENTRY + 110.0, 0.0, start)
+        for b in np.linspace(start, end, int(abs(end - start) / 0.8) + 1)[1:]:
+            a = slow.update(ENTRY + 110.0, 0.0, b)
+        j = fast.update(ENTRY + 110.0, 0.0, end)
+        assert j.tip_position == pytest.approx(a.tip_position, abs=0.05) and j.force == pytest.approx(a.force, abs=0.02)

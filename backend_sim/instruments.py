@@ -185,7 +185,7 @@ def tip_handler(cfg: SimConfig):
         st = lumen.update(axial, rotation, bend, forceps)
         limit = st.axial_limit_mm if st.blocked and math.isfinite(st.axial_limit_mm) else -1.0
         return dict(position=st.tip_position.tolist(), direction=st.tip_direction.tolist(), up=st.tip_up.tolist(),
-                    bend=bend, contact_force=st.contact_force.tolist(), force=st.force, deflection=st.deflection,
+                    bend=st.bend_deg, contact_force=st.contact_force.tolist(), force=st.force, deflection=st.deflection,
                     solve_ms=st.solve_ms, shape=np.round(st.section, 4).tolist(), frame="airway", branch=st.branch,
                     advance_limit=limit, reason=st.reason, forceps_protrusion=st.forceps_protrusion_mm,
                     forceps_tip=st.forceps_tip.tolist(), touches_nodule=st.touches_nodule,

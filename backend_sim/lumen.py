@@ -241,6 +241,7 @@ class LumenState:
     contact_force: np.ndarray  # (3,) N, the most loaded contact's force on the scope, airway frame
     force: float  # N, its size: what the 0.2 N rule looks at
     deflection: float  # mm, tip displacement by the contact vs the free shape
+    bend_deg: float  # the bend the section's shape is at: the drive's, or less where the wall left it no room
     level: str  # "ok", "warning", "limit"
     forceps_protrusion_mm: float  # past the tip, along its path (0 inside the channel)
     forceps_tip: np.ndarray  # (3,) the tip position while inside the channel
@@ -263,7 +264,7 @@ class _Section:
     forces: np.ndarray  # (n, 3) the wall's force on each node, local, N (zero off the wall)
     deflection: float
     solves: int
-    held: float | None = None  # deg: the bend the wall let the section reach, when short of the drive's
+    bend_deg: float  # the bend the section is at: the drive's, or less where the wall left it no room
 
     def patches(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """The wall contacts: runs of neighbouring nodes on the same side's wall, each as (its total force;
@@ -404,7 +405,7 @@ class ScopeInLumen:
         rest in more than one shape), so they are followed from the last update's (or, without one, from
         the straight rod) in steps of at most CONTACT_STEP_DEG of bend or of the bend's plane turning,
         halved where the contact does not settle. Where even small steps do not (the drive against a
-        wall that leaves it no room), the section stays at the bend it reached: `_Section.held`."""
+        wall that leaves it no room), the section stays at the bend it reached (`_Section.bend_deg`)."""
         Ls, radius = self.shaft_length, 0.5 * self.scope_diameter
         free = self._free_rod(beta)
         wall = _Wall(self.track, s_base, _rz(alpha), Ls, radius)
@@ -418,6 +419,7 @@ class ScopeInLumen:
                 turn = math.atan2(math.sin(alpha - a0), math.cos(alpha - a0))
                 span = max(abs(beta - b0), max(abs(beta), abs(b0)) * abs(turn))  # rad the section sweeps
                 done, du, at = 0.0, min(1.0, math.radians(CONTACT_STEP_DEG) / max(span, 1e-12)), (a0, b0)
+                local, g, out = _Wall(self.track, s_base, _rz(a0), Ls, radius).gaps(st)  # as it starts
                 while done < 1.0 and solves < CONTACT_SOLVES:
                     u = min(1.0, done + du)
                     a_u, b_u = a0 + turn * u, b0 + (beta - b0) * u
@@ -440,8 +442,7 @@ class ScopeInLumen:
         Rz = _rz(at[0])
         first = int(np.searchsorted(free.s, Ls - 1e-9))
         return _Section(local, first, Rz @ st.R[-1][:, 2], Rz @ st.R[-1][:, 1], -(f[:, None] * out),
-                        float(np.linalg.norm(st.p[-1] - free.p[-1])), solves,
-                        held=math.degrees(at[1]) if at != (alpha, beta) else None)
+                        float(np.linalg.norm(st.p[-1] - free.p[-1])), solves, math.degrees(at[1]))
 
     def _settle(self, wall: "_Wall", f: np.ndarray, st: RodState, beta: float):
         """Passes from node forces `f` (N, inward) on the shape `st`: each solves the rod under the forces,
@@ -589,7 +590,7 @@ class ScopeInLumen:
             branch=tip_branch.name, generation=tip_branch.generation,
             tip_position=tip, tip_direction=direction / np.linalg.norm(direction), tip_up=up / np.linalg.norm(up),
             section=section, shaft=shaft, contacts=contacts, contact_force=force_vec, force=force,
-            deflection=sec.deflection, level=level,
+            deflection=sec.deflection, bend_deg=sec.bend_deg, level=level,
             forceps_protrusion_mm=float(np.linalg.norm(np.diff(f_path, axis=0), axis=1).sum()),
             forceps_tip=f_tip, forceps_path=f_path, forceps_branch=f_branch, forceps_stopped=f_stopped,
             touches_nodule=protrusion > 0 and to_nodule <= 0.0, nodule_distance=to_nodule,

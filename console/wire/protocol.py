@@ -262,7 +262,7 @@ class TipState(msgspec.Struct):
     stamp: float  # slave time, UNIX seconds
     position: list[float]  # tip position, mm, robot base frame (the seed's kinematics frame)
     direction: list[float]  # unit tip tangent, robot base frame
-    bend: float  # the drive's bend the shape was solved for, deg
+    bend: float  # the bend the shape was solved for, deg: the drive's, or less where the wall leaves it no room
     contact_force: list[float]  # N, the most loaded wall contact's force on the scope (frame: `frame`)
     force: float  # |contact_force|, N: what the slave's force limit looks at
     deflection: float  # tip displacement the contact force causes, mm

@@ -68,6 +68,10 @@ def test_headless_navigate_registers_follows_the_guidance_and_takes_a_biopsy(tmp
     assert reg["state"] == "refined" and len(reg["recorded"]) == 4 and reg["fre_mm"] < 1.5
     assert report["plan"]["path"][-1] == "RB2a.2.2.1" and report["plan"]["scope_stops_in"] == "RB2"
     assert "touches_nodule=True" in steps["biopsy"]["detail"]
+    # the wall's force on the scope, from the slave's rod model, over the whole run: below the limit
+    forces = report["force_over_time"]
+    assert len(forces) > 100 and {"RMB", "RUL", "RB2"} <= {f["branch"] for f in forces}
+    assert report["force_max_n"] == max(f["force_n"] for f in forces) < 0.2 and steps["force_below_limit"]["passed"]
     d = report["distance_to_target"]
     assert d[0]["tip_to_target_mm"] > 60 and d[-1]["forceps_to_target_mm"] <= 0.0, "from the trachea into the nodule"
     assert {"RMB", "RUL", "RB2"} <= {row["branch"] for row in d}, "along the planned airways"

@@ -433,8 +433,8 @@ class ScopeInLumen:
                         break  # no room for the drive here, or the wall holds whatever it takes
                     else:
                         du *= 0.5
-                if done > 0.0 or not f.any():
-                    break
+                if done > 0.0 or not f.any() or solves >= CONTACT_SOLVES:
+                    break  # moved, or from straight, or out of time: the section stays where this start left it
             if at != (alpha, beta):
                 log.debug("wall contact: the section holds at bend %.2f deg, rotation %.2f deg (asked %.2f, %.2f)",
                           *np.degrees([at[1], at[0], beta, alpha]))

@@ -301,7 +301,7 @@ def test_in_a_tube_barely_wider_than_the_scope_a_hard_bend_rests_on_both_walls_i
     assert sides == [-1, 1, 1, -1], sides  # the shaft and the tip on the bend's side of the wall, the middle opposite
     clearance = 0.5 * (narrow.branch("trachea").radii.max() * 2) - 2.6
     assert np.all(np.hypot(s.shaft[:, 0], s.shaft[:, 1]) <= clearance + sc.wall_tol + 1e-9)
-    assert np.all(np.hypot(s.section[:, 0], s.section[:, 1]) <= clearance + 0.3)  # between nodes it may bulge
+    assert np.all(np.hypot(s.section[:, 0], s.section[:, 1]) <= clearance + sc.wall_tol + 1e-9)  # at the nodes
     # wider, the same bend rests on the tip and the section's middle only
     assert all(c.at > 0 for c in scope(narrowed(airway, "trachea", 7.0)).update(ENTRY + 110.0, 0.0, 40.0).contacts)
 
@@ -316,3 +316,15 @@ def test_a_jump_of_the_command_lands_where_a_slow_sweep_does(airway):
             a = slow.update(ENTRY + 110.0, 0.0, b)
         j = fast.update(ENTRY + 110.0, 0.0, end)
         assert j.tip_position == pytest.approx(a.tip_position, abs=0.05) and j.force == pytest.approx(a.force, abs=0.02)
+
+
+def test_where_the_wall_leaves_the_drive_no_room_the_section_holds_at_the_limit_and_lets_go(airway):
+    sc = scope(airway)
+    axial = drive_to(sc, airway, airway.nodule.branch).axial_limit_mm - 1.0  # in RB2, 0.2 mm each side
+    for bend in (20.0, 40.0, 90.0):
+        s = sc.update(axial, 0.0, bend)
+        assert_finite(s)
+        assert s.level == "limit" and s.bend_deg <= bend
+    assert s.bend_deg < 90.0 and s.force > sc.force_limit  # held short of the drive's 90°
+    s = sc.update(axial, 0.0, 5.0)  # bent back, the wall lets go
+    assert s.bend_deg == pytest.approx(5.0) and s.level == "ok" and len(s.contacts) == 1

@@ -181,9 +181,22 @@ def test_at_the_scope_stop_the_forceps_take_over(airway, nodule_plan):
     assert w.action == WITHDRAW and w.instruction == "Withdraw the forceps into the scope (8 mm)"
 
 
+def test_in_a_tight_stop_airway_the_advice_stops_the_scope_where_the_bend_has_room(airway, nodule_plan):
+    p = nodule_plan
+    assert p.stop_name == "RB2" and p.aim_s == pytest.approx(p.scope_stop_s - 4.53, abs=0.01)
+    _, st, _ = straight_pose(airway, p, ENTRY + p.aim_s - 3.5)
+    assert st.branch == "RB2" and not st.blocked
+    r = answer(airway, p, st)
+    assert r.stage == "scope" and r.action == ADVANCE
+    assert r.instruction == ("Advance 4 mm to 5 mm before the end of RB2, where the bend has room to aim the "
+                             "forceps (the scope stops there)"), r.instruction
+    _, st, _ = straight_pose(airway, p, ENTRY + p.aim_s)
+    assert answer(airway, p, st).stage == "forceps"
+
+
 def test_at_the_stop_the_advised_rotation_lets_the_least_bend_aim_the_forceps(airway, nodule_plan):
     """RB2 (5.6 mm) leaves the 5.2 mm scope 0.4 mm: at its end the walls hold a bent section from both
-    sides (10° of bend press 1 N). So the plan aims from 4.5 mm short of the end, the section's base in the
+    sides (10° of bend press 0.74 N). So the plan aims from 4.5 mm short of the end, the section's base in the
     wider RUL: there the tip tilts ~0.55° a degree of bend at ~0.01 N a degree, the same at every
     rotation, and the rotation is what the aim can choose. After the advised one, the least bend that
     sends the simulator's forceps down the path (7.6°, 0.08 N) tilts the tip no more than the least

@@ -467,6 +467,13 @@ class _Ctx:
         bs, plan = self.airway.branches, self.plan
         route = max(0.0, plan.reach_s - tip_s) + plan.gap_mm
         ids = list(reversed(self.airway.lineage(tb)))
+        past = tip_s - plan.aim_s
+        if past > STOP_TOL_MM and plan.aim_s < plan.scope_stop_s and self.protrusion <= FORCEPS_OUT_MM:
+            # gone on into the tight end, where the walls would hold the bend: back to where it has room
+            return self._answer(tb, s, True, None, "scope", RETRACT,
+                                f"Retract {past:.0f} mm, where the bend has room to aim the forceps",
+                                plan.path[plan.stop_index + 1] if plan.stop_index + 1 < len(plan.path) else None,
+                                -past, route=route)
 
         def leaves(heading) -> tuple[list[int], int | None]:
             """The forceps' predicted way from this heading, and the first division past the tip where it

@@ -167,8 +167,8 @@ def test_the_target_marker_sits_where_the_renderer_draws_the_nodule(airway, nodu
 
 
 def test_at_the_scope_stop_the_forceps_take_over(airway, nodule_plan):
-    _, st, _ = straight_pose(airway, nodule_plan, ENTRY + nodule_plan.scope_stop_s + 5.0)
-    assert st.blocked and st.branch == "RB2"
+    _, st, _ = straight_pose(airway, nodule_plan, ENTRY + nodule_plan.aim_s)
+    assert st.branch == "RB2"
     r = answer(airway, nodule_plan, st)
     assert r.stage == "forceps" and r.branch_name == "RB2"
     # straight out of RB2 the forceps would miss the nodule's airways: aim the tip first
@@ -192,6 +192,11 @@ def test_in_a_tight_stop_airway_the_advice_stops_the_scope_where_the_bend_has_ro
                              "forceps (the scope stops there)"), r.instruction
     _, st, _ = straight_pose(airway, p, ENTRY + p.aim_s)
     assert answer(airway, p, st).stage == "forceps"
+    # gone on to the end, the forceps still in the channel: back first
+    _, st, _ = straight_pose(airway, p, ENTRY + p.scope_stop_s + 5.0)
+    r = answer(airway, p, st)
+    assert st.blocked and r.action == RETRACT and r.instruction == \
+        "Retract 5 mm, where the bend has room to aim the forceps", r.instruction
 
 
 def test_at_the_stop_the_advised_rotation_lets_the_least_bend_aim_the_forceps(airway, nodule_plan):

@@ -239,7 +239,8 @@ class _HeartbeatWitness:
     def __init__(self):
         self._last: tuple[float, float, int] | None = None  # the holder's last heartbeat: arrival, sent, seq
         self._deaf: deque = deque(maxlen=32)  # (when, seconds) this process was held up
-        self._stopped_at: float | None = None  # the watchdog stop not yet followed by a heartbeat
+        self._stopped_at: float | None = None  # when the watchdog's latched stop was told (None: no such stop)
+        self._next_told = False  # the heartbeat after it too
 
     def deaf(self, now: float, seconds: float) -> None:
         self._deaf.append((now, seconds))
@@ -247,19 +248,20 @@ class _HeartbeatWitness:
     def arrived(self, arrival: float, header: p.Header, c: Controller) -> None:
         if header.master != c.holder:
             return
-        if self._stopped_at is not None and self._last is not None:
+        if self._stopped_at is not None and not self._next_told and self._last is not None:
             _, sent, seq = self._last
             log.warning("watchdog: the next heartbeat (seq %d, %d after the last one heard) was sent %.0f ms "
                         "after it and arrived %.0f ms after the stop, %.1f ms after it was sent",
                         header.seq, (header.seq - seq) // 2, (header.sent - sent) * 1e3,
                         (arrival - self._stopped_at) * 1e3, (_wall(arrival) - header.sent) * 1e3)
-            self._stopped_at = None
+            self._next_told = True
         self._last = (arrival, header.sent, header.seq)
 
     def check(self, now: float, c: Controller) -> None:
-        """After the ticks: did the watchdog just stop the robot?"""
-        if (self._stopped_at is None and c.state == p.State.PROTECTIVE_STOP and c.reason.startswith("no heartbeat")
-                and self._last is not None and self._last[0] < now):
+        """After the ticks: did the watchdog just stop the robot? (Told once per latched stop.)"""
+        if c.state != p.State.PROTECTIVE_STOP:
+            self._stopped_at, self._next_told = None, False
+        elif self._stopped_at is None and c.reason.startswith("no heartbeat") and self._last is not None:
             self._stopped_at = now
             arrival, sent, seq = self._last
             deaf = [s for t, s in self._deaf if t > arrival]
@@ -267,8 +269,6 @@ class _HeartbeatWitness:
                         "%.1f ms after it was sent; this process was held up %d times since (%.0f ms credited)",
                         c.reason, seq, (now - arrival) * 1e3, (_wall(arrival) - sent) * 1e3, len(deaf),
                         sum(deaf) * 1e3)
-        elif c.state != p.State.PROTECTIVE_STOP:
-            self._stopped_at = None
 
 
 def _wall(monotonic: float) -> float:

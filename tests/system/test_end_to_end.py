@@ -173,6 +173,7 @@ def test_frozen_console_stops_its_heartbeats_and_the_robot(capfd, robot_id):
     nxt = re.search(r"watchdog: the next heartbeat \(seq (\d+), 1 after the last one heard\) was sent (\d+) ms "
                     r"after it and arrived \d+ ms after the stop, ([\d.]+) ms after it was sent", log)
     assert nxt and int(nxt[1]) == int(stop[1]) + 2, log
+    assert log.count("watchdog: no heartbeat") == 1 and log.count("watchdog: the next") == 1, log  # once a stop
     assert int(nxt[2]) >= 400 and float(nxt[3]) < 50 and float(stop[2]) < 50, log
 
 

@@ -110,7 +110,7 @@ def test_slicer_receives_the_sensors_the_registered_tip_the_registration_target_
     assert names[-2:] == ["scope stop", "forceps end"]
     assert np.allclose(route.positions[0], plan.route_points[0], atol=1e-3)
     assert np.allclose(route.positions[-3], plan.route_points[-1], atol=1e-3)
-    assert np.allclose(route.positions[-2], plan.scope_stop_point, atol=1e-3)
+    assert np.allclose(route.positions[-2], plan.aim_point, atol=1e-3)  # where the scope stops, to aim
     steps = np.linalg.norm(np.diff(np.array(route.positions[:-2]), axis=0), axis=1)
     assert steps.max() <= igtl.PLAN_STEP_MM + 1e-3
 

@@ -31,7 +31,7 @@ def test_unregistered_map_draws_no_tip_and_says_so(window):
     # the path to the nodule is drawn from the start
     path = panel.map.views["coronal"].path
     x, z = path.getData()
-    assert len(x) > 50 and abs(z[-1] - m.navigation.plan.scope_stop_point[2]) < 2.0
+    assert len(x) > 50 and abs(z[-1] - m.navigation.plan.aim_point[2]) < 2.0
 
 
 def test_a_tap_on_the_map_picks_the_target_and_the_plan_follows(window):

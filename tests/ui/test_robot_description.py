@@ -38,7 +38,7 @@ def test_the_console_draws_plans_and_limits_with_the_robots_own_figures(thin_win
     assert plan.stop_name == "RB2a.2" and "narrower than the 3.0 mm scope" in plan.scope_stop_reason
     pump(200)
     stop = win.nav_panel.map.views["coronal"].stop
-    assert stop.getData()[1][0] == pytest.approx(plan.scope_stop_point[2]), "the map's stop is the plan's"
+    assert stop.getData()[1][0] == pytest.approx(plan.aim_point[2]), "the map's stop is where the plan stops to aim"
     # guiding: the aim weighs this robot's speeds and keeps within its ±90° bend
     steering = m.navigation.guide.steering
     assert (steering.rotate_deg_s, steering.bend_deg_s, steering.bend_min, steering.bend_max) == (60, 30, -90, 90)

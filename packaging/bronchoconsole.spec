@@ -44,10 +44,11 @@ a = Analysis(
     hiddenimports=hidden,
     # Never used by this app (keep the bundle lean): Qt's network module (and its TLS and
     # network-information plugins), pyqtgraph's 3D view (needs PyOpenGL), Tk, test-only packages,
-    # and the bench's optional PyElastica baseline (numba + llvmlite; frozen `bench` reports it skipped).
-    # (QtOpenGL stays: pyqtgraph's curve items import it.)
+    # and the bench's optional PyElastica baseline (numba + llvmlite; frozen `bench` reports it skipped)
+    # with what it pulls in, which pyqtgraph's optional exporters and filters would otherwise take along
+    # where it is installed (matplotlib, scipy: +~100 MB). (QtOpenGL stays: pyqtgraph's curve items import it.)
     excludes=["PySide6.QtNetwork", "pyqtgraph.opengl", "tkinter", "_tkinter", "pytest", "hypothesis",
-              "pytestqt", "PyInstaller", "elastica", "numba", "llvmlite"],
+              "pytestqt", "PyInstaller", "elastica", "numba", "llvmlite", "matplotlib", "scipy"],
     noarchive=False,
 )
 

@@ -171,7 +171,18 @@ class Track:
         self.frames = np.array(frames)
         self.length = float(self.s0[-1] + self.seg_len[-1])  # arc at the last branch's end
         self.last_start = self.length - airway.branches[ids[-1]].length
-        self._radius: tuple[np.ndarray, np.ndarray] | None = None  # the radius's knots, made when first asked
+        # the radius along the route as knots of a piecewise-linear function, its steps at junctions spread
+        knots_s, knots_r = [self.s0[1]], [self.r0[1]]
+        for k in range(1, len(self.s0)):
+            if k > 1 and self.owner[k] != self.owner[k - 1]:  # a junction at s0[k]: segment k-1's end knot moves back
+                blend = min(JUNCTION_MM, 0.5 * self.seg_len[k - 1], 0.5 * self.seg_len[k])
+                knots_s[-1] = self.s0[k] - blend
+                knots_r[-1] = self.r1[k - 1] + (self.r0[k - 1] - self.r1[k - 1]) * blend / self.seg_len[k - 1]
+                knots_s.append(self.s0[k] + blend)
+                knots_r.append(self.r0[k] + (self.r1[k] - self.r0[k]) * blend / self.seg_len[k])
+            knots_s.append(self.s0[k] + self.seg_len[k])
+            knots_r.append(self.r1[k])
+        self._knots_s, self._knots_r = np.array(knots_s), np.array(knots_r)
 
     def _seg(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         k = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
@@ -185,21 +196,8 @@ class Track:
         """The lumen's radius at arc s (inf on the lead-in). Where one branch ends and the next begins the
         radius steps; the step is spread over JUNCTION_MM on either side, so the wall is a short cone there,
         not a ledge (which no real airway has, and on which the contact passes chatter)."""
-        if self._radius is None:
-            ends = self.s0[1:] + self.seg_len[1:]
-            knots_s, knots_r = [self.s0[1]], [self.r0[1]]
-            for k in range(1, len(self.s0)):
-                if k > 1 and self.owner[k] != self.owner[k - 1]:  # a junction at s0[k]
-                    blend = min(JUNCTION_MM, 0.5 * self.seg_len[k - 1], 0.5 * self.seg_len[k])
-                    knots_s[-1] = self.s0[k] - blend
-                    knots_r[-1] = self.r1[k - 1] + (self.r0[k - 1] - self.r1[k - 1]) * blend / self.seg_len[k - 1]
-                    knots_s.append(self.s0[k] + blend)
-                    knots_r.append(self.r0[k] + (self.r1[k] - self.r0[k]) * blend / self.seg_len[k])
-                knots_s.append(ends[k - 1])
-                knots_r.append(self.r1[k])
-            self._radius = (np.array(knots_s), np.array(knots_r))
         s = np.asarray(s, dtype=float)
-        return np.where(s < 0.0, np.inf, np.interp(s, *self._radius))
+        return np.where(s < 0.0, np.inf, np.interp(s, self._knots_s, self._knots_r))
 
     def frame(self, s) -> np.ndarray:
         return self.frames[self._seg(np.asarray(s, dtype=float))[0]]
@@ -327,8 +325,8 @@ class ScopeInLumen:
         self.rod = replace(rod_params, length=shaft_length + L,
                            youngs_modulus=rod_params.youngs_modulus * shaft_stiffness,
                            steps=max(1, round(rod_params.steps * (shaft_length + L) / L)))
+        self.shaft_stiffness = shaft_stiffness
         self._drive = dict(bend_from=shaft_length, section_stiffness=1.0 / shaft_stiffness)
-        self._softer = shaft_stiffness  # the section's compliance relative to the shaft's
         self.scope_diameter, self.forceps_diameter = scope_diameter, forceps_diameter
         self.channel_length, self.entry_offset, self.fit_margin = channel_length, entry_offset, fit_margin
         self.force_warning, self.force_limit, self.wall_tol = force_warning, force_limit, wall_tol
@@ -482,7 +480,7 @@ class ScopeInLumen:
                 best = (miss, f.copy(), st, gaps)
             if not len(idx) or miss <= self.wall_tol:
                 return True, f, st, gaps, solves
-            C = _compliance(st, idx, out @ wall.Rz, self.rod, wall.shaft_length, self._softer)
+            C = _compliance(st, idx, out @ wall.Rz, self.rod, wall.shaft_length, self.shaft_stiffness)
             if last is not None and np.array_equal(last[0], idx):
                 df = f[idx] - last[1]
                 predicted = df @ (last[3] @ df)

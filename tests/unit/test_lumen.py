@@ -244,7 +244,7 @@ def test_the_rods_compliance_is_what_the_solver_does_under_a_small_force(airway)
         for normal in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
             out = np.tile(normal, (len(free.s), 1))
             idx = np.array([6, 12, len(free.s) - 1])  # on the shaft, the section's middle, its tip
-            C = _compliance(free, idx, out, sc.rod, sc.shaft_length, sc._softer)
+            C = _compliance(free, idx, out, sc.rod, sc.shaft_length, sc.shaft_stiffness)
             assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
             fd = np.zeros_like(C)
             for b, j in enumerate(idx):

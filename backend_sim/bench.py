@@ -1,7 +1,8 @@
 """Mechanics figures for `bronchoconsole bench` (run as `python -m backend_sim.bench`, prints JSON).
 
 Each figure has a baseline from the same run: the rod solve against the same solve with 20× the
-integration steps (the reference the accuracy is measured against), and PyElastica, when installed
+integration steps (the reference the accuracy is measured against) and against its numpy Newton iteration
+(where the compiled one is built), and PyElastica, when installed
 (optional), bringing the same rod under the same load to equilibrium.
 """
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from backend_sim.bench_pyelastica import pyelastica_equilibrium, pyelastica_release
 from backend_sim.config import SimConfig
-from backend_sim.rod import Loads, NotConverged, RodParams, solve
+from backend_sim.rod import KERNEL, Loads, NotConverged, RodParams, solve
 from backend_sim.tip import TipModel
 
 
@@ -25,9 +26,31 @@ def _ms(samples: list[float]) -> dict:
             "max_ms": round(float(a.max()), 3)}
 
 
+def _ramp(params: RodParams, reference: RodParams, loads, kernel: str) -> dict:
+    """The 0 → 0.2 N ramp in 201 warm solves by `kernel`; every 20th also cold and by the 200-step reference."""
+    warm, cold, ref, guess, worst, drift = [], [], [], None, 0.0, 0.0
+    for F in np.linspace(0.0, 0.2, 201):
+        t = time.perf_counter()
+        st = solve(params, loads(F), guess=guess, kernel=kernel)
+        warm.append(time.perf_counter() - t)
+        guess = st
+        drift = max(drift, float(np.abs(st.R.transpose(0, 2, 1) @ st.R - np.eye(3)).max()))
+        if len(warm) % 20 == 1:
+            t = time.perf_counter()
+            solve(params, loads(F), kernel=kernel)
+            cold.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            exact = solve(reference, loads(F), kernel=kernel)
+            ref.append(time.perf_counter() - t)
+            worst = max(worst, float(np.linalg.norm(st.tip_position - exact.tip_position)) / params.length)
+    return {"warm": _ms(warm), "cold": _ms(cold), "reference_200_steps_cold": _ms(ref),
+            "tip_error_vs_reference_over_L": float(f"{worst:.2e}"), "frames_max_off_orthonormal": float(f"{drift:.1e}")}
+
+
 def static_solve() -> dict:
     """The simulator's case: the 50 mm section bent 60° while a tip contact force ramps 0 → 0.2 N in
-    0.001 N steps, each solve warm-started from the previous one."""
+    0.001 N steps, each solve warm-started from the previous one; by the Newton iteration solve() runs
+    (`kernel`) and, where that is the compiled one, by the numpy one in the same run (the baseline)."""
     rod = SimConfig.load().rod
     params = RodParams(length=rod.length, diameter=rod.diameter, youngs_modulus=rod.youngs_modulus,
                        density=rod.density, shear_coefficient=rod.shear_coefficient, steps=rod.steps)
@@ -37,27 +60,15 @@ def static_solve() -> dict:
     def loads(F: float) -> Loads:
         return Loads(tip_force=np.array([0.0, -F, 0.0]), gravity=gravity, bend=bend)
 
-    warm, cold, ref, guess, worst, drift = [], [], [], None, 0.0, 0.0
-    for F in np.linspace(0.0, 0.2, 201):
-        t = time.perf_counter()
-        st = solve(params, loads(F), guess=guess)
-        warm.append(time.perf_counter() - t)
-        guess = st
-        drift = max(drift, float(np.abs(st.R.transpose(0, 2, 1) @ st.R - np.eye(3)).max()))
-        if len(warm) % 20 == 1:
-            t = time.perf_counter()
-            solve(params, loads(F))
-            cold.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            exact = solve(reference, loads(F))
-            ref.append(time.perf_counter() - t)
-            worst = max(worst, float(np.linalg.norm(st.tip_position - exact.tip_position)) / params.length)
     out = {"case": "50 mm, bend 60°, gravity, tip force ramp 0→0.2 N (201 steps)", "steps": params.steps,
-           "warm": _ms(warm), "cold": _ms(cold), "reference_200_steps_cold": _ms(ref),
-           "tip_error_vs_reference_over_L": float(f"{worst:.2e}"), "target_tip_error_over_L": 1e-5,
-           "frames_max_off_orthonormal": float(f"{drift:.1e}"),
+           "kernel": KERNEL, **_ramp(params, reference, loads, KERNEL), "target_tip_error_over_L": 1e-5,
            "target_warm_median_ms": 1.0, "target_cold_median_ms": 2.0}
     out["reference_over_cold"] = round(out["reference_200_steps_cold"]["median_ms"] / out["cold"]["median_ms"], 1)
+    if KERNEL != "numpy":
+        base = _ramp(params, reference, loads, "numpy")
+        out["numpy_iteration"] = {k: base[k] for k in ("warm", "cold", "tip_error_vs_reference_over_L")}
+        out["numpy_over_kernel_warm"] = round(base["warm"]["median_ms"] / out["warm"]["median_ms"], 1)
+        out["numpy_over_kernel_cold"] = round(base["cold"]["median_ms"] / out["cold"]["median_ms"], 1)
     # The live model as the simulator runs it (free shape + loaded shape when in contact)
     tip = TipModel(rod)
     live = []

@@ -15,7 +15,9 @@ and distributed gravity in any direction are loads.
 n follows from the loads alone, so the tip force holds by construction; the frames and moments at the
 RK4 nodes (the clamp's frame fixed at R(0) = I) are found by multiple shooting so that m(L) equals the
 tip moment: every interval's RK4 step, with its finite-difference Jacobian, is one row block of a single
-batched integration, and Newton's step is condensed to a 3×3 system (`_newton`; docs/rod.md).
+batched integration, and Newton's step is condensed to a 3×3 system (`_newton_numpy`; docs/rod.md). The
+iteration runs in the C extension backend_sim._rodkernel (_rodkernel.c) when the install compiled it
+(`KERNEL`), else in numpy: the same steps on the same discrete problem.
 """
 
 from __future__ import annotations
@@ -25,6 +27,14 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+try:
+    from backend_sim import _rodkernel
+except ImportError:  # built without a C compiler: the numpy iteration
+    _rodkernel = None
+
+KERNELS = ("c", "numpy") if _rodkernel is not None else ("numpy",)  # the Newton iterations built here
+KERNEL = KERNELS[0]  # the one solve() runs
 
 
 @dataclass(frozen=True)
@@ -117,7 +127,8 @@ _PER = 7  # rows per interval: the state, its frame turned about 3 axes, its mom
 def _layout(params: RodParams, cuts: tuple, bend: float, bend_from: float, section_stiffness: float,
             precurvature: tuple) -> tuple:
     """What a solve's loads do not change (cached across a ramp): nodes, step lengths and, per interval, the
-    compliance and offset rows (v, u); with each interval's row repeated for a batch of `per` rows."""
+    compliance and offset rows (v, u); with each interval's row repeated for a batch of `per` rows; and the
+    unloaded shape at the nodes (frames, centerline), where a cold solve starts."""
     L, N = params.length, params.steps
     s, h, driven = [0.0], [], []
     for a, z in zip(cuts[:-1], cuts[1:]):
@@ -135,10 +146,11 @@ def _layout(params: RodParams, cuts: tuple, bend: float, bend_from: float, secti
     h = np.array(h)
     rows = {per: (np.repeat(h, per)[:, None], np.repeat(compliance, per, axis=0), np.repeat(offset, per, axis=0))
             for per in (1, _PER)}
-    shared = [np.array(s), h, compliance, offset, *(a for r in rows.values() for a in r)]
+    unloaded = _unloaded_shape(h, offset)
+    shared = [np.array(s), h, compliance, offset, *(a for r in rows.values() for a in r), *unloaded]
     for a in shared:  # shared by every solve of this layout (and its RodState.s): read-only
         a.flags.writeable = False
-    return shared[0], h, compliance, offset, rows
+    return shared[0], h, compliance, offset, rows, unloaded
 
 
 class _Grid:
@@ -149,7 +161,7 @@ class _Grid:
         L = params.length
         self.forces = [(min(max(s_i, 0.0), L), np.asarray(F, dtype=float)) for s_i, F in loads.point_forces]
         cuts = tuple(sorted({0.0, L, loads.bend_from, *(s_i for s_i, _ in self.forces)}))
-        self.s, self.h, self.compliance, self.offset, self._rows = _layout(
+        self.s, self.h, self.compliance, self.offset, self._rows, self.unloaded = _layout(
             params, cuts, float(loads.bend), float(loads.bend_from), float(loads.section_stiffness),
             tuple(np.asarray(loads.precurvature, dtype=float)))
         self.L = L
@@ -161,14 +173,19 @@ class _Grid:
         for s_i, F in self.forces:
             n_right[self.s < s_i] += F
         self.n_left = np.vstack([n_right[:1], n_right[:-1] - np.outer(self.h, self.f)])  # n(s⁻), n(0) at node 0
-        # n at each interval's stage points 0, h/2, h (in the first row of a [n, m] buffer), and n̂
-        stages = n_right[None, :-1] - np.array([0.0, 0.5, 1.0])[:, None, None] * self.h[None, :, None] * self.f
-        self._stages = {}
+        # n at each interval's stage points 0, h/2, h: (3, M, 3)
+        self.n_stages = n_right[None, :-1] - np.array([0.0, 0.5, 1.0])[:, None, None] * self.h[None, :, None] * self.f
+
+    @functools.cached_property
+    def _stages(self) -> dict:
+        """The stage forces for `step`'s batches of `per` rows: in the first row of a [n, m] buffer, and n̂."""
+        out = {}
         for per in (1, _PER):
-            n = np.repeat(stages, per, axis=1)
+            n = np.repeat(self.n_stages, per, axis=1)
             nm = np.zeros((*n.shape[:2], 2, 3))
             nm[:, :, 0] = n
-            self._stages[per] = (nm, _hat(n))
+            out[per] = (nm, _hat(n))
+        return out
 
     def step(self, Z: np.ndarray, per: int):
         """One RK4 step over each row's interval: the end states (frames drawn toward SO(3)) and Δp."""
@@ -226,18 +243,18 @@ def _rotations(w: np.ndarray) -> np.ndarray:
     return _EYE + np.sinc(theta) * W + 0.5 * np.sinc(0.5 * theta) ** 2 * (W @ W)
 
 
-def _unloaded_shape(grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
+def _unloaded_shape(h: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Frames and centerline of the unloaded rod at the nodes: circular arcs at each interval's curvature."""
-    u, v = grid.offset[:, 1], grid.offset[:, 0]
-    steps = _rotations(grid.h[:, None] * u)
+    u, v = offset[:, 1], offset[:, 0]
+    steps = _rotations(h[:, None] * u)
     # ∫₀ʰ exp(σû) dσ v = h (I + (1 − cos θ)/θ² Û + (θ − sin θ)/θ³ Û²) v, Û = h û, θ = |h u|
-    U = _hat(grid.h[:, None] * u)
-    th = np.linalg.norm(grid.h[:, None] * u, axis=1)[:, None, None]
+    U = _hat(h[:, None] * u)
+    th = np.linalg.norm(h[:, None] * u, axis=1)[:, None, None]
     small = th < 1e-4
     ts = np.where(small, 1.0, th)
     c1 = np.where(small, 0.5 - th**2 / 24, (1 - np.cos(ts)) / ts**2)
     c2 = np.where(small, 1 / 6 - th**2 / 120, (ts - np.sin(ts)) / ts**3)
-    chords = grid.h[:, None] * ((_EYE + c1 * U + c2 * (U @ U)) @ v[:, :, None])[:, :, 0]
+    chords = h[:, None] * ((_EYE + c1 * U + c2 * (U @ U)) @ v[:, :, None])[:, :, 0]
     R, p = [_EYE], [np.zeros(3)]
     for rot, chord in zip(steps, chords):
         p.append(p[-1] + R[-1] @ chord)
@@ -274,17 +291,35 @@ _TWIST = 1e-7  # rad: the frames' finite-difference turn
 _TWISTS = _rotations(_TWIST * np.eye(3))  # exp(ε ê_j), j = 1..3
 
 
-def _newton(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter: int):
+def _scales(grid: _Grid, m: np.ndarray) -> tuple[float, float]:
+    """A Newton iteration's moment scale (N·mm) and the loads' rotation scale (rad)."""
+    ms = max(max(1e-9, float(np.abs(grid.n_left).max())) * grid.L, float(np.abs(m).max()))
+    return ms, min(1.0, max(1e-6, ms * grid.L * float(grid.compliance[:, 1].max())))
+
+
+def _equilibrium(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter: int, kernel: str) -> RodState:
+    """Newton from the node frames R and moments m to the equilibrium on `grid`, compiled or in numpy."""
+    if kernel == "numpy":
+        return _state(grid, *_newton_numpy(grid, R, m, tol, max_iter))
+    N = len(grid.s)
+    frames, p, m_nodes = np.empty((N, 3, 3)), np.empty((N, 3)), np.empty((N, 3))
+    converged, it, err = _rodkernel.newton(grid.h, grid.compliance, grid.offset, grid.n_stages, grid.tip_moment,
+                                           *_scales(grid, m), tol, max_iter, np.ascontiguousarray(R, dtype=float),
+                                           np.ascontiguousarray(m, dtype=float), frames, p, m_nodes)
+    if not converged:
+        raise NotConverged(f"rod shooting did not converge in {max_iter} iterations")
+    return RodState(grid.s, p, frames, grid.n_left.copy(), m_nodes, it, err)
+
+
+def _newton_numpy(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter: int):
     """Multiple shooting: the frames and moments at every node are the unknowns (R(0) = I), each interval's RK4
     step is one row block of a single batched integration with its finite-difference Jacobian (6 perturbed
     rows: the frame turned about its own axes, the moment), and the Newton step comes from condensing the
     interval Jacobians down to the 3×3 tip system. Frames are corrected by rotations, so they stay on SO(3).
     A trial step near the solution is shot without the Jacobian rows; they are added only if it has not converged.
     Returns R, m, the last shot, the Newton steps and the residual."""
-    M, L = len(grid.h), grid.L
-    force = max(1e-9, float(np.abs(grid.n_left).max()))
-    ms = max(force * L, float(np.abs(m).max()))  # moment scale
-    turn = min(1.0, max(1e-6, ms * L * float(grid.compliance[:, 1].max())))  # the loads' rotation scale, rad
+    M = len(grid.h)
+    ms, turn = _scales(grid, m)
     eps = np.array([_TWIST] * 3 + [1e-7 * ms] * 3)
     weights = np.array([1 / turn] * 3 + [1 / ms] * 3)
 
@@ -370,7 +405,7 @@ def _start(grid: _Grid, guess: RodState | None) -> tuple[np.ndarray, np.ndarray]
     """Node frames and moments to start Newton from: the guess's shape (the unloaded arcs without one), at
     the nodes, with the moments that balance these loads on it."""
     if guess is None:
-        R, p = _unloaded_shape(grid)
+        R, p = grid.unloaded
     elif guess.s is grid.s or (guess.s.shape == grid.s.shape and float(np.abs(guess.s - grid.s).max()) < 1e-9):
         R, p = guess.R, guess.p
     else:
@@ -380,7 +415,7 @@ def _start(grid: _Grid, guess: RodState | None) -> tuple[np.ndarray, np.ndarray]
 
 
 def solve(params: RodParams, loads: Loads, guess: RodState | None = None,
-          tol: float = 1e-6, max_iter: int = 30, continuation: bool = True) -> RodState:
+          tol: float = 1e-6, max_iter: int = 30, continuation: bool = True, kernel: str = KERNEL) -> RodState:
     """The static equilibrium of the clamped rod under `loads`.
 
     `tol` bounds the tip-moment residual relative to the loads and the sums of the kinks left between
@@ -388,11 +423,14 @@ def solve(params: RodParams, loads: Loads, guess: RodState | None = None,
     step would square it). `guess` is an earlier solution, e.g. the previous one of a ramp (a warm start);
     without one Newton starts from the unloaded arcs. If Newton fails there, the loads are applied in increments
     from the unloaded shape, unless `continuation` is False (then NotConverged: that way may end on another
-    equilibrium than the one near the guess).
+    equilibrium than the one near the guess). `kernel` "numpy" runs the numpy iteration where the compiled
+    one is built (they agree to rounding; a test holds them to it).
     """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel {kernel!r}: this install has {', '.join(KERNELS)}")
     grid = _Grid(params, loads)
     try:
-        return _state(grid, *_newton(grid, *_start(grid, guess), tol, max_iter))
+        return _equilibrium(grid, *_start(grid, guess), tol, max_iter, kernel)
     except NotConverged:  # load continuation from the unloaded shape, its increments halved where Newton fails
         if not continuation:
             raise
@@ -401,7 +439,7 @@ def solve(params: RodParams, loads: Loads, guess: RodState | None = None,
             lam = min(1.0, done + step)
             part = _Grid(params, _scaled(loads, lam))
             try:
-                state = _state(part, *_newton(part, *_start(part, state), tol, max_iter))
+                state = _equilibrium(part, *_start(part, state), tol, max_iter, kernel)
             except NotConverged:
                 if step < 1 / 64:
                     raise

@@ -1,10 +1,14 @@
-"""Cosserat rod statics against beam theory (Bisshopp–Drucker and Timoshenko; docs/architecture.md §5)."""
+"""Cosserat rod statics against beam theory (Bisshopp–Drucker and Timoshenko; docs/architecture.md §5), and
+the compiled Newton iteration against the numpy one (docs/rod.md)."""
 
 import math
+import shutil
+import sysconfig
 
 import numpy as np
 import pytest
 
+from backend_sim import rod as rod_module
 from backend_sim.rod import Loads, RodParams, solve
 
 # Bisshopp–Drucker large-deflection cantilever: FL²/EI -> (vertical/L, horizontal/L, tip angle °)
@@ -14,11 +18,12 @@ BISSHOPP_DRUCKER = [
 ]
 
 
+@pytest.mark.parametrize("kernel", rod_module.KERNELS)
 @pytest.mark.parametrize("k, vertical, horizontal, angle", BISSHOPP_DRUCKER)
-def test_large_deflection_cantilever_matches_bisshopp_drucker(k, vertical, horizontal, angle):
+def test_large_deflection_cantilever_matches_bisshopp_drucker(k, vertical, horizontal, angle, kernel):
     rod = RodParams(shear_stiffness_scale=1e8)  # inextensible, unshearable: the elastica; default 10 RK4 steps
     L, EI = rod.length, rod.bending_stiffness[0]
-    st = solve(rod, Loads(tip_force=np.array([0.0, -k * EI / L**2, 0.0])))
+    st = solve(rod, Loads(tip_force=np.array([0.0, -k * EI / L**2, 0.0])), kernel=kernel)
     tip, R = st.tip_position, st.tip_frame
     assert -tip[1] / L == pytest.approx(vertical, rel=1e-4)
     assert (L - tip[2]) / L == pytest.approx(horizontal, rel=1e-4)
@@ -124,3 +129,65 @@ def test_a_warm_start_from_another_grid_lands_on_the_cold_solution():
     assert not np.allclose(warm.s, free.s)
     assert np.linalg.norm(warm.tip_position - cold.tip_position) < 1e-7 * rod.length
     assert warm.iterations <= cold.iterations
+
+
+def test_the_install_compiled_the_newton_iteration_where_a_c_compiler_is():
+    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(compiler):
+        assert rod_module.KERNEL == "c", f"{compiler} is here but backend_sim._rodkernel was not built"
+    with pytest.raises(ValueError, match="kernel 'fortran': this install has"):
+        solve(RodParams(), Loads(), kernel="fortran")
+
+
+@pytest.mark.skipif("c" not in rod_module.KERNELS, reason="the compiled iteration is not built here")
+def test_the_compiled_iteration_takes_the_numpy_ones_steps_to_the_same_equilibrium():
+    # Random loads of every kind the solver takes: tip force and moment, point forces (cutting intervals),
+    # gravity, a driven section after a softer shaft, pre-curvature; each solved cold and warm by both.
+    rng = np.random.default_rng(7)
+    params = RodParams(youngs_modulus=104.1)
+    L, EI = params.length, params.bending_stiffness[0]
+    for case in range(60):
+        loads = Loads(tip_force=rng.normal(size=3) * rng.uniform(0, 6) * EI / L**2,
+                      tip_moment=rng.normal(size=3) * rng.uniform(0, 1) * EI / L,
+                      point_forces=[(rng.uniform(0, L), rng.normal(size=3) * EI / L**2)],
+                      gravity=rng.normal(size=3) * 9810.0, bend=rng.uniform(0, math.pi),
+                      bend_from=rng.choice([0.0, 20.0]), section_stiffness=rng.choice([1.0, 0.5]),
+                      precurvature=rng.normal(size=3) * 0.005)
+        c, py = solve(params, loads, kernel="c"), solve(params, loads, kernel="numpy")
+        assert (c.iterations, c.load_steps) == (py.iterations, py.load_steps), case
+        assert np.abs(c.p - py.p).max() < 1e-9 * L and np.abs(c.R - py.R).max() < 1e-9, case
+        assert np.abs(c.m - py.m).max() < 1e-9 * EI / L, case
+        assert np.abs(c.R.transpose(0, 2, 1) @ c.R - np.eye(3)).max() < 1e-12
+        near = Loads(**{**loads.__dict__, "tip_force": loads.tip_force * 1.01})
+        c2, py2 = solve(params, near, guess=c, kernel="c"), solve(params, near, guess=py, kernel="numpy")
+        assert c2.iterations == py2.iterations and np.abs(c2.p - py2.p).max() < 1e-9 * L, case
+    # a case Newton alone cannot finish: both apply the loads in the same increments
+    hard = Loads(tip_force=np.array([0.0, -4.0 * EI / L**2, 0.0]), bend=math.radians(120))
+    c, py = solve(params, hard, kernel="c"), solve(params, hard, kernel="numpy")
+    assert c.load_steps == py.load_steps > 1 and np.abs(c.p - py.p).max() < 1e-9 * L
+
+
+@pytest.mark.skipif("c" not in rod_module.KERNELS, reason="the compiled iteration is not built here")
+def test_the_compiled_iteration_rejects_arrays_of_the_wrong_size_or_type():
+    from backend_sim import _rodkernel
+
+    M = 10
+    ok = dict(h=np.full(M, 5.0), comp=np.ones((M, 2, 3)), off=np.zeros((M, 2, 3)), nst=np.zeros((3, M, 3)),
+              tip_moment=np.zeros(3))
+    outs = dict(R=np.tile(np.eye(3), (M + 1, 1, 1)), m=np.zeros((M + 1, 3)), frames=np.empty((M + 1, 3, 3)),
+                p=np.empty((M + 1, 3)), m_nodes=np.empty((M + 1, 3)))
+
+    def call(**change):
+        a = {**ok, **outs, **change}
+        return _rodkernel.newton(a["h"], a["comp"], a["off"], a["nst"], a["tip_moment"], 1.0, 1.0, 1e-6, 30,
+                                 a["R"], a["m"], a["frames"], a["p"], a["m_nodes"])
+
+    assert call()[0] is True  # unloaded, straight: converged at the first shot
+    with pytest.raises(ValueError, match="comp: expected 60 float64 values"):
+        call(comp=np.ones((M, 3)))
+    with pytest.raises(ValueError, match="nst: expected 90 float64 values"):
+        call(nst=np.zeros((3, M, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match="read-only"):  # an output it cannot write
+        frozen = np.zeros((M + 1, 3))
+        frozen.flags.writeable = False
+        call(m_nodes=frozen)

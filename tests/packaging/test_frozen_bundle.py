@@ -136,6 +136,11 @@ def test_every_module_of_ours_imports_inside_the_bundle(bundle):
     done = run(bundle / f"bronchoconsole-cli{EXE}", "-c", code, *modules, timeout=60)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.split() == [str(len(modules))]
+    # the compiled rod iteration went in with the simulator wherever the install built it
+    from backend_sim import rod
+
+    kernel = run(bundle / f"bronchoconsole-cli{EXE}", "-c", "from backend_sim import rod; print(rod.KERNEL)", timeout=60)
+    assert kernel.stdout.split() == [rod.KERNEL], kernel.stderr[-3000:]
     version = run(bundle / f"bronchoconsole-cli{EXE}", "--version", timeout=60)
     assert version.stdout.split() == ["bronchoconsole", console.__version__]
 

@@ -1,7 +1,15 @@
-"""The one compiled part: the rod solver's Newton iteration (backend_sim/_rodkernel.c). Optional: where no
-C compiler is found the install still succeeds and backend_sim/rod.py runs its numpy version (docs/rod.md)."""
+"""The compiled parts: the rod solver's Newton iteration (backend_sim/_rodkernel.c) and the camera's ray
+casting (backend_sim/_camkernel.c). Both optional: where no C compiler is found the install still succeeds
+and backend_sim/rod.py and camera.py run their numpy versions (docs/rod.md, docs/camera.md)."""
+
+import os
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("backend_sim._rodkernel", ["backend_sim/_rodkernel.c"], optional=True,
-                             extra_compile_args=["-O2"] if __import__("os").name != "nt" else ["/O2"])])
+# The camera's loops over a block of rays vectorize only where floating-point operations may be
+# computed on both sides of a select (-fno-trapping-math) and sqrtf needs no errno; no -ffast-math:
+# the tracer relies on infinities.
+FLAGS = {"_rodkernel": ["/O2"] if os.name == "nt" else ["-O2"],
+         "_camkernel": ["/O2"] if os.name == "nt" else ["-O3", "-fno-math-errno", "-fno-trapping-math"]}
+setup(ext_modules=[Extension(f"backend_sim.{name}", [f"backend_sim/{name}.c"], optional=True, extra_compile_args=flags)
+                   for name, flags in FLAGS.items()])

@@ -121,13 +121,22 @@ def force_map_sweep() -> dict:
             "target_s": 10.0}
 
 
+def cameras(camera) -> dict:
+    """The camera at its default 160 rays per side and native at 400, by the renderer the simulator runs and,
+    where that is the compiled one, by the numpy one (the baseline)."""
+    out = {"camera": camera.benchmark(), "camera_native_400": camera.benchmark(internal=400)}
+    if camera.RENDERERS[0] != "numpy":
+        out["camera_numpy"] = camera.benchmark(renderer="numpy")
+        out["camera_native_400_numpy"] = camera.benchmark(internal=400, renderer="numpy")
+    return out
+
+
 def mechanics() -> dict:
     from backend_sim import camera, em_tracker
     from backend_sim.studies import energy, workspace
 
     return {"rod_static_solve": static_solve(), "rod_cold_sweep": cold_sweep(), "force_map_sweep": force_map_sweep(),
-            "workspace": workspace.benchmark(), "rod_dynamics": energy.benchmark(), "camera": camera.benchmark(),
-            "camera_native_400": camera.benchmark(internal=400),
+            "workspace": workspace.benchmark(), "rod_dynamics": energy.benchmark(), **cameras(camera),
             "em_tracker": em_tracker.benchmark(),
             "pyelastica_baseline": pyelastica_equilibrium(), "pyelastica_release": pyelastica_release()}
 

@@ -32,6 +32,13 @@ import numpy as np
 from console.nav.airway import Airway
 from console.nav.lens import Lens, camera_frame, check_position, to_camera
 
+try:
+    from backend_sim import _camkernel
+except ImportError:  # built without a C compiler: the numpy renderer
+    _camkernel = None
+
+RENDERERS = ("c", "numpy") if _camkernel is not None else ("numpy",)  # the ray casters built here
+
 TEXEL_MM = 0.1  # mucosa texture resolution on the wall
 TEXTURE_SIZE = 512  # texels per side; the texture tiles every 51.2 mm
 RING_PERIOD_MM = 5.5  # tracheal cartilage rings (16-20 over the trachea)
@@ -63,8 +70,11 @@ class Camera:
 
     def __init__(self, airway: Airway, width: int = 400, height: int = 400, fov_deg: float = 120.0,
                  distortion: float = 1.0, internal: int = 160, depth_mm: float = 70.0,
-                 exposure: float = 60.0, seed: int = 7):
+                 exposure: float = 60.0, seed: int = 7, renderer: str = RENDERERS[0]):
         self.lens = Lens(fov_deg, distortion)  # validates both
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer {renderer!r}: this install has {', '.join(RENDERERS)}")
+        self.renderer = renderer
         if width < 16 or height < 16 or internal < 16:
             raise ValueError("width, height and internal must be at least 16 pixels")
         self.airway = airway
@@ -158,19 +168,13 @@ class Camera:
 
     # -- ray casting ---------------------------------------------------------------------------
 
-    def _trace(self, o: np.ndarray, R: np.ndarray) -> _Trace:
-        """Follow every ray through the lumen, division by division. The first stage holds the
-        camera's branch, its children, its parent and siblings; a ray that leaves through a child's
-        far end (or its wall near there, where grandchildren may stick out) goes on to a stage of
-        that child and its own children, starting where it left. Each stage has a handful of shapes
-        and only the rays still travelling, so the cost follows what is seen, not the tree's size."""
+    def _stage_rules(self, here: int, reach: set[int]):
+        """The first stage, and the stages a ray goes on into from it, as (cones, spheres, exits, up):
+        the first holds the camera's branch, its children, its parent and siblings. `exits` are the
+        branches through whose far end (or wall near it, where their children may stick out) a ray
+        goes on into the stage of that branch and its children (`down_stage`); `up` the branch through
+        whose near end it goes on into the stage of that branch's parent and siblings (`up_stage`)."""
         bs = self.airway.branches
-        here, reach = self._nearby(o)
-        f32 = np.float32
-        frame = {"a": ((self._a - o) @ R).astype(f32), "u": (self._u @ R).astype(f32),
-                 "end": ((self._end - o) @ R).astype(f32)}
-        P = self._rays.shape[1]
-        result = _Trace(t=np.zeros(P, f32), kind=np.full(P, OPEN, np.int8), shape=np.zeros(P, np.int64))
 
         def inner(b: int) -> list[int]:
             return [c for c in bs[b].children if c in reach]
@@ -180,38 +184,101 @@ class Camera:
             return [b] if kids and all(c in reach for c in kids) else []
 
         def down_stage(c):  # a branch, its children and its division
-            return [c] + inner(c), joint(c), inner(c), None
+            return [c] + inner(c), joint(c), [x for x in inner(c) if inner(x)], None
 
         def up_stage(c):  # a branch, its parent and siblings, and the division between them
             p = bs[c].parent
             siblings = [x for x in inner(p) if x != c]
             up = p if bs[p].parent is not None and bs[p].parent in reach else None
-            return [c, p] + siblings, joint(p), siblings, up
+            return [c, p] + siblings, joint(p), [x for x in siblings if inner(x)], up
 
-        cones, spheres, expandable, up = down_stage(here)
+        cones, spheres, exits, up = down_stage(here)
         if bs[here].parent is not None and bs[here].parent in reach:
             more, spheres_up, siblings, up = up_stage(here)
-            cones, spheres, expandable = cones + more[1:], spheres + spheres_up, expandable + siblings
-        stages = [(cones, spheres, expandable, up, np.arange(P), np.zeros(P, f32))]
+            cones, spheres, exits = cones + more[1:], spheres + spheres_up, exits + siblings
+        return (cones, spheres, exits, up), down_stage, up_stage
+
+    def _near_division(self, h_end: np.ndarray, c: int, up: bool) -> np.ndarray:
+        """Whether rays that leave through branch c's tube at axial position h_end go on: down, beyond
+        its last margin before the division; up, within 1.5 radii of its parent's end."""
+        return h_end < self._up_threshold(c) if up else h_end > self._down_threshold(c)
+
+    def _down_threshold(self, c: int) -> float:
+        return float(self._len[c] - self._margin[c])
+
+    def _up_threshold(self, c: int) -> float:
+        return float(1.5 * self._r_end[self.airway.branches[c].parent])
+
+    def _trace(self, o: np.ndarray, R: np.ndarray) -> _Trace:
+        """Follow every ray through the lumen, division by division, from the first stage; a ray that
+        leaves through an exit goes on to that exit's stage, starting where it left. Each stage has a
+        handful of shapes and only the rays still travelling, so the cost follows what is seen, not the
+        tree's size."""
+        here, reach = self._nearby(o)
+        first_stage, down_stage, up_stage = self._stage_rules(here, reach)
+        f32 = np.float32
+        frame = {"a": ((self._a - o) @ R).astype(f32), "u": (self._u @ R).astype(f32),
+                 "end": ((self._end - o) @ R).astype(f32)}
+        P = self._rays.shape[1]
+        result = _Trace(t=np.zeros(P, f32), kind=np.full(P, OPEN, np.int8), shape=np.zeros(P, np.int64))
+        stages = [(*first_stage, np.arange(P), np.zeros(P, f32))]
         first = True
         while stages:
-            cones, spheres, expandable, up, pix, t0 = stages.pop()
+            cones, spheres, exits, up, pix, t0 = stages.pop()
             t, kind, shape, h_end = self._stage(self._rays[:, pix], t0, cones, spheres, frame, first)
             first = False
             goes_on = np.zeros(len(pix), bool)
-            # Rays that leave a tube through its open end, or its wall close to a division (where
-            # the next tubes may stick out of it), go on into the stage of that division.
-            exits = [(c, h_end > self._len[c] - self._margin[c], down_stage) for c in expandable if inner(c)]
-            if up is not None:
-                exits.append((up, h_end < 1.5 * self._r_end[bs[up].parent], up_stage))
-            for c, near_division, stage in exits:
-                into = (kind <= CONE) & (shape == c) & near_division & ~goes_on
+            routes = [(c, False, down_stage) for c in exits] + ([(up, True, up_stage)] if up is not None else [])
+            for c, upward, stage in routes:
+                into = (kind <= CONE) & (shape == c) & self._near_division(h_end, c, upward) & ~goes_on
                 if into.any():
                     goes_on |= into
                     stages.append((*stage(c), pix[into], t[into] * f32(0.9999) - f32(1e-4)))
             done = ~goes_on
             result.t[pix[done]], result.kind[pix[done]], result.shape[pix[done]] = t[done], kind[done], shape[done]
         return result
+
+    def _trace_compiled(self, o: np.ndarray, R: np.ndarray):
+        """_trace and _wall in backend_sim._camkernel: the branches and the stages a ray may pass through
+        as tables in the camera frame, every ray walked and shaded in C. Returns the trace, albedo,
+        irradiance and cos(incidence) of every ray (zero where no wall is hit)."""
+        here, reach = self._nearby(o)
+        first_stage, down_stage, up_stage = self._stage_rules(here, reach)
+        index, tables, queue = {("first", here): 0}, [first_stage], [first_stage]
+        cone_off, cones, sphere_off, spheres, exit_off, exit_rows, thresholds = [0], [], [0], [], [0], [], []
+        while queue:  # breadth first: every stage a ray can reach, each once
+            st_cones, st_spheres, st_exits, st_up = queue.pop(0)
+            cones += st_cones
+            spheres += st_spheres
+            routes = [(c, 0, ("down", c), down_stage, self._down_threshold(c)) for c in st_exits]
+            if st_up is not None:
+                routes.append((st_up, 1, ("up", st_up), up_stage, self._up_threshold(st_up)))
+            for c, upward, key, rule, threshold in routes:
+                if key not in index:
+                    index[key] = len(tables)
+                    tables.append(rule(c))
+                    queue.append(tables[-1])
+                exit_rows.append((c, upward, index[key]))
+                thresholds.append(threshold)
+            cone_off.append(len(cones))
+            sphere_off.append(len(spheres))
+            exit_off.append(len(exit_rows))
+        a, u, centre = (self._a - o) @ R, self._u @ R, (self._end - o) @ R
+        h0 = -np.einsum("ij,ij->i", a, u)
+        k, r0 = self._k, self._r0
+        kk = 1.0 + k * k
+        rows = np.column_stack([a, u, h0, k, r0, self._len, np.einsum("ij,ij->i", a, a) - kk * h0 * h0 - 2 * r0 * k * h0 - r0 * r0,
+                                kk, centre, np.einsum("ij,ij->i", centre, centre) - (self._r_end * 1.001) ** 2,
+                                self._e1 @ R, self._e2 @ R, self._s_start, self._ringed])
+        i32 = lambda x: np.asarray(x, np.int32)  # noqa: E731
+        P = self._rays.shape[1]
+        t, kind = np.empty(P, np.float32), np.empty(P, np.int8)
+        albedo, irradiance, cos_inc = np.empty((P, 3), np.float32), np.empty(P, np.float32), np.empty(P, np.float32)
+        _camkernel.trace(self._rays, np.ascontiguousarray(rows), i32(cone_off), i32(cones), i32(sphere_off),
+                         i32(spheres), i32(exit_off), i32(exit_rows).reshape(-1, 3), np.asarray(thresholds, float),
+                         self._texture, 1 / TEXEL_MM, 2 * math.pi / RING_PERIOD_MM, MEMBRANOUS_HALF_ANGLE,
+                         t, kind, albedo, irradiance, cos_inc)
+        return _Trace(t=t, kind=kind, shape=None), albedo, irradiance, cos_inc
 
     def _stage(self, d, t0, cones, spheres, frame, first):
         """Per ray: where it leaves the union of these cones and spheres, starting from t0 inside it
@@ -274,15 +341,22 @@ class Camera:
         o, R = _pose(position, direction, up)
         if not (math.isfinite(forceps_protrusion_mm) and math.isfinite(jaw_opening_mm)):
             raise ValueError("forceps_protrusion_mm and jaw_opening_mm must be finite")
-        tr = self._trace(o, R)
-        d = self._rays.T  # (P, 3) view
-        bgr = np.zeros((len(tr.t), 3), np.float32)
-        hit = (tr.kind == CONE) | (tr.kind == SPHERE)
         gain = self.exposure
-        if hit.any():
-            albedo, irradiance, cos_inc = self._wall(self._rays[:, hit], tr.t[hit], tr.kind[hit], tr.shape[hit], o, R)
-            gain = self._auto_exposure(irradiance)
-            bgr[hit] = _tone(albedo, gain * irradiance, cos_inc)
+        if self.renderer == "c":  # every ray shaded (zero light where no wall is hit): no gathering
+            tr, albedo, irradiance, cos_inc = self._trace_compiled(o, R)
+            hit = (tr.kind == CONE) | (tr.kind == SPHERE)
+            if hit.any():
+                gain = self._auto_exposure(irradiance[hit])
+            bgr = _tone(albedo, gain * irradiance, cos_inc)
+        else:
+            tr = self._trace(o, R)
+            hit = (tr.kind == CONE) | (tr.kind == SPHERE)
+            bgr = np.zeros((len(tr.t), 3), np.float32)
+            if hit.any():
+                albedo, irradiance, cos_inc = self._wall(self._rays[:, hit], tr.t[hit], tr.kind[hit], tr.shape[hit], o, R)
+                gain = self._auto_exposure(irradiance)
+                bgr[hit] = _tone(albedo, gain * irradiance, cos_inc)
+        d = self._rays.T  # (P, 3) view
         self._shade_nodule(d, tr.t, hit | (tr.kind == OPEN), o, R, gain, bgr)
         if forceps_protrusion_mm > 0.0:
             self._shade_forceps(d, tr.t, forceps_protrusion_mm, jaw_opening_mm, gain, bgr)
@@ -291,7 +365,9 @@ class Camera:
         n = self.internal
         img = np.zeros((n * n, 3), np.float32)
         img[self._pixels] = bgr
-        img = cv2.resize(img.reshape(n, n, 3), (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        img = img.reshape(n, n, 3)
+        if (n, n) != (self.height, self.width):
+            img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
         img = cv2.GaussianBlur(img, (3, 3), 0.8)  # the lens's softness; also hides the upscale's steps
         return cv2.convertScaleAbs(img, alpha=255.0) * self._circle
 
@@ -369,10 +445,13 @@ class Camera:
                    0.8 * FORCEPS_RADIUS_MM) for side in (1, -1)]
         t_best = np.full(len(d), np.inf, np.float32)
         normal = np.zeros((len(d), 3), np.float32)
-        for a, b, r in parts:
-            t, n = _capsule_entry(d, a.astype(np.float32), b.astype(np.float32), np.float32(r))
-            closer = t < t_best
-            t_best[closer], normal[closer] = t[closer], n[closer]
+        if self.renderer == "c":
+            _camkernel.capsules(self._rays, np.float32([[*a, *b, r] for a, b, r in parts]), t_best, normal)
+        else:
+            for a, b, r in parts:
+                t, n = _capsule_entry(d, a.astype(np.float32), b.astype(np.float32), np.float32(r))
+                closer = t < t_best
+                t_best[closer], normal[closer] = t[closer], n[closer]
         seen = np.isfinite(t_best) & ((t_best < t_wall) | (t_wall <= 0))
         if not seen.any():
             return
@@ -508,13 +587,14 @@ def encode_jpeg(frame: np.ndarray, quality: int = 80) -> bytes:
     return buf.tobytes()
 
 
-def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int = 2, internal: int = 160) -> dict:
+def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int = 2, internal: int = 160,
+              renderer: str = RENDERERS[0]) -> dict:
     """Per-frame milliseconds (median, p90) at 400×400 from `internal` rays per side on one core, along the route from the upper
-    trachea into RB2 (a segmental bronchus): render, render + JPEG encode, and as the baseline the
+    trachea into RB2 (a segmental bronchus), by `renderer`: render, render + JPEG encode, and as the baseline the
     raw cv2 JPEG encode and decode of the same frames."""
     cv2.setNumThreads(1)
     airway = airway or Airway.load()
-    cam = Camera(airway, internal=internal)
+    cam = Camera(airway, internal=internal, renderer=renderer)
     route = airway.route(airway.path("trachea", "RB2"), step=step_mm)
     keep = np.r_[True, np.diff(route.s) > 0]  # junction points repeat
     points = route.points[keep]
@@ -537,7 +617,7 @@ def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int =
             render.append(t1 - t0), both.append(t2 - t0), enc.append(t3 - t2), dec.append(t4 - t3)
             sizes.append(len(jpeg))
     stats = lambda x: {"median_ms": round(float(np.median(x)) * 1e3, 2), "p90_ms": round(float(np.percentile(x, 90)) * 1e3, 2)}
-    return {"frames": len(render), "size": [cam.width, cam.height], "internal": cam.internal, "threads": 1,
+    return {"frames": len(render), "size": [cam.width, cam.height], "internal": cam.internal, "renderer": renderer, "threads": 1,
             "render": stats(render), "render_and_encode": stats(both),
             "baseline_jpeg_encode": stats(enc), "baseline_jpeg_decode": stats(dec),
             "jpeg_kb_median": round(float(np.median(sizes)) / 1024, 1)}

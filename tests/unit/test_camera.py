@@ -6,7 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from backend_sim.camera import CONE, SPHERE, OUTSIDE, Camera, _pose, encode_jpeg, view_along
+import shutil
+import sysconfig
+
+from backend_sim import camera as camera_module
+from backend_sim.camera import CONE, OUTSIDE, RENDERERS, SPHERE, Camera, _pose, encode_jpeg, sample_views, view_along
 from console.nav.airway import Airway, Nodule
 
 ANTERIOR = np.array([0.0, 1.0, 0.0])
@@ -73,11 +77,12 @@ def test_frames_change_as_the_tip_moves_and_turns(airway, cam):
     assert np.abs(a.astype(int) - turned).mean() > 3
 
 
-def test_wall_hits_lie_on_the_phantom_lumen_boundary(airway, cam):
+@pytest.mark.parametrize("renderer", RENDERERS)
+def test_wall_hits_lie_on_the_phantom_lumen_boundary(airway, cam, renderer):
     # Just before the hit the ray is inside the lumen (Airway.inside), just after it is not.
     for pose in (carina_view(airway), view_along(airway, "RMB", 8.0), view_along(airway, "RB2", 3.0)):
         o, R = _pose(*pose)
-        tr = cam._trace(o, R)
+        tr = cam._trace(o, R) if renderer == "numpy" else cam._trace_compiled(o, R)[0]
         hit = (tr.kind == CONE) | (tr.kind == SPHERE)
         rays = cam._rays.T[hit] @ R.T
         before = airway.inside(o + rays * (tr.t[hit, None] - 0.05))
@@ -171,6 +176,58 @@ def test_jpeg_round_trip(airway, cam):
 def test_bad_poses_are_refused_clearly(cam, position, direction, up, message):
     with pytest.raises(ValueError, match=message):
         cam.render(position, direction, up)
+
+
+@pytest.mark.skipif("c" not in RENDERERS, reason="the compiled renderer is not built here")
+@pytest.mark.parametrize("internal", [160, 400])
+def test_the_compiled_renderer_draws_the_numpy_renderers_frames(airway, internal):
+    # Same poses (the sample views: trachea, carina, right main, segmental, forceps open), same frame: the
+    # compiled one computes in its own order, so a ray grazing an edge may land on the other side of it.
+    c, py = Camera(airway, internal=internal, renderer="c"), Camera(airway, internal=internal, renderer="numpy")
+    for name, view in sample_views(airway).items():
+        a, b = c.render(**view).astype(int), py.render(**view).astype(int)
+        diff = np.abs(a - b).max(axis=2)
+        assert diff.mean() < 0.02 and (diff > 2).mean() < 1e-4, (name, diff.mean(), (diff > 2).mean())
+        o, R = _pose(view["position"], view["direction"], view["up"])
+        tc, tn = c._trace_compiled(o, R)[0], py._trace(o, R)
+        same = tc.kind == tn.kind
+        assert same.mean() > 0.9999, name
+        hit = same & ((tn.kind == CONE) | (tn.kind == SPHERE))
+        assert np.abs(tc.t[hit] - tn.t[hit]).max() < 1e-3 * max(1.0, float(tn.t[hit].max())), name
+
+
+def test_the_install_compiled_the_renderer_where_a_c_compiler_is(airway):
+    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(compiler):
+        assert RENDERERS[0] == "c", f"{compiler} is here but backend_sim._camkernel was not built"
+    with pytest.raises(ValueError, match="renderer 'opengl': this install has"):
+        Camera(airway, renderer="opengl")
+
+
+@pytest.mark.skipif("c" not in RENDERERS, reason="the compiled renderer is not built here")
+def test_the_compiled_tracer_refuses_tables_that_point_outside_themselves(airway):
+    k = camera_module._camkernel
+    P, i32 = 16, lambda x: np.asarray(x, np.int32)  # noqa: E731
+    rays = np.zeros((3, P), np.float32)
+    rays[2] = 1.0
+    rows, texture = np.zeros((2, 24)), np.zeros((4, 4, 3), np.float32)
+    outs = [np.empty(P, np.float32), np.empty(P, np.int8), np.empty((P, 3), np.float32), np.empty(P, np.float32),
+            np.empty(P, np.float32)]
+
+    def trace(cones=(0,), exits=(), thresholds=(), exit_off=(0, 0), rows=rows):
+        k.trace(rays, rows, i32([0, len(cones)]), i32(cones), i32([0, 0]), i32([]), i32(exit_off),
+                i32(exits).reshape(-1, 3), np.asarray(thresholds, float), texture, 10.0, 1.0, 1.0, *outs)
+
+    trace()  # a degenerate cone of radius 0: every ray leaves at once
+    assert set(outs[1]) <= {0, 1, 2, 3}
+    with pytest.raises(ValueError, match="out of range"):
+        trace(cones=(5,))  # a branch the rows do not have
+    with pytest.raises(ValueError, match="out of range"):
+        trace(exits=[(0, 0, 3)], thresholds=[1.0], exit_off=(0, 1))  # an exit into a stage that does not exist
+    with pytest.raises(ValueError, match="out of range"):
+        trace(cones=())  # a stage without a cone
+    with pytest.raises(ValueError, match="rows: expected"):
+        trace(rows=np.zeros((2, 23)))
 
 
 def test_bad_camera_settings_are_refused(airway):

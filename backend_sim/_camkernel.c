@@ -1,0 +1,424 @@
+/* The camera's ray casting and wall shading (backend_sim/camera.py `Camera._trace` and `Camera._wall`),
+compiled: per ray instead of per array, the same steps.
+
+camera.py turns the frame into tables first, in the camera frame: one row per branch (its cone, the sphere
+at its division, its texture frame) and the stages a ray may pass through (which cones and spheres each
+holds, and its exits: a ray that leaves through branch c's tube beyond or before a threshold goes on into
+another stage, starting where it left). Here every ray walks those stages, then the wall it ends on is
+shaded: depth, what it met, the mucosa's albedo (texture, bilinear and wrapped, and the cartilage rings),
+the light it gets from the lens and the cosine of incidence. Exposure and tone stay in camera.py.
+*/
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+/* fmax/fmin are library calls that handle NaN; none reaches these */
+#define MAX(a, b) ((a) > (b) ? (a) : (b))
+#define MIN(a, b) ((a) < (b) ? (a) : (b))
+
+enum { OPEN = 0, CONE = 1, SPHERE = 2, OUTSIDE = 3 };
+enum { ROW = 24, MAX_STAGES_PER_RAY = 64 };
+/* a branch row: a(3) u(3) h0 k r0 length C kk | centre(3) c.c - r^2 | e1(3) e2(3) s_start ringed */
+
+#define MAX_SHAPES 8 /* a stage's cones and spheres */
+#define BLOCK 64      /* rays traced together: the loops over them are what the compiler vectorizes */
+
+typedef struct { /* a stage's shapes: cones first, then spheres */
+    int n, mc, ids[MAX_SHAPES];
+    float ux[MAX_SHAPES], uy[MAX_SHAPES], uz[MAX_SHAPES], ax[MAX_SHAPES], ay[MAX_SHAPES], az[MAX_SHAPES],
+        h0[MAX_SHAPES], q[MAX_SHAPES], C[MAX_SHAPES], len[MAX_SHAPES], kk[MAX_SHAPES], cx[MAX_SHAPES],
+        cy[MAX_SHAPES], cz[MAX_SHAPES], cc[MAX_SHAPES];
+} Stage;
+
+typedef struct { /* the rays of a block waiting at one stage: their index in the block and start depth */
+    int m, idx[BLOCK];
+    float t0[BLOCK];
+} Queue;
+
+typedef struct {
+    const double *rows;
+    const Stage *stages;
+    const int32_t *exit_off, *exits; /* exits: (branch, below, stage) */
+    const double *thresholds;
+    const float *texture;
+    int tex_n;
+    float inv_texel, ring_k, membranous;
+} Scene;
+
+
+static void fill_stage(Stage *st, const double *rows, const int32_t *cones, int mc, const int32_t *spheres, int ms) {
+    memset(st, 0, sizeof *st);
+    st->n = mc + ms;
+    st->mc = mc;
+    for (int j = 0; j < st->n; j++) {
+        const double *r = rows + ROW * (j < mc ? cones[j] : spheres[j - mc]);
+        st->ids[j] = j < mc ? cones[j] : spheres[j - mc];
+        st->ux[j] = (float)r[3]; st->uy[j] = (float)r[4]; st->uz[j] = (float)r[5];
+        st->ax[j] = (float)r[0]; st->ay[j] = (float)r[1]; st->az[j] = (float)r[2];
+        st->h0[j] = (float)r[6]; st->q[j] = (float)(r[11] * r[6] + r[7] * r[8]);
+        st->C[j] = (float)r[10]; st->len[j] = (float)r[9]; st->kk[j] = (float)r[11];
+        st->cx[j] = (float)r[12]; st->cy[j] = (float)r[13]; st->cz[j] = (float)r[14]; st->cc[j] = (float)r[15];
+    }
+}
+
+/* Entry and exit depths of m rays (dx, dy, dz) with cone j of a stage (camera.py `_stage`), and d.u */
+static void cone_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
+                      const float *restrict dz, float *restrict t_in, float *restrict t_out, float *restrict dus) {
+    const float ux = st->ux[j], uy = st->uy[j], uz = st->uz[j], ax = st->ax[j], ay = st->ay[j], az = st->az[j];
+    const float q = st->q[j], C = st->C[j], kk = st->kk[j], h0 = st->h0[j], len = st->len[j];
+    for (int i = 0; i < m; i++) {
+        float du = dx[i] * ux + dy[i] * uy + dz[i] * uz, dw = -(dx[i] * ax + dy[i] * ay + dz[i] * az);
+        float A = MAX(1.0f - kk * du * du, 1e-6f), B = dw - du * q, disc = B * B - A * C;
+        float root = sqrtf(MAX(disc, 0.0f)), inv_a = 1.0f / A;
+        float inv_du = 1.0f / (fabsf(du) < 1e-7f ? 1e-7f : du);
+        float s0 = -h0 * inv_du, s1 = (len - h0) * inv_du;
+        t_in[i] = disc <= 0 ? INFINITY : MAX((-B - root) * inv_a, MIN(s0, s1));
+        t_out[i] = MIN((-B + root) * inv_a, MAX(s0, s1));
+        dus[i] = du;
+    }
+}
+
+static void sphere_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
+                        const float *restrict dz, float *restrict t_in, float *restrict t_out) {
+    const float cx = st->cx[j], cy = st->cy[j], cz = st->cz[j], cc = st->cc[j];
+    for (int i = 0; i < m; i++) {
+        float dc = dx[i] * cx + dy[i] * cy + dz[i] * cz, disc = dc * dc - cc, root = sqrtf(MAX(disc, 0.0f));
+        t_in[i] = disc > 0 ? dc - root : INFINITY;
+        t_out[i] = dc + root;
+    }
+}
+
+/* The texture at texel (x, y), bilinear, wrapped; x along the airway (columns), y around it (rows) */
+static void texel(const Scene *sc, float x, float y, float *out) {
+    const int n = sc->tex_n;
+    const float fn = (float)n, inv_n = 1.0f / fn;
+    float wx = x - fn * floorf(x * inv_n), wy = y - fn * floorf(y * inv_n); /* in [0, n] */
+    int ix = (int)wx, iy = (int)wy;
+    float ax = wx - (float)ix, ay = wy - (float)iy;
+    ix = ix >= n ? ix - n : ix;
+    iy = iy >= n ? iy - n : iy;
+    int ix1 = ix + 1 == n ? 0 : ix + 1, iy1 = iy + 1 == n ? 0 : iy + 1;
+    const float *p00 = sc->texture + 3 * (iy * n + ix), *p01 = sc->texture + 3 * (iy * n + ix1);
+    const float *p10 = sc->texture + 3 * (iy1 * n + ix), *p11 = sc->texture + 3 * (iy1 * n + ix1);
+    for (int c = 0; c < 3; c++)
+        out[c] = (1 - ay) * ((1 - ax) * p00[c] + ax * p01[c]) + ay * ((1 - ax) * p10[c] + ax * p11[c]);
+}
+
+static float dotf(const float *a, const float *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+
+/* The wall at depth t on a branch's cone or sphere (camera.py `_wall`); r: the branch's row as float */
+static void shade(const Scene *sc, const float *d, float t, int kind, const float *r, float *albedo,
+                  float *irradiance, float *cos_inc) {
+    float p[3] = {d[0] * t, d[1] * t, d[2] * t}, rel[3], radial[3];
+    for (int i = 0; i < 3; i++) rel[i] = p[i] - r[i];
+    float h = dotf(rel, r + 3);
+    for (int i = 0; i < 3; i++) radial[i] = kind == CONE ? rel[i] - h * r[3 + i] : p[i] - r[12 + i];
+    float c = MAX(dotf(radial, d), 0.0f) / MAX(sqrtf(dotf(radial, radial)), 1e-6f), depth = MAX(t, 1.0f);
+    *cos_inc = c;
+    *irradiance = c * d[2] / (depth * depth);
+    float phi = atan2f(dotf(rel, r + 19), dotf(rel, r + 16));
+    if (phi < 0) phi += 2 * (float)M_PI;
+    phi = MIN(phi, 2 * (float)M_PI - phi); /* 0 posterior ... pi anterior: mirrored, no seam */
+    float s_mm = r[22] + h, a[3];
+    texel(sc, s_mm * sc->inv_texel, phi * r[8] * sc->inv_texel, a);
+    float ringed = r[23] * MIN(MAX((phi - sc->membranous) / 0.35f + 0.5f, 0.0f), 1.0f);
+    float ring = 0.5f + 0.5f * cosf(sc->ring_k * s_mm);
+    for (int i = 0; i < 3; i++) albedo[i] = a[i] * (1 - 0.3f * ringed * (1 - ring)) + 0.12f * ringed * ring;
+}
+
+typedef struct {
+    Py_buffer b;
+    int held;
+} Buf;
+
+static int take(PyObject *o, Buf *x, Py_ssize_t n, const char *fmt, int writable, const char *name) {
+    if (PyObject_GetBuffer(o, &x->b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return 0;
+    x->held = 1;
+    const char *f = x->b.format ? x->b.format : "B";
+    if (f[0] == '<' || f[0] == '=' || f[0] == '@') f++;
+    if (strcmp(f, fmt) != 0 || (n >= 0 && x->b.len != n * x->b.itemsize)) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd values of format '%s'", name, n, fmt);
+        return 0;
+    }
+    return 1;
+}
+
+PyDoc_STRVAR(trace_doc,
+"trace(rays, rows, cone_off, cones, sphere_off, spheres, exit_off, exits, thresholds, texture, inv_texel, ring_k,\n"
+"      membranous, t, kind, albedo, irradiance, cos_inc)\n\n"
+"Every ray (rays: 3 x P float32, camera frame) through the stages from stage 0 at the lens, then the wall it\n"
+"ends on shaded. Writes t (P float32), kind (P int8: OPEN, CONE, SPHERE, OUTSIDE), and for CONE and SPHERE\n"
+"albedo (P x 3 float32 BGR), irradiance and cos_inc (P float32); other rays get zeros there.");
+
+static PyObject *py_trace(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[18];
+    double inv_texel, ring_k, membranous;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOdddOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7], &o[8],
+                          &o[9], &inv_texel, &ring_k, &membranous, &o[13], &o[14], &o[15], &o[16], &o[17]))
+        return NULL;
+    Buf b[18];
+    memset(b, 0, sizeof b);
+    PyObject *result = NULL;
+    int ok = take(o[0], &b[0], -1, "f", 0, "rays");
+    Py_ssize_t P = ok ? b[0].b.len / 4 / 3 : 0;
+    if (ok && b[0].b.len != 12 * P) {
+        PyErr_SetString(PyExc_ValueError, "rays: expected 3 x P float32");
+        ok = 0;
+    }
+    ok = ok && take(o[1], &b[1], -1, "d", 0, "rows");
+    Py_ssize_t NB = ok ? b[1].b.len / 8 / ROW : 0;
+    ok = ok && take(o[2], &b[2], -1, "i", 0, "cone_off");
+    Py_ssize_t S = ok ? b[2].b.len / 4 - 1 : 0;
+    if (ok && (S < 1 || b[1].b.len != 8 * ROW * NB)) {
+        PyErr_SetString(PyExc_ValueError, "rows: expected NB x 24 float64, and at least one stage");
+        ok = 0;
+    }
+    ok = ok && take(o[3], &b[3], -1, "i", 0, "cones") && take(o[4], &b[4], S + 1, "i", 0, "sphere_off") &&
+         take(o[5], &b[5], -1, "i", 0, "spheres") && take(o[6], &b[6], S + 1, "i", 0, "exit_off") &&
+         take(o[7], &b[7], -1, "i", 0, "exits") && take(o[8], &b[8], -1, "d", 0, "thresholds") &&
+         take(o[9], &b[9], -1, "f", 0, "texture") && take(o[13], &b[13], P, "f", 1, "t") &&
+         take(o[14], &b[14], P, "b", 1, "kind") && take(o[15], &b[15], 3 * P, "f", 1, "albedo") &&
+         take(o[16], &b[16], P, "f", 1, "irradiance") && take(o[17], &b[17], P, "f", 1, "cos_inc");
+    if (ok) { /* every index the walk follows must lie inside its table */
+        const int32_t *co = b[2].b.buf, *so = b[4].b.buf, *eo = b[6].b.buf, *cones = b[3].b.buf, *sph = b[5].b.buf,
+                      *ex = b[7].b.buf;
+        Py_ssize_t nc = b[3].b.len / 4, ns = b[5].b.len / 4, ne = b[7].b.len / 12, nt = b[8].b.len / 8;
+        Py_ssize_t tex = b[9].b.len / 4, tn = (Py_ssize_t)floor(sqrt((double)tex / 3) + 0.5);
+        ok = co[0] == 0 && so[0] == 0 && eo[0] == 0 && co[S] == nc && so[S] == ns && eo[S] == ne && ne == nt &&
+             3 * tn * tn == tex && b[7].b.len == 12 * ne;
+        for (Py_ssize_t s = 0; ok && s < S; s++)
+            ok = co[s] <= co[s + 1] && so[s] <= so[s + 1] && eo[s] <= eo[s + 1] &&
+                 (co[s + 1] - co[s]) + (so[s + 1] - so[s]) <= MAX_SHAPES && co[s + 1] > co[s];
+        for (Py_ssize_t i = 0; ok && i < nc; i++) ok = cones[i] >= 0 && cones[i] < NB;
+        for (Py_ssize_t i = 0; ok && i < ns; i++) ok = sph[i] >= 0 && sph[i] < NB;
+        for (Py_ssize_t i = 0; ok && i < ne; i++) ok = ex[3 * i] >= 0 && ex[3 * i] < NB && ex[3 * i + 2] >= 0 && ex[3 * i + 2] < S;
+        if (!ok) PyErr_SetString(PyExc_ValueError, "stage tables: an offset or index out of range (or a stage "
+                                                   "without cones, or over 8 shapes)");
+    }
+    Stage *stages = NULL;
+    Queue *queues = NULL;
+    float *rows_f = NULL;
+    if (ok && (!(stages = malloc(sizeof(Stage) * S)) || !(queues = malloc(sizeof(Queue) * S)) ||
+               !(rows_f = malloc(sizeof(float) * ROW * NB)))) {
+        PyErr_NoMemory();
+        ok = 0;
+    }
+    if (ok) {
+        const int32_t *co = b[2].b.buf, *so = b[4].b.buf;
+        for (Py_ssize_t i = 0; i < ROW * NB; i++) rows_f[i] = (float)((const double *)b[1].b.buf)[i];
+        for (Py_ssize_t s = 0; s < S; s++)
+            fill_stage(stages + s, b[1].b.buf, (const int32_t *)b[3].b.buf + co[s], co[s + 1] - co[s],
+                       (const int32_t *)b[5].b.buf + so[s], so[s + 1] - so[s]);
+        Scene sc = {b[1].b.buf, stages, b[6].b.buf, b[7].b.buf, b[8].b.buf, b[9].b.buf,
+                    (int)floor(sqrt((double)(b[9].b.len / 4) / 3) + 0.5), (float)inv_texel, (float)ring_k,
+                    (float)membranous};
+        const float *rays = b[0].b.buf;
+        float *t_out = b[13].b.buf, *albedo = b[15].b.buf, *irr = b[16].b.buf, *cosi = b[17].b.buf;
+        int8_t *kind = b[14].b.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i0 = 0; i0 < P; i0 += BLOCK) {
+            int n = (int)(P - i0 < BLOCK ? P - i0 : BLOCK), pending = 1;
+            for (Py_ssize_t s = 0; s < S; s++) queues[s].m = 0;
+            for (int i = 0; i < n; i++) {
+                queues[0].idx[i] = i;
+                queues[0].t0[i] = 0.0f;
+            }
+            queues[0].m = n;
+            int shape_of[BLOCK];
+            while (pending) { /* stages form a tree: every ray ends after a few */
+                pending = 0;
+                for (Py_ssize_t s = 0; s < S; s++) {
+                    Queue *qu = queues + s;
+                    int m = qu->m;
+                    if (!m) continue;
+                    qu->m = 0;
+                    const Stage *st = stages + s;
+                    float dx[BLOCK], dy[BLOCK], dz[BLOCK], t_in[MAX_SHAPES][BLOCK], t_ex[MAX_SHAPES][BLOCK],
+                        dus[MAX_SHAPES][BLOCK], t0[BLOCK];
+                    int idx[BLOCK];
+                    memcpy(idx, qu->idx, sizeof(int) * m);
+                    memcpy(t0, qu->t0, sizeof(float) * m);
+                    for (int i = 0; i < m; i++) {
+                        Py_ssize_t r = i0 + idx[i];
+                        dx[i] = rays[r];
+                        dy[i] = rays[P + r];
+                        dz[i] = rays[2 * P + r];
+                    }
+                    for (int j = 0; j < st->mc; j++) cone_span(st, j, m, dx, dy, dz, t_in[j], t_ex[j], dus[j]);
+                    for (int j = st->mc; j < st->n; j++) sphere_span(st, j, m, dx, dy, dz, t_in[j], t_ex[j]);
+                    for (int i = 0; i < m; i++) { /* where the ray leaves the union for good */
+                        float t = t0[i], further = -INFINITY;
+                        for (int it = 0; it < 16; it++) {
+                            float f = -INFINITY;
+                            for (int j = 0; j < st->n; j++)
+                                if (t_in[j][i] <= t + 1e-4f && t_ex[j][i] > f) f = t_ex[j][i];
+                            further = f;
+                            if (!(further > t)) break;
+                            t = MAX(t, further);
+                        }
+                        int w = 0; /* the first shape that reaches that far, as numpy's argmax picks */
+                        for (int j = 0; j < st->n; j++)
+                            if (t_in[j][i] <= t + 1e-4f && t_ex[j][i] == further) {
+                                w = j;
+                                break;
+                            }
+                        int k = w < st->mc ? CONE : SPHERE, shape = st->ids[w], next = -1;
+                        float h_end = 0.0f;
+                        if (k == CONE) {
+                            h_end = st->h0[w] + t * dus[w][i];
+                            if (h_end >= st->len[w] - 1e-3f || h_end <= 1e-3f) k = OPEN;
+                        }
+                        if (s == 0 && further <= 0.0f) k = OUTSIDE;
+                        if (k <= CONE)
+                            for (int e = sc.exit_off[s]; e < sc.exit_off[s + 1]; e++) {
+                                const int32_t *x = sc.exits + 3 * e;
+                                if (x[0] == shape && (x[1] ? h_end < sc.thresholds[e] : h_end > sc.thresholds[e])) {
+                                    next = x[2];
+                                    break;
+                                }
+                            }
+                        if (next >= 0) { /* on into the next stage, from where it left */
+                            Queue *to = queues + next;
+                            to->idx[to->m] = idx[i];
+                            to->t0[to->m++] = t * 0.9999f - 1e-4f;
+                            pending = 1;
+                        } else {
+                            Py_ssize_t r = i0 + idx[i];
+                            t_out[r] = t;
+                            kind[r] = (int8_t)k;
+                            shape_of[idx[i]] = shape;
+                        }
+                    }
+                }
+            }
+            for (int i = 0; i < n; i++) {
+                Py_ssize_t r = i0 + i;
+                if (kind[r] == CONE || kind[r] == SPHERE) {
+                    float d[3] = {rays[r], rays[P + r], rays[2 * P + r]};
+                    shade(&sc, d, t_out[r], kind[r], rows_f + ROW * shape_of[i], albedo + 3 * r, irr + r, cosi + r);
+                } else {
+                    albedo[3 * r] = albedo[3 * r + 1] = albedo[3 * r + 2] = irr[r] = cosi[r] = 0.0f;
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    free(stages);
+    free(queues);
+    free(rows_f);
+    for (int i = 0; i < 18; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].b);
+    return result;
+}
+
+/* Entry depth of m rays into the capsule from a to b of radius rad (camera.py `_capsule_entry`): t, or
+   infinity where a ray misses it or enters it behind the lens */
+static void capsule_entry(int m, const float *restrict dx, const float *restrict dy, const float *restrict dz,
+                          const float *restrict cap, float *restrict t_best, float *restrict win, float id) {
+    float t_hit[BLOCK];
+    const float ax = cap[0], ay = cap[1], az = cap[2], rad = cap[6];
+    float ux = cap[3] - ax, uy = cap[4] - ay, uz = cap[5] - az;
+    const float length = sqrtf(ux * ux + uy * uy + uz * uz);
+    ux /= length; uy /= length; uz /= length;
+    const float wu = -(ax * ux + ay * uy + az * uz), ww = ax * ax + ay * ay + az * az;
+    const float C = ww - wu * wu - rad * rad, bx = cap[3], by = cap[4], bz = cap[5];
+    const float ca = ww - rad * rad, cb = bx * bx + by * by + bz * bz - rad * rad;
+    for (int i = 0; i < m; i++) {
+        float du = dx[i] * ux + dy[i] * uy + dz[i] * uz, A = MAX(1 - du * du, 1e-9f);
+        float B = -(dx[i] * ax + dy[i] * ay + dz[i] * az) - du * wu, disc = B * B - A * C;
+        float t = disc > 0 ? (-B - sqrtf(MAX(disc, 0.0f))) / A : INFINITY, h = wu + t * du;
+        t = ((h >= 0) & (h <= length) & (t > 0)) ? t : INFINITY;
+        float da = dx[i] * ax + dy[i] * ay + dz[i] * az, disc_a = da * da - ca;
+        float ta = disc_a > 0 ? da - sqrtf(MAX(disc_a, 0.0f)) : INFINITY;
+        t = MIN(t, ta > 0 ? ta : INFINITY);
+        float db = dx[i] * bx + dy[i] * by + dz[i] * bz, disc_b = db * db - cb;
+        float tb = disc_b > 0 ? db - sqrtf(MAX(disc_b, 0.0f)) : INFINITY;
+        t_hit[i] = MIN(t, tb > 0 ? tb : INFINITY);
+    }
+    for (int i = 0; i < m; i++) {
+        win[i] = t_hit[i] < t_best[i] ? id : win[i];
+        t_best[i] = MIN(t_best[i], t_hit[i]);
+    }
+}
+
+PyDoc_STRVAR(capsules_doc,
+"capsules(rays, caps, t, normal)\n\n"
+"The nearest entry of every ray (rays: 3 x P float32, from the origin) into the capsules (caps: K x 7\n"
+"float32 rows a, b, radius): t (P float32, infinity where none is hit) and the outward normal there\n"
+"(P x 3 float32).");
+
+static PyObject *py_capsules(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[4];
+    if (!PyArg_ParseTuple(args, "OOOO", &o[0], &o[1], &o[2], &o[3])) return NULL;
+    Buf b[4];
+    memset(b, 0, sizeof b);
+    PyObject *result = NULL;
+    int ok = take(o[0], &b[0], -1, "f", 0, "rays") && take(o[1], &b[1], -1, "f", 0, "caps");
+    Py_ssize_t P = ok ? b[0].b.len / 12 : 0, K = ok ? b[1].b.len / 28 : 0;
+    if (ok && (b[0].b.len != 12 * P || b[1].b.len != 28 * K || K > 8)) {
+        PyErr_SetString(PyExc_ValueError, "rays: expected 3 x P float32; caps: K x 7 float32, K <= 8");
+        ok = 0;
+    }
+    ok = ok && take(o[2], &b[2], P, "f", 1, "t") && take(o[3], &b[3], 3 * P, "f", 1, "normal");
+    if (ok) {
+        const float *rays = b[0].b.buf, *caps = b[1].b.buf;
+        float *t = b[2].b.buf, *normal = b[3].b.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i0 = 0; i0 < P; i0 += BLOCK) {
+            int m = (int)(P - i0 < BLOCK ? P - i0 : BLOCK);
+            float win[BLOCK], tb[BLOCK], dx[BLOCK], dy[BLOCK], dz[BLOCK];
+            for (int i = 0; i < m; i++) {
+                tb[i] = INFINITY;
+                win[i] = -1;
+                dx[i] = rays[i0 + i];
+                dy[i] = rays[P + i0 + i];
+                dz[i] = rays[2 * P + i0 + i];
+            }
+            for (Py_ssize_t k = 0; k < K; k++) capsule_entry(m, dx, dy, dz, caps + 7 * k, tb, win, (float)k);
+            memcpy(t + i0, tb, sizeof(float) * m);
+            for (int i = 0; i < m; i++) { /* the normal: from the capsule's axis to the entry point */
+                float *nrm = normal + 3 * (i0 + i);
+                nrm[0] = nrm[1] = nrm[2] = 0;
+                if (win[i] < 0) continue;
+                const float *cap = caps + 7 * (int)win[i], ti = t[i0 + i];
+                float d[3] = {rays[i0 + i], rays[P + i0 + i], rays[2 * P + i0 + i]}, u[3], p[3];
+                for (int c = 0; c < 3; c++) {
+                    u[c] = cap[3 + c] - cap[c];
+                    p[c] = d[c] * ti - cap[c];
+                }
+                float len = sqrtf(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+                float h = MIN(MAX((p[0] * u[0] + p[1] * u[1] + p[2] * u[2]) / len, 0.0f), len);
+                for (int c = 0; c < 3; c++) nrm[c] = p[c] - h * u[c] / len;
+                float nn = MAX(sqrtf(nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]), 1e-9f);
+                for (int c = 0; c < 3; c++) nrm[c] /= nn;
+            }
+        }
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    for (int i = 0; i < 4; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].b);
+    return result;
+}
+
+static PyMethodDef methods[] = {{"trace", py_trace, METH_VARARGS, trace_doc},
+                                {"capsules", py_capsules, METH_VARARGS, capsules_doc},
+                                {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_camkernel",
+                                    "The camera's ray casting and wall shading, compiled (backend_sim/camera.py).",
+                                    -1, methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__camkernel(void) { return PyModule_Create(&module); }

@@ -94,8 +94,9 @@ static void sphere_span(const Stage *st, int j, int m, const float *restrict dx,
     }
 }
 
-/* The texture at texel (x, y), bilinear, wrapped; x along the airway (columns), y around it (rows) */
-static void texel(const Scene *sc, float x, float y, float *out) {
+/* The texture (n x n texels of 4 floats: B, G, R and padding) at texel (x, y), bilinear, wrapped; x along
+   the airway (columns), y around it (rows) */
+static void texel(const Scene *sc, float x, float y, float *restrict out) {
     const int n = sc->tex_n;
     const float fn = (float)n, inv_n = 1.0f / fn;
     float wx = x - fn * floorf(x * inv_n), wy = y - fn * floorf(y * inv_n); /* in [0, n] */
@@ -104,32 +105,63 @@ static void texel(const Scene *sc, float x, float y, float *out) {
     ix = ix >= n ? ix - n : ix;
     iy = iy >= n ? iy - n : iy;
     int ix1 = ix + 1 == n ? 0 : ix + 1, iy1 = iy + 1 == n ? 0 : iy + 1;
-    const float *p00 = sc->texture + 3 * (iy * n + ix), *p01 = sc->texture + 3 * (iy * n + ix1);
-    const float *p10 = sc->texture + 3 * (iy1 * n + ix), *p11 = sc->texture + 3 * (iy1 * n + ix1);
-    for (int c = 0; c < 3; c++)
-        out[c] = (1 - ay) * ((1 - ax) * p00[c] + ax * p01[c]) + ay * ((1 - ax) * p10[c] + ax * p11[c]);
+    const float *p00 = sc->texture + 4 * (iy * n + ix), *p01 = sc->texture + 4 * (iy * n + ix1);
+    const float *p10 = sc->texture + 4 * (iy1 * n + ix), *p11 = sc->texture + 4 * (iy1 * n + ix1);
+    const float w00 = (1 - ay) * (1 - ax), w01 = (1 - ay) * ax, w10 = ay * (1 - ax), w11 = ay * ax;
+    for (int c = 0; c < 4; c++) out[c] = w00 * p00[c] + w01 * p01[c] + w10 * p10[c] + w11 * p11[c];
 }
 
-static float dotf(const float *a, const float *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+/* |atan2(y, x)| in [0, pi], to ~1e-5 rad (a minimax polynomial in min/max): the wall's angle from the
+   posterior line, mirrored at the anterior one. Branch-free, so that the loops below vectorize. */
+static inline float abs_atan2(float y, float x) {
+    float ax = fabsf(x), ay = fabsf(y), mx = MAX(ax, ay), mn = MIN(ax, ay);
+    float a = mn / MAX(mx, 1e-30f), q = a * a;
+    float r = ((-0.0464964749f * q + 0.15931422f) * q - 0.327622764f) * q * a + a;
+    r = ay > ax ? 1.57079637f - r : r;
+    return x < 0 ? 3.14159274f - r : r;
+}
 
-/* The wall at depth t on a branch's cone or sphere (camera.py `_wall`); r: the branch's row as float */
-static void shade(const Scene *sc, const float *d, float t, int kind, const float *r, float *albedo,
-                  float *irradiance, float *cos_inc) {
-    float p[3] = {d[0] * t, d[1] * t, d[2] * t}, rel[3], radial[3];
-    for (int i = 0; i < 3; i++) rel[i] = p[i] - r[i];
-    float h = dotf(rel, r + 3);
-    for (int i = 0; i < 3; i++) radial[i] = kind == CONE ? rel[i] - h * r[3 + i] : p[i] - r[12 + i];
-    float c = MAX(dotf(radial, d), 0.0f) / MAX(sqrtf(dotf(radial, radial)), 1e-6f), depth = MAX(t, 1.0f);
-    *cos_inc = c;
-    *irradiance = c * d[2] / (depth * depth);
-    float phi = atan2f(dotf(rel, r + 19), dotf(rel, r + 16));
-    if (phi < 0) phi += 2 * (float)M_PI;
-    phi = MIN(phi, 2 * (float)M_PI - phi); /* 0 posterior ... pi anterior: mirrored, no seam */
-    float s_mm = r[22] + h, a[3];
-    texel(sc, s_mm * sc->inv_texel, phi * r[8] * sc->inv_texel, a);
-    float ringed = r[23] * MIN(MAX((phi - sc->membranous) / 0.35f + 0.5f, 0.0f), 1.0f);
-    float ring = 0.5f + 0.5f * cosf(sc->ring_k * s_mm);
-    for (int i = 0; i < 3; i++) albedo[i] = a[i] * (1 - 0.3f * ringed * (1 - ring)) + 0.12f * ringed * ring;
+/* cos(2 pi f) for any f, to ~3e-5: reduced to a quarter turn, then a Taylor polynomial */
+static inline float cos_turns(float f) {
+    f = fabsf(f - floorf(f) - 0.5f); /* cos(2 pi f) = -cos(2 pi (f - 1/2)), |f - 1/2| in [0, 1/2] */
+    float g = f > 0.25f ? 0.5f - f : f, sign = f > 0.25f ? 1.0f : -1.0f; /* cos(pi - x) = -cos(x) */
+    float x = 6.28318548f * g, x2 = x * x;
+    return sign * (1 + x2 * (-0.5f + x2 * (1.0f / 24 + x2 * (-1.0f / 720 + x2 * (1.0f / 40320)))));
+}
+
+/* The wall m rays end on, all on one branch's cone (or all on its division's sphere) (camera.py `_wall`):
+   r is the branch's row (as float). Writes the albedo (m x 3), the light from the lens per unit of
+   exposure, and cos(incidence). */
+static void shade_span(const Scene *sc, const float *restrict r, int cone, int m, const float *restrict dx,
+                       const float *restrict dy, const float *restrict dz, const float *restrict t,
+                       float *restrict albedo, float *restrict irradiance, float *restrict cos_inc) {
+    float tx[BLOCK], ty[BLOCK], keep[BLOCK], add[BLOCK];
+    const float turns = sc->ring_k / 6.28318548f, ax = r[0], ay = r[1], az = r[2], ux = r[3], uy = r[4], uz = r[5];
+    const float cx = cone ? ax : r[12], cy = cone ? ay : r[13], cz = cone ? az : r[14], radial_h = cone ? 1.0f : 0.0f;
+    const float rings = r[23], scale = r[8] * sc->inv_texel;
+    for (int i = 0; i < m; i++) {
+        float px = dx[i] * t[i], py = dy[i] * t[i], pz = dz[i] * t[i];
+        float rx = px - ax, ry = py - ay, rz = pz - az, h = rx * ux + ry * uy + rz * uz;
+        /* from the axis (cone) or the centre (sphere) to the hit */
+        float qx = px - cx - radial_h * h * ux, qy = py - cy - radial_h * h * uy, qz = pz - cz - radial_h * h * uz;
+        float c = MAX(qx * dx[i] + qy * dy[i] + qz * dz[i], 0.0f) / MAX(sqrtf(qx * qx + qy * qy + qz * qz), 1e-6f);
+        float depth = MAX(t[i], 1.0f);
+        cos_inc[i] = c;
+        irradiance[i] = c * dz[i] / (depth * depth);
+        float phi = abs_atan2(rx * r[19] + ry * r[20] + rz * r[21], rx * r[16] + ry * r[17] + rz * r[18]);
+        float s_mm = r[22] + h;
+        tx[i] = s_mm * sc->inv_texel;
+        ty[i] = phi * scale;
+        float ringed = rings * MIN(MAX((phi - sc->membranous) / 0.35f + 0.5f, 0.0f), 1.0f);
+        float ring = 0.5f + 0.5f * cos_turns(turns * s_mm);
+        keep[i] = 1 - 0.3f * ringed * (1 - ring);
+        add[i] = 0.12f * ringed * ring;
+    }
+    for (int i = 0; i < m; i++) {
+        float a[4];
+        texel(sc, tx[i], ty[i], a);
+        for (int c = 0; c < 3; c++) albedo[3 * i + c] = a[c] * keep[i] + add[i];
+    }
 }
 
 typedef struct {
@@ -154,7 +186,8 @@ PyDoc_STRVAR(trace_doc,
 "trace(rays, rows, cone_off, cones, sphere_off, spheres, exit_off, exits, thresholds, texture, inv_texel, ring_k,\n"
 "      membranous, t, kind, albedo, irradiance, cos_inc)\n\n"
 "Every ray (rays: 3 x P float32, camera frame) through the stages from stage 0 at the lens, then the wall it\n"
-"ends on shaded. Writes t (P float32), kind (P int8: OPEN, CONE, SPHERE, OUTSIDE), and for CONE and SPHERE\n"
+"ends on shaded with the texture (n x n x 4 float32: B, G, R, padding).\n"
+"Writes t (P float32), kind (P int8: OPEN, CONE, SPHERE, OUTSIDE), and for CONE and SPHERE\n"
 "albedo (P x 3 float32 BGR), irradiance and cos_inc (P float32); other rays get zeros there.");
 
 static PyObject *py_trace(PyObject *self, PyObject *args) {
@@ -191,9 +224,9 @@ static PyObject *py_trace(PyObject *self, PyObject *args) {
         const int32_t *co = b[2].b.buf, *so = b[4].b.buf, *eo = b[6].b.buf, *cones = b[3].b.buf, *sph = b[5].b.buf,
                       *ex = b[7].b.buf;
         Py_ssize_t nc = b[3].b.len / 4, ns = b[5].b.len / 4, ne = b[7].b.len / 12, nt = b[8].b.len / 8;
-        Py_ssize_t tex = b[9].b.len / 4, tn = (Py_ssize_t)floor(sqrt((double)tex / 3) + 0.5);
+        Py_ssize_t tex = b[9].b.len / 4, tn = (Py_ssize_t)floor(sqrt((double)tex / 4) + 0.5);
         ok = co[0] == 0 && so[0] == 0 && eo[0] == 0 && co[S] == nc && so[S] == ns && eo[S] == ne && ne == nt &&
-             3 * tn * tn == tex && b[7].b.len == 12 * ne;
+             4 * tn * tn == tex && b[7].b.len == 12 * ne;
         for (Py_ssize_t s = 0; ok && s < S; s++)
             ok = co[s] <= co[s + 1] && so[s] <= so[s + 1] && eo[s] <= eo[s + 1] &&
                  (co[s + 1] - co[s]) + (so[s + 1] - so[s]) <= MAX_SHAPES && co[s + 1] > co[s];
@@ -218,7 +251,7 @@ static PyObject *py_trace(PyObject *self, PyObject *args) {
             fill_stage(stages + s, b[1].b.buf, (const int32_t *)b[3].b.buf + co[s], co[s + 1] - co[s],
                        (const int32_t *)b[5].b.buf + so[s], so[s + 1] - so[s]);
         Scene sc = {b[1].b.buf, stages, b[6].b.buf, b[7].b.buf, b[8].b.buf, b[9].b.buf,
-                    (int)floor(sqrt((double)(b[9].b.len / 4) / 3) + 0.5), (float)inv_texel, (float)ring_k,
+                    (int)floor(sqrt((double)(b[9].b.len / 4) / 4) + 0.5), (float)inv_texel, (float)ring_k,
                     (float)membranous};
         const float *rays = b[0].b.buf;
         float *t_out = b[13].b.buf, *albedo = b[15].b.buf, *irr = b[16].b.buf, *cosi = b[17].b.buf;
@@ -299,13 +332,36 @@ static PyObject *py_trace(PyObject *self, PyObject *args) {
                     }
                 }
             }
+            /* the walls, shaded a wall at a time: rays of a block mostly end on one or two */
+            int todo[BLOCK], nt = 0;
             for (int i = 0; i < n; i++) {
                 Py_ssize_t r = i0 + i;
-                if (kind[r] == CONE || kind[r] == SPHERE) {
-                    float d[3] = {rays[r], rays[P + r], rays[2 * P + r]};
-                    shade(&sc, d, t_out[r], kind[r], rows_f + ROW * shape_of[i], albedo + 3 * r, irr + r, cosi + r);
-                } else {
-                    albedo[3 * r] = albedo[3 * r + 1] = albedo[3 * r + 2] = irr[r] = cosi[r] = 0.0f;
+                if (kind[r] == CONE || kind[r] == SPHERE) todo[nt++] = i;
+                else albedo[3 * r] = albedo[3 * r + 1] = albedo[3 * r + 2] = irr[r] = cosi[r] = 0.0f;
+            }
+            while (nt) {
+                int shape = shape_of[todo[0]], k = kind[i0 + todo[0]], same[BLOCK], ns = 0, rest = 0;
+                float sx[BLOCK], sy[BLOCK], sz[BLOCK], st_[BLOCK], s_alb[3 * BLOCK], s_irr[BLOCK], s_cos[BLOCK];
+                for (int j = 0; j < nt; j++) {
+                    int i = todo[j];
+                    Py_ssize_t r = i0 + i;
+                    if (shape_of[i] == shape && kind[r] == k) {
+                        sx[ns] = rays[r];
+                        sy[ns] = rays[P + r];
+                        sz[ns] = rays[2 * P + r];
+                        st_[ns] = t_out[r];
+                        same[ns++] = i;
+                    } else {
+                        todo[rest++] = i;
+                    }
+                }
+                nt = rest;
+                shade_span(&sc, rows_f + ROW * shape, k == CONE, ns, sx, sy, sz, st_, s_alb, s_irr, s_cos);
+                for (int j = 0; j < ns; j++) {
+                    Py_ssize_t r = i0 + same[j];
+                    memcpy(albedo + 3 * r, s_alb + 3 * j, 3 * sizeof(float));
+                    irr[r] = s_irr[j];
+                    cosi[r] = s_cos[j];
                 }
             }
         }

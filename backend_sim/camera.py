@@ -38,6 +38,12 @@ except ImportError:  # built without a C compiler: the numpy renderer
     _camkernel = None
 
 RENDERERS = ("c", "numpy") if _camkernel is not None else ("numpy",)  # the ray casters built here
+NUMPY_RENDER_SIZE = 160  # rays per side the numpy renderer casts live (scaled up): native costs it ~4x
+
+
+def default_render_size(width: int, height: int) -> int:
+    """Rays per side for a live frame: native with the compiled renderer, NUMPY_RENDER_SIZE without it."""
+    return max(width, height) if RENDERERS[0] == "c" else NUMPY_RENDER_SIZE
 
 TEXEL_MM = 0.1  # mucosa texture resolution on the wall
 TEXTURE_SIZE = 512  # texels per side; the texture tiles every 51.2 mm
@@ -50,6 +56,7 @@ JAW_STROKE_MM = 15.0  # the jaw drive's stroke (docs/protocol.md) ...
 JAW_FULL_OPEN_DEG = 45.0  # ... opens each jaw by up to this much
 RED_OUT_BGR = (40, 55, 170)  # the lens pressed against the mucosa
 DEPTH_RADII = 12.0  # how far to model the tree, in lumen radii at the camera (see Camera._nearby)
+JOINT_SLACK = 1.001  # a division's sphere is this much wider than its parent's end: no cracks at the joint
 AGC_TARGET = 1.0  # exposure (before the albedo) of the brightest tenth of the wall
 
 
@@ -69,7 +76,7 @@ class Camera:
     """Renders (height, width, 3) uint8 BGR frames of the airway seen from a tip pose."""
 
     def __init__(self, airway: Airway, width: int = 400, height: int = 400, fov_deg: float = 120.0,
-                 distortion: float = 1.0, internal: int = 160, depth_mm: float = 70.0,
+                 distortion: float = 1.0, internal: int = NUMPY_RENDER_SIZE, depth_mm: float = 70.0,
                  exposure: float = 60.0, seed: int = 7, renderer: str = RENDERERS[0]):
         self.lens = Lens(fov_deg, distortion)  # validates both
         if renderer not in RENDERERS:
@@ -86,6 +93,8 @@ class Camera:
         self._rays = np.ascontiguousarray(rays.T)  # (3, P): the stages multiply shapes × rays
         self._circle = self._circle_mask(self.width, self.height)
         self._texture = _mucosa_texture(seed)
+        if renderer == "c":  # four floats a texel: one load each
+            self._texture4 = np.ascontiguousarray(np.dstack([self._texture, np.zeros(self._texture.shape[:2], np.float32)]))
         self._prepare_branches()
 
     # -- lens (console.nav.lens: the one definition the console's overlays use too) -----------------
@@ -264,11 +273,9 @@ class Camera:
             sphere_off.append(len(spheres))
             exit_off.append(len(exit_rows))
         a, u, centre = (self._a - o) @ R, self._u @ R, (self._end - o) @ R
-        h0 = -np.einsum("ij,ij->i", a, u)
-        k, r0 = self._k, self._r0
-        kk = 1.0 + k * k
-        rows = np.column_stack([a, u, h0, k, r0, self._len, np.einsum("ij,ij->i", a, a) - kk * h0 * h0 - 2 * r0 * k * h0 - r0 * r0,
-                                kk, centre, np.einsum("ij,ij->i", centre, centre) - (self._r_end * 1.001) ** 2,
+        h0, kk, C = self._cone_terms(a, u, slice(None))
+        rows = np.column_stack([a, u, h0, self._k, self._r0, self._len, C, kk, centre,
+                                np.einsum("ij,ij->i", centre, centre) - (self._r_end * JOINT_SLACK) ** 2,
                                 self._e1 @ R, self._e2 @ R, self._s_start, self._ringed])
         i32 = lambda x: np.asarray(x, np.int32)  # noqa: E731
         P = self._rays.shape[1]
@@ -276,9 +283,17 @@ class Camera:
         albedo, irradiance, cos_inc = np.empty((P, 3), np.float32), np.empty(P, np.float32), np.empty(P, np.float32)
         _camkernel.trace(self._rays, np.ascontiguousarray(rows), i32(cone_off), i32(cones), i32(sphere_off),
                          i32(spheres), i32(exit_off), i32(exit_rows).reshape(-1, 3), np.asarray(thresholds, float),
-                         self._texture, 1 / TEXEL_MM, 2 * math.pi / RING_PERIOD_MM, MEMBRANOUS_HALF_ANGLE,
+                         self._texture4, 1 / TEXEL_MM, 2 * math.pi / RING_PERIOD_MM, MEMBRANOUS_HALF_ANGLE,
                          t, kind, albedo, irradiance, cos_inc)
         return _Trace(t=t, kind=kind, shape=None), albedo, irradiance, cos_inc
+
+    def _cone_terms(self, a: np.ndarray, u: np.ndarray, cones) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per cone (start a, axis u in the camera frame): the lens's axial position h0 along it, 1 + k²
+        (k its taper) and the constant term of its quadric along a ray from the lens."""
+        h0 = -np.einsum("ij,ij->i", a, u)
+        k, r0 = self._k[cones], self._r0[cones]
+        kk = 1.0 + k * k
+        return h0, kk, np.einsum("ij,ij->i", a, a) - kk * h0 * h0 - 2 * r0 * k * h0 - r0 * r0
 
     def _stage(self, d, t0, cones, spheres, frame, first):
         """Per ray: where it leaves the union of these cones and spheres, starting from t0 inside it
@@ -290,10 +305,8 @@ class Camera:
         prod = _times_rays(np.concatenate([u, -a, c]), d)  # d·u, d·(o − a), d·c
         du, dw, dc = prod[:mc], prod[mc:2 * mc], prod[2 * mc:]
         col = lambda x: np.asarray(x, np.float32)[:, None]
-        h0 = col(-np.einsum("ij,ij->i", a, u))
+        h0, kk, C = (col(x) for x in self._cone_terms(a.astype(float), u.astype(float), cones))
         k, r0, length = col(self._k[cones]), col(self._r0[cones]), col(self._len[cones])
-        kk = 1.0 + k * k
-        C = col(np.einsum("ij,ij->i", a, a)) - kk * h0 * h0 - 2 * r0 * k * h0 - r0 * r0
         A = np.maximum(1.0 - kk * du * du, np.float32(1e-6))
         B = dw - du * (kk * h0 + k * r0)
         disc = B * B - A * C
@@ -305,7 +318,7 @@ class Camera:
         t_in[disc <= 0] = np.inf
         t_out = np.minimum((-B + root) * inv_a, np.maximum(s0, s1))
         if len(spheres):
-            disc = dc * dc - col(np.einsum("ij,ij->i", c, c) - (self._r_end[spheres] * 1.001) ** 2)
+            disc = dc * dc - col(np.einsum("ij,ij->i", c, c) - (self._r_end[spheres] * JOINT_SLACK) ** 2)
             root = np.sqrt(np.maximum(disc, 0.0))
             t_in = np.concatenate([t_in, np.where(disc > 0, dc - root, np.inf)])
             t_out = np.concatenate([t_out, dc + root])
@@ -493,8 +506,11 @@ def _ray_dot(d: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _tone(albedo, energy, cos_inc, shine: float = 0.45, sharpness: float = 60):
     """Display colour: light on the surface, 1 − e^−E (a soft shoulder instead of clipping), display
     gamma, plus a specular glint where the surface faces the lens (wet mucosa, polished steel)."""
-    lit = cv2.pow(1.0 - cv2.exp(-albedo * energy[:, None].astype(np.float32)), 1 / 2.2)
-    return lit + (shine * cos_inc ** sharpness * np.minimum(1.0, energy / 2.0))[:, None]
+    energy = np.asarray(energy, np.float32)
+    lit = cv2.pow(1.0 - cv2.exp(-albedo * energy[:, None]), 1 / 2.2)
+    glint = cv2.pow(np.asarray(cos_inc, np.float32), sharpness).reshape(-1) * np.minimum(np.float32(1), 0.5 * energy)
+    lit += (np.float32(shine) * glint)[:, None]
+    return lit
 
 
 def _capsule_entry(d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.float32):
@@ -587,7 +603,7 @@ def encode_jpeg(frame: np.ndarray, quality: int = 80) -> bytes:
     return buf.tobytes()
 
 
-def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int = 2, internal: int = 160,
+def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int = 2, internal: int = NUMPY_RENDER_SIZE,
               renderer: str = RENDERERS[0]) -> dict:
     """Per-frame milliseconds (median, p90) at 400×400 from `internal` rays per side on one core, along the route from the upper
     trachea into RB2 (a segmental bronchus), by `renderer`: render, render + JPEG encode, and as the baseline the
@@ -633,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
     airway = Airway.load()
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        cam = Camera(airway)
+        cam = Camera(airway, internal=default_render_size(400, 400))  # as the simulator sends them
         for name, view in sample_views(airway).items():
             cv2.imwrite(str(args.out / f"camera-{name}.png"), cam.render(**view))
             print(args.out / f"camera-{name}.png")

@@ -79,8 +79,12 @@ class CameraConfig(ConfigSection):
     fov_deg: Positive
     distortion: Annotated[float, msgspec.Meta(ge=0, le=1)]  # 1 = equidistant fisheye ... 0 = pinhole-like
     jpeg_quality: Annotated[int, msgspec.Meta(ge=1, le=100)]
-    render_size: Annotated[int, msgspec.Meta(ge=16)]  # rays per side, scaled to width × height (= width: native)
+    render_size: Annotated[int, msgspec.Meta(ge=0)]  # rays per side, scaled to width × height; 0: camera.default_render_size
     source: str  # "": rendered in the phantom; a device index ("0") or a video file: a real source
+
+    def __post_init__(self):
+        if 0 < self.render_size < 16:
+            raise ValueError(f"render_size: {self.render_size} must be 0 (the renderer's default) or at least 16")
 
 
 class LumenConfig(ConfigSection):

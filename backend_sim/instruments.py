@@ -199,10 +199,11 @@ def camera_handler(cfg: CameraConfig):
     source through OpenCV (a UVC device index, or a video file, played in a loop), the pose unused."""
     if cfg.source:
         return captured_frames(cfg)
-    from backend_sim.camera import Camera, encode_jpeg
+    from backend_sim.camera import Camera, default_render_size, encode_jpeg
     from console.nav.airway import Airway
 
-    camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg, cfg.distortion, internal=cfg.render_size)
+    camera = Camera(Airway.load(), cfg.width, cfg.height, cfg.fov_deg, cfg.distortion,
+                    internal=cfg.render_size or default_render_size(cfg.width, cfg.height))
     last: dict = {}  # pose → JPEG of the previous frame: a still scope costs no render
 
     def frame(position, direction, up, protrusion_mm, jaw_mm):

@@ -136,11 +136,12 @@ def test_every_module_of_ours_imports_inside_the_bundle(bundle):
     done = run(bundle / f"bronchoconsole-cli{EXE}", "-c", code, *modules, timeout=60)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.split() == [str(len(modules))]
-    # the compiled rod iteration went in with the simulator wherever the install built it
-    from backend_sim import rod
+    # the compiled rod iteration and camera renderer went in with the simulator wherever the install built them
+    from backend_sim import camera, rod
 
-    kernel = run(bundle / f"bronchoconsole-cli{EXE}", "-c", "from backend_sim import rod; print(rod.KERNEL)", timeout=60)
-    assert kernel.stdout.split() == [rod.KERNEL], kernel.stderr[-3000:]
+    code = "from backend_sim import camera, rod; print(rod.KERNEL, camera.RENDERERS[0])"
+    kernels = run(bundle / f"bronchoconsole-cli{EXE}", "-c", code, timeout=60)
+    assert kernels.stdout.split() == [rod.KERNEL, camera.RENDERERS[0]], kernels.stderr[-3000:]
     version = run(bundle / f"bronchoconsole-cli{EXE}", "--version", timeout=60)
     assert version.stdout.split() == ["bronchoconsole", console.__version__]
 

@@ -190,9 +190,11 @@ def test_the_compiled_renderer_draws_the_numpy_renderers_frames(airway, internal
         assert diff.mean() < 0.02 and (diff > 2).mean() < 1e-4, (name, diff.mean(), (diff > 2).mean())
         o, R = _pose(view["position"], view["direction"], view["up"])
         tc, tn = c._trace_compiled(o, R)[0], py._trace(o, R)
-        same = tc.kind == tn.kind
+        wall_c, wall_n = (tc.kind == CONE) | (tc.kind == SPHERE), (tn.kind == CONE) | (tn.kind == SPHERE)
+        # where a tube meets its division's sphere both give the same wall point: either may win
+        same = (tc.kind == tn.kind) | (wall_c & wall_n)
         assert same.mean() > 0.9999, name
-        hit = same & ((tn.kind == CONE) | (tn.kind == SPHERE))
+        hit = same & wall_n
         assert np.abs(tc.t[hit] - tn.t[hit]).max() < 1e-3 * max(1.0, float(tn.t[hit].max())), name
 
 
@@ -210,7 +212,7 @@ def test_the_compiled_tracer_refuses_tables_that_point_outside_themselves(airway
     P, i32 = 16, lambda x: np.asarray(x, np.int32)  # noqa: E731
     rays = np.zeros((3, P), np.float32)
     rays[2] = 1.0
-    rows, texture = np.zeros((2, 24)), np.zeros((4, 4, 3), np.float32)
+    rows, texture = np.zeros((2, 24)), np.zeros((4, 4, 4), np.float32)
     outs = [np.empty(P, np.float32), np.empty(P, np.int8), np.empty((P, 3), np.float32), np.empty(P, np.float32),
             np.empty(P, np.float32)]
 

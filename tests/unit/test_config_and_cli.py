@@ -41,8 +41,10 @@ def test_wrong_type_and_bad_values_are_named(tmp_path):
         ConsoleConfig.load(write(tmp_path, 'connect = "localhost:7447"\n'))
     with pytest.raises(ConfigError, match=r"'speed_presets.fast': must be in \(0, 1\], got 2.0"):
         ConsoleConfig.load(write(tmp_path, "[speed_presets]\nfast = 2.0\n"))
-    with pytest.raises(ConfigError, match="'camera.render_size': expected `int` >= 16"):
+    with pytest.raises(ConfigError, match="'camera.render_size': 8 must be 0 .the renderer's default. or at least 16"):
         SimConfig.load(write(tmp_path, "[camera]\nrender_size = 8\n"))
+    with pytest.raises(ConfigError, match="'camera.render_size': expected `int` >= 0"):
+        SimConfig.load(write(tmp_path, "[camera]\nrender_size = -1\n"))
     with pytest.raises(ConfigError, match="'rod.steps': expected `int`, got `float`"):
         SimConfig.load(write(tmp_path, "[rod]\nsteps = 2.5\n"))
     with pytest.raises(ConfigError, match="'rod': expected a table, got `int`"):

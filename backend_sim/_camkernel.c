@@ -1,19 +1,24 @@
 /* The camera's ray casting and wall shading (backend_sim/camera.py `Camera._trace` and `Camera._wall`),
-compiled: per ray instead of per array, the same steps.
+compiled: the same steps, 64 rays at a time, in loops over the block that the compiler vectorizes.
 
 camera.py turns the frame into tables first, in the camera frame: one row per branch (its cone, the sphere
 at its division, its texture frame) and the stages a ray may pass through (which cones and spheres each
 holds, and its exits: a ray that leaves through branch c's tube beyond or before a threshold goes on into
 another stage, starting where it left). Here every ray walks those stages, then the wall it ends on is
 shaded: depth, what it met, the mucosa's albedo (texture, bilinear and wrapped, and the cartilage rings),
-the light it gets from the lens and the cosine of incidence. Exposure and tone stay in camera.py.
+the light it gets from the lens and the cosine of incidence; a wall at a time, so that the branch's row
+is a constant of the loop. `capsules` intersects the forceps. Exposure and tone stay in camera.py.
 */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
+#if defined(_MSC_VER) && !defined(__cplusplus) /* MSVC's C before /std:c11 spells it so */
+#define restrict __restrict
+#endif
 #ifndef M_PI
 #define M_PI 3.14159265358979323846
 #endif

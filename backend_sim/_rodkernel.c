@@ -3,7 +3,7 @@
 The same discrete problem, step for step: one RK4 step per interval with its finite-difference Jacobian
 (the frame turned about its own axes, the moment changed), the kinks and the tip moment as residuals,
 the Newton step condensed to the tip's 3x3 system, the frames corrected by rotations, the step limited
-to MAX_TURN and halved until the squared residual drops. rod.py builds the grid (nodes, compliances,
+to the largest turn and halved until the squared residual drops. rod.py builds the grid (nodes, compliances,
 the internal force at the RK4 stages) and the start; this file only iterates. Arrays are float64,
 C-contiguous, frames row-major. No Python objects are touched inside the loop, so it runs without the GIL.
 */
@@ -14,13 +14,14 @@ C-contiguous, frames row-major. No Python objects are touched inside the loop, s
 #include <string.h>
 
 #define W 12 /* an interval's integrated state: R (9, row-major), m (3) */
-#define TWIST 1e-7 /* rad: the frames' finite-difference turn */
 
 typedef struct {
     int M;
     const double *h, *comp, *off, *nst, *tip_moment; /* M; M x 2 x 3; M x 2 x 3; 3 x M x 3; 3 */
     double eps[6], w[6], ms;
     double twists[3][9]; /* exp(eps e_j^) */
+    double max_turn, far; /* rad: a node's largest turn in a step; a residual one step cannot finish from */
+    int stall_steps;      /* shortened steps in a row before giving up (rod.py then applies the loads in increments) */
 } Rod;
 
 typedef struct {
@@ -250,9 +251,6 @@ static int newton_step(const Rod *rod, const Shot *s, const double *m, double *C
     return 1;
 }
 
-#define MAX_TURN 0.5
-#define STALL_STEPS 12
-#define FAR 0.1
 
 /* Returns 1 converged (R, m, the shot in s: the solution), 0 not. *it: Newton steps as rod.py counts them. */
 static int newton(const Rod *rod, double *R, double *m, double tol, int max_iter, Shot *s, Shot *trial,
@@ -267,12 +265,12 @@ static int newton(const Rod *rod, double *R, double *m, double tol, int max_iter
     for (int it = 2; it < max_iter + 2; it++) {
         double sumG = 0;
         for (int i = 0; i < 36 * M; i++) sumG += s->G[i];
-        if (!isfinite(sumG) || damped >= STALL_STEPS) break;
+        if (!isfinite(sumG) || damped >= rod->stall_steps) break;
         if (!newton_step(rod, s, m, CE, dth, dmv)) break;
-        int far = s->err > FAR, found = 0;
+        int far = s->err > rod->far, found = 0;
         double big = 1e-300;
         for (int i = 0; i < 3 * N; i++) big = fabs(dth[i]) > big ? fabs(dth[i]) : big;
-        double lam = MAX_TURN / big < 1.0 ? MAX_TURN / big : 1.0;
+        double lam = rod->max_turn / big < 1.0 ? rod->max_turn / big : 1.0;
         for (int tries = 0; tries < 8; tries++) {
             for (int k = 0; k < N; k++) {
                 double wv[3] = {lam * dth[3 * k], lam * dth[3 * k + 1], lam * dth[3 * k + 2]};
@@ -318,19 +316,21 @@ static int take(PyObject *o, Buf *x, Py_ssize_t n, int writable, const char *nam
 }
 
 PyDoc_STRVAR(newton_doc,
-"newton(h, comp, off, nst, tip_moment, ms, turn, tol, max_iter, R, m, frames, p, m_nodes) -> (converged, iterations, err)\n\n"
+"newton(h, comp, off, nst, tip_moment, ms, turn, tol, max_iter, (twist, max_turn, far, stall_steps), R, m, frames, p,\n"
+"       m_nodes) -> (converged, iterations, err)\n\n"
 "rod.py's multiple-shooting Newton iteration from the node frames R (M+1 x 3 x 3) and moments m (M+1 x 3), both\n"
-"overwritten with the last iterate. ms and turn are the moment and rotation scales. frames, p and m_nodes\n"
+"overwritten with the last iterate. ms and turn are the moment and rotation scales; the tuple holds rod.py's\n"
+"_TWIST, MAX_TURN, FAR and STALL_STEPS. frames, p and m_nodes\n"
 "(M+1 x 3 x 3, M+1 x 3, M+1 x 3) receive the shot solution: the clamp's frame and the intervals' ends (two more\n"
 "sweeps toward SO(3)), the centerline from 0, and the moments.");
 
 static PyObject *py_newton(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *o[14];
-    double ms, turn, tol;
-    int max_iter;
-    if (!PyArg_ParseTuple(args, "OOOOOdddiOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &ms, &turn, &tol, &max_iter,
-                          &o[9], &o[10], &o[11], &o[12], &o[13]))
+    double ms, turn, tol, twist, max_turn, far;
+    int max_iter, stall_steps;
+    if (!PyArg_ParseTuple(args, "OOOOOdddi(dddi)OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &ms, &turn, &tol, &max_iter,
+                          &twist, &max_turn, &far, &stall_steps, &o[9], &o[10], &o[11], &o[12], &o[13]))
         return NULL;
     Buf b[14];
     memset(b, 0, sizeof b);
@@ -347,14 +347,15 @@ static PyObject *py_newton(PyObject *self, PyObject *args) {
         if (i < 5 || i >= 9) ok = take(o[i], &b[i], sizes[i], i >= 9, names[i]);
     double *mem = NULL;
     if (ok) {
-        Rod rod = {(int)M, b[0].b.buf, b[1].b.buf, b[2].b.buf, b[3].b.buf, b[4].b.buf, {0}, {0}, ms, {{0}}};
+        Rod rod = {(int)M, b[0].b.buf, b[1].b.buf, b[2].b.buf, b[3].b.buf, b[4].b.buf, {0}, {0}, ms, {{0}},
+                   max_turn, far, stall_steps};
         for (int j = 0; j < 3; j++) {
             double wv[3] = {0, 0, 0};
-            rod.eps[j] = TWIST;
+            rod.eps[j] = twist;
             rod.eps[3 + j] = 1e-7 * ms;
             rod.w[j] = 1 / turn;
             rod.w[3 + j] = 1 / ms;
-            wv[j] = TWIST;
+            wv[j] = twist;
             rotation(wv, rod.twists[j]);
         }
         Py_ssize_t per_shot = (W + 3 + 36 + 6) * M;

@@ -304,7 +304,8 @@ def _equilibrium(grid: _Grid, R: np.ndarray, m: np.ndarray, tol: float, max_iter
     N = len(grid.s)
     frames, p, m_nodes = np.empty((N, 3, 3)), np.empty((N, 3)), np.empty((N, 3))
     converged, it, err = _rodkernel.newton(grid.h, grid.compliance, grid.offset, grid.n_stages, grid.tip_moment,
-                                           *_scales(grid, m), tol, max_iter, np.ascontiguousarray(R, dtype=float),
+                                           *_scales(grid, m), tol, max_iter, (_TWIST, MAX_TURN, FAR, STALL_STEPS),
+                                           np.ascontiguousarray(R, dtype=float),
                                            np.ascontiguousarray(m, dtype=float), frames, p, m_nodes)
     if not converged:
         raise NotConverged(f"rod shooting did not converge in {max_iter} iterations")

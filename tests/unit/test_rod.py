@@ -180,7 +180,7 @@ def test_the_compiled_iteration_rejects_arrays_of_the_wrong_size_or_type():
     def call(**change):
         a = {**ok, **outs, **change}
         return _rodkernel.newton(a["h"], a["comp"], a["off"], a["nst"], a["tip_moment"], 1.0, 1.0, 1e-6, 30,
-                                 a["R"], a["m"], a["frames"], a["p"], a["m_nodes"])
+                                 (1e-7, 0.5, 0.1, 12), a["R"], a["m"], a["frames"], a["p"], a["m_nodes"])
 
     assert call()[0] is True  # unloaded, straight: converged at the first shot
     with pytest.raises(ValueError, match="comp: expected 60 float64 values"):

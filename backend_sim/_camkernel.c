@@ -28,7 +28,7 @@ is a constant of the loop. `capsules` intersects the forceps. Exposure and tone 
 #define MIN(a, b) ((a) < (b) ? (a) : (b))
 
 enum { OPEN = 0, CONE = 1, SPHERE = 2, OUTSIDE = 3 };
-enum { ROW = 24, MAX_STAGES_PER_RAY = 64 };
+enum { ROW = 24, MAX_STAGES_PER_RAY = 64 }; /* a ray's stages: a bound, should the tables ever loop */
 /* a branch row: a(3) u(3) h0 k r0 length C kk | centre(3) c.c - r^2 | e1(3) e2(3) s_start ringed */
 
 #define MAX_SHAPES 8 /* a stage's cones and spheres */
@@ -270,7 +270,7 @@ static PyObject *py_trace(PyObject *self, PyObject *args) {
                 queues[0].t0[i] = 0.0f;
             }
             queues[0].m = n;
-            int shape_of[BLOCK];
+            int shape_of[BLOCK], hops[BLOCK] = {0};
             while (pending) { /* stages form a tree: every ray ends after a few */
                 pending = 0;
                 for (Py_ssize_t s = 0; s < S; s++) {
@@ -323,7 +323,7 @@ static PyObject *py_trace(PyObject *self, PyObject *args) {
                                     break;
                                 }
                             }
-                        if (next >= 0) { /* on into the next stage, from where it left */
+                        if (next >= 0 && ++hops[idx[i]] < MAX_STAGES_PER_RAY) { /* on, from where it left */
                             Queue *to = queues + next;
                             to->idx[to->m] = idx[i];
                             to->t0[to->m++] = t * 0.9999f - 1e-4f;

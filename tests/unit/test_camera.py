@@ -230,6 +230,11 @@ def test_the_compiled_tracer_refuses_tables_that_point_outside_themselves(airway
         trace(cones=())  # a stage without a cone
     with pytest.raises(ValueError, match="rows: expected"):
         trace(rows=np.zeros((2, 23)))
+    # an exit back into its own stage: every ray would go round for ever; each stops after 64 stages
+    tube = np.zeros((1, 24))
+    tube[0, [2, 5, 6, 8, 9, 10, 11]] = -10.0, 1.0, 10.0, 5.0, 100.0, -25.0, 1.0  # a, u, h0, r0, length, C, 1 + k²
+    trace(rows=tube, exits=[(0, 0, 0)], thresholds=[-1e9], exit_off=(0, 1))
+    assert (outs[1] == 0).all() and (outs[0] > 80.0).all()  # out through the open end, 90 mm on
 
 
 def test_bad_camera_settings_are_refused(airway):

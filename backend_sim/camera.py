@@ -1,5 +1,6 @@
 """The bronchoscope's camera: the endoluminal view rendered from the true tip pose by ray casting the
-airway phantom (console.nav.airway). numpy + OpenCV only, Qt-free.
+airway phantom (console.nav.airway). numpy and OpenCV, the ray casting also compiled
+(backend_sim/_camkernel.c, `RENDERERS`); Qt-free.
 
 Geometry. The lumen near the camera is the union of the branches' tapered tubes (a cone clipped to
 its segment's slab) and one sphere at every division (the phantom's rounded joints). A ray leaves

@@ -1,4 +1,4 @@
-"""Cosserat rod statics of the bronchoscope's bending section (pure numpy).
+"""Cosserat rod statics of the bronchoscope's bending section (numpy, its Newton iteration compiled).
 
 Centerline p(s), frame R(s) (columns d1, d2, d3 = tangent in the unloaded rod), internal force
 n(s) and moment m(s) in the global frame, for s in [0, L]:

@@ -116,7 +116,7 @@ static void texel(const Scene *sc, float x, float y, float *restrict out) {
     for (int c = 0; c < 4; c++) out[c] = w00 * p00[c] + w01 * p01[c] + w10 * p10[c] + w11 * p11[c];
 }
 
-/* |atan2(y, x)| in [0, pi], to ~1e-5 rad (a minimax polynomial in min/max): the wall's angle from the
+/* |atan2(y, x)| in [0, pi], within 2e-4 rad (a polynomial in min/max): the wall's angle from the
    posterior line, mirrored at the anterior one. Branch-free, so that the loops below vectorize. */
 static inline float abs_atan2(float y, float x) {
     float ax = fabsf(x), ay = fabsf(y), mx = MAX(ax, ay), mn = MIN(ax, ay);
@@ -126,7 +126,7 @@ static inline float abs_atan2(float y, float x) {
     return x < 0 ? 3.14159274f - r : r;
 }
 
-/* cos(2 pi f) for any f, to ~3e-5: reduced to a quarter turn, then a Taylor polynomial */
+/* cos(2 pi f) for any f, within 2.5e-5: reduced to a quarter turn, then a Taylor polynomial */
 static inline float cos_turns(float f) {
     f = fabsf(f - floorf(f) - 0.5f); /* cos(2 pi f) = -cos(2 pi (f - 1/2)), |f - 1/2| in [0, 1/2] */
     float g = f > 0.25f ? 0.5f - f : f, sign = f > 0.25f ? 1.0f : -1.0f; /* cos(pi - x) = -cos(x) */

@@ -5,7 +5,7 @@ BIN     = $(VENV)/bin
 
 .PHONY: setup demo demo-headless test test-busy lowest bench bundle clean
 
-$(BIN)/.installed: pyproject.toml setup.py backend_sim/_rodkernel.c backend_sim/_camkernel.c Makefile
+$(BIN)/.installed: pyproject.toml setup.py backend_sim/_rodkernel.c backend_sim/_camkernel.c backend_sim/_buffers.h Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,packaging]'  # packaging: the frozen-bundle test builds one
@@ -23,12 +23,14 @@ demo: setup            ## the console with the bundled simulator (needs a displa
 demo-headless: setup   ## the scripted touch tour offscreen; screenshots + report in tour-out/
 	$(BIN)/bronchoconsole demo --headless --out tour-out
 
-test: setup            ## unit, ui (offscreen) and system (real simulator over zenoh) tests
+test:                  ## unit, ui (offscreen) and system (real simulator over zenoh) tests
 	@sh tests/system_packages.sh
+	@$(MAKE) --no-print-directory setup
 	$(BIN)/python -m pytest
 
-test-busy: setup       ## the same tests beside 2 CPU burners (a busy laptop, a shared runner)
+test-busy:             ## the same tests beside 2 CPU burners (a busy laptop, a shared runner)
 	@sh tests/system_packages.sh
+	@$(MAKE) --no-print-directory setup
 	$(BIN)/python -m tests.busy
 
 # The lowest versions pyproject.toml allows (each direct dependency at its floor, what they pull in

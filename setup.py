@@ -11,5 +11,6 @@ from setuptools import Extension, setup
 # the tracer relies on infinities.
 FLAGS = {"_rodkernel": ["/O2"] if os.name == "nt" else ["-O2"],
          "_camkernel": ["/O2"] if os.name == "nt" else ["-O3", "-fno-math-errno", "-fno-trapping-math"]}
-setup(ext_modules=[Extension(f"backend_sim.{name}", [f"backend_sim/{name}.c"], optional=True, extra_compile_args=flags)
+setup(ext_modules=[Extension(f"backend_sim.{name}", [f"backend_sim/{name}.c"], optional=True, extra_compile_args=flags,
+                             depends=["backend_sim/_buffers.h"])
                    for name, flags in FLAGS.items()])

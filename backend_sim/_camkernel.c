@@ -16,6 +16,8 @@ is a constant of the loop. `capsules` intersects the forceps. Exposure and tone 
 #include <stdlib.h>
 #include <string.h>
 
+#include "_buffers.h"
+
 #if defined(_MSC_VER) && !defined(__cplusplus) /* MSVC's C before /std:c11 spells it so */
 #define restrict __restrict
 #endif
@@ -167,24 +169,6 @@ static void shade_span(const Scene *sc, const float *restrict r, int cone, int m
         texel(sc, tx[i], ty[i], a);
         for (int c = 0; c < 3; c++) albedo[3 * i + c] = a[c] * keep[i] + add[i];
     }
-}
-
-typedef struct {
-    Py_buffer b;
-    int held;
-} Buf;
-
-static int take(PyObject *o, Buf *x, Py_ssize_t n, const char *fmt, int writable, const char *name) {
-    if (PyObject_GetBuffer(o, &x->b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
-        return 0;
-    x->held = 1;
-    const char *f = x->b.format ? x->b.format : "B";
-    if (f[0] == '<' || f[0] == '=' || f[0] == '@') f++;
-    if (strcmp(f, fmt) != 0 || (n >= 0 && x->b.len != n * x->b.itemsize)) {
-        PyErr_Format(PyExc_ValueError, "%s: expected %zd values of format '%s'", name, n, fmt);
-        return 0;
-    }
-    return 1;
 }
 
 PyDoc_STRVAR(trace_doc,

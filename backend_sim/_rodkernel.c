@@ -13,6 +13,8 @@ C-contiguous, frames row-major. No Python objects are touched inside the loop, s
 #include <stdlib.h>
 #include <string.h>
 
+#include "_buffers.h"
+
 #define W 12 /* an interval's integrated state: R (9, row-major), m (3) */
 
 typedef struct {
@@ -299,22 +301,6 @@ static int newton(const Rod *rod, double *R, double *m, double tol, int max_iter
     return 0;
 }
 
-typedef struct {
-    Py_buffer b;
-    int held;
-} Buf;
-
-static int take(PyObject *o, Buf *x, Py_ssize_t n, int writable, const char *name) {
-    if (PyObject_GetBuffer(o, &x->b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
-        return 0;
-    x->held = 1;
-    if (x->b.itemsize != 8 || (x->b.format && strcmp(x->b.format, "d") != 0) || x->b.len != n * 8) {
-        PyErr_Format(PyExc_ValueError, "%s: expected %zd float64 values", name, n);
-        return 0;
-    }
-    return 1;
-}
-
 PyDoc_STRVAR(newton_doc,
 "newton(h, comp, off, nst, tip_moment, ms, turn, tol, max_iter, (twist, max_turn, far, stall_steps), R, m, frames, p,\n"
 "       m_nodes) -> (converged, iterations, err)\n\n"
@@ -344,7 +330,7 @@ static PyObject *py_newton(PyObject *self, PyObject *args) {
     int ok = M > 0;
     if (!ok) PyErr_SetString(PyExc_ValueError, "h: no intervals");
     for (int i = 0; ok && i < 14; i++)
-        if (i < 5 || i >= 9) ok = take(o[i], &b[i], sizes[i], i >= 9, names[i]);
+        if (i < 5 || i >= 9) ok = take(o[i], &b[i], sizes[i], "d", i >= 9, names[i]);
     double *mem = NULL;
     if (ok) {
         Rod rod = {(int)M, b[0].b.buf, b[1].b.buf, b[2].b.buf, b[3].b.buf, b[4].b.buf, {0}, {0}, ms, {{0}},

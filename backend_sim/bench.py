@@ -121,9 +121,12 @@ def force_map_sweep() -> dict:
             "target_s": 10.0}
 
 
-def cameras(camera) -> dict:
-    """The camera at its default 160 rays per side and native at 400, by the renderer the simulator runs and,
-    where that is the compiled one, by the numpy one (the baseline)."""
+def cameras() -> dict:
+    """The camera at 160 rays per side scaled up (the numpy renderer's live size) and native at 400 (the
+    compiled one's), by the renderer the simulator runs and, where that is the compiled one, by the numpy
+    one in the same run (the baseline)."""
+    from backend_sim import camera
+
     out = {"camera": camera.benchmark(), "camera_native_400": camera.benchmark(internal=400)}
     if camera.RENDERERS[0] != "numpy":
         out["camera_numpy"] = camera.benchmark(renderer="numpy")
@@ -132,11 +135,11 @@ def cameras(camera) -> dict:
 
 
 def mechanics() -> dict:
-    from backend_sim import camera, em_tracker
+    from backend_sim import em_tracker
     from backend_sim.studies import energy, workspace
 
     return {"rod_static_solve": static_solve(), "rod_cold_sweep": cold_sweep(), "force_map_sweep": force_map_sweep(),
-            "workspace": workspace.benchmark(), "rod_dynamics": energy.benchmark(), **cameras(camera),
+            "workspace": workspace.benchmark(), "rod_dynamics": energy.benchmark(), **cameras(),
             "em_tracker": em_tracker.benchmark(),
             "pyelastica_baseline": pyelastica_equilibrium(), "pyelastica_release": pyelastica_release()}
 

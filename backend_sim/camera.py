@@ -67,7 +67,7 @@ class _Trace:
 
     t: np.ndarray  # (P,) float32
     kind: np.ndarray  # (P,) int8: OPEN, CONE, SPHERE or OUTSIDE
-    shape: np.ndarray  # (P,) branch id of the cone, or of the branch ending at the sphere's division
+    shape: np.ndarray  # (P,) branch id of the cone, or of the branch ending at the sphere's division; None from the compiled tracer, which shades in C
 
 
 OPEN, CONE, SPHERE, OUTSIDE = 0, 1, 2, 3

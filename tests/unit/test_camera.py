@@ -6,9 +6,6 @@ import cv2
 import numpy as np
 import pytest
 
-import shutil
-import sysconfig
-
 from backend_sim import camera as camera_module
 from backend_sim.camera import CONE, OUTSIDE, RENDERERS, SPHERE, Camera, _pose, encode_jpeg, sample_views, view_along
 from console.nav.airway import Airway, Nodule
@@ -77,7 +74,7 @@ def test_frames_change_as_the_tip_moves_and_turns(airway, cam):
     assert np.abs(a.astype(int) - turned).mean() > 3
 
 
-@pytest.mark.parametrize("renderer", RENDERERS)
+@pytest.mark.parametrize("renderer", ["c", "numpy"])
 def test_wall_hits_lie_on_the_phantom_lumen_boundary(airway, cam, renderer):
     # Just before the hit the ray is inside the lumen (Airway.inside), just after it is not.
     for pose in (carina_view(airway), view_along(airway, "RMB", 8.0), view_along(airway, "RB2", 3.0)):
@@ -178,7 +175,6 @@ def test_bad_poses_are_refused_clearly(cam, position, direction, up, message):
         cam.render(position, direction, up)
 
 
-@pytest.mark.skipif("c" not in RENDERERS, reason="the compiled renderer is not built here")
 @pytest.mark.parametrize("internal", [160, 400])
 def test_the_compiled_renderer_draws_the_numpy_renderers_frames(airway, internal):
     # Same poses (the sample views: trachea, carina, right main, segmental, forceps open), same frame: the
@@ -199,15 +195,13 @@ def test_the_compiled_renderer_draws_the_numpy_renderers_frames(airway, internal
         assert np.abs(tc.t[hit] - tn.t[hit]).max() < 1e-3 * max(1.0, float(tn.t[hit].max())), name
 
 
-def test_the_install_compiled_the_renderer_where_a_c_compiler_is(airway):
-    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
-    if shutil.which(compiler):
-        assert RENDERERS[0] == "c", f"{compiler} is here but backend_sim._camkernel was not built"
+def test_the_install_compiled_the_renderer(airway):
+    # the suite needs a C compiler (tests/system_packages.sh installs gcc before the venv is set up)
+    assert RENDERERS[0] == "c", "backend_sim._camkernel was not built: is gcc there? then `make setup` again"
     with pytest.raises(ValueError, match="renderer 'opengl': this install has"):
         Camera(airway, renderer="opengl")
 
 
-@pytest.mark.skipif("c" not in RENDERERS, reason="the compiled renderer is not built here")
 def test_the_compiled_tracer_refuses_tables_that_point_outside_themselves(airway):
     k = camera_module._camkernel
     P, i32 = 16, lambda x: np.asarray(x, np.int32)  # noqa: E731

@@ -2,9 +2,6 @@
 the compiled Newton iteration against the numpy one (docs/rod.md)."""
 
 import math
-import shutil
-import sysconfig
-
 import numpy as np
 import pytest
 
@@ -18,7 +15,7 @@ BISSHOPP_DRUCKER = [
 ]
 
 
-@pytest.mark.parametrize("kernel", rod_module.KERNELS)
+@pytest.mark.parametrize("kernel", ["c", "numpy"])
 @pytest.mark.parametrize("k, vertical, horizontal, angle", BISSHOPP_DRUCKER)
 def test_large_deflection_cantilever_matches_bisshopp_drucker(k, vertical, horizontal, angle, kernel):
     rod = RodParams(shear_stiffness_scale=1e8)  # inextensible, unshearable: the elastica; default 10 RK4 steps
@@ -131,15 +128,13 @@ def test_a_warm_start_from_another_grid_lands_on_the_cold_solution():
     assert warm.iterations <= cold.iterations
 
 
-def test_the_install_compiled_the_newton_iteration_where_a_c_compiler_is():
-    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
-    if shutil.which(compiler):
-        assert rod_module.KERNEL == "c", f"{compiler} is here but backend_sim._rodkernel was not built"
+def test_the_install_compiled_the_newton_iteration():
+    # the suite needs a C compiler (tests/system_packages.sh installs gcc before the venv is set up)
+    assert rod_module.KERNEL == "c", "backend_sim._rodkernel was not built: is gcc there? then `make setup` again"
     with pytest.raises(ValueError, match="kernel 'fortran': this install has"):
         solve(RodParams(), Loads(), kernel="fortran")
 
 
-@pytest.mark.skipif("c" not in rod_module.KERNELS, reason="the compiled iteration is not built here")
 def test_the_compiled_iteration_takes_the_numpy_ones_steps_to_the_same_equilibrium():
     # Random loads of every kind the solver takes: tip force and moment, point forces (cutting intervals),
     # gravity, a driven section after a softer shaft, pre-curvature; each solved cold and warm by both.
@@ -167,7 +162,6 @@ def test_the_compiled_iteration_takes_the_numpy_ones_steps_to_the_same_equilibri
     assert c.load_steps == py.load_steps > 1 and np.abs(c.p - py.p).max() < 1e-9 * L
 
 
-@pytest.mark.skipif("c" not in rod_module.KERNELS, reason="the compiled iteration is not built here")
 def test_the_compiled_iteration_rejects_arrays_of_the_wrong_size_or_type():
     from backend_sim import _rodkernel
 
@@ -183,9 +177,9 @@ def test_the_compiled_iteration_rejects_arrays_of_the_wrong_size_or_type():
                                  (1e-7, 0.5, 0.1, 12), a["R"], a["m"], a["frames"], a["p"], a["m_nodes"])
 
     assert call()[0] is True  # unloaded, straight: converged at the first shot
-    with pytest.raises(ValueError, match="comp: expected 60 float64 values"):
+    with pytest.raises(ValueError, match="comp: expected 60 values of format 'd'"):
         call(comp=np.ones((M, 3)))
-    with pytest.raises(ValueError, match="nst: expected 90 float64 values"):
+    with pytest.raises(ValueError, match="nst: expected 90 values of format 'd'"):
         call(nst=np.zeros((3, M, 3), dtype=np.float32))
     with pytest.raises(ValueError, match="read-only"):  # an output it cannot write
         frozen = np.zeros((M + 1, 3))

@@ -250,9 +250,9 @@ class _HeartbeatWitness:
             return
         if self._stopped_at is not None and not self._next_told and self._last is not None:
             _, sent, seq = self._last
-            log.warning("watchdog: the next heartbeat (seq %d, %d after the last one heard) was sent %.0f ms "
+            log.warning("watchdog: the next heartbeat (seq %d, after seq %d) was sent %.0f ms "
                         "after it and arrived %.0f ms after the stop, %.1f ms after it was sent",
-                        header.seq, (header.seq - seq) // 2, (header.sent - sent) * 1e3,
+                        header.seq, seq, (header.sent - sent) * 1e3,
                         (arrival - self._stopped_at) * 1e3, (_wall(arrival) - header.sent) * 1e3)
             self._next_told = True
         self._last = (arrival, header.sent, header.seq)

@@ -170,11 +170,11 @@ def test_frozen_console_stops_its_heartbeats_and_the_robot(capfd, robot_id):
     stop = re.search(r"watchdog: no heartbeat from \S+ for \d+ ms; the last heartbeat heard \(seq (\d+)\) "
                      r"arrived \d+ ms before this loop pass, ([\d.]+) ms after it was sent", log)
     assert stop, log
-    nxt = re.search(r"watchdog: the next heartbeat \(seq (\d+), 1 after the last one heard\) was sent (\d+) ms "
+    nxt = re.search(r"watchdog: the next heartbeat \(seq (\d+), after seq (\d+)\) was sent (\d+) ms "
                     r"after it and arrived \d+ ms after the stop, ([\d.]+) ms after it was sent", log)
-    assert nxt and int(nxt[1]) == int(stop[1]) + 2, log
+    assert nxt and int(nxt[1]) > int(stop[1]) and nxt[2] == stop[1], log
     assert log.count("watchdog: no heartbeat") == 1 and log.count("watchdog: the next") == 1, log  # once a stop
-    assert int(nxt[2]) >= 400 and float(nxt[3]) < 50 and float(stop[2]) < 50, log
+    assert int(nxt[3]) >= 400 and float(nxt[4]) < 50 and float(stop[2]) < 50, log
 
 
 def _busy_gui_thread(m, starved: bool) -> dict:
@@ -243,6 +243,32 @@ def test_a_busy_machine_is_not_a_frozen_console(sim):
         spun = _busy_gui_thread(m, starved=False)
         wait_for(m, lambda: m.state == "PROTECTIVE_STOP", 2, f"a protective stop after {spun}")
         assert "no heartbeat" in m.status.reason and m.stalls == 1
+    finally:
+        m.close()
+
+
+def test_a_keeper_held_up_is_covered_by_the_other(sim):
+    """A CPU taken away for a while (a hypervisor took one of this machine's for 100 ms at a time) holds up
+    the keeper whose timer waits on it: the other keeper, on a CPU of its own, keeps the robot enabled.
+    Held up here by SIGSTOP, one keeper and then the other; both held up, the robot stops."""
+    m = ready_model(sim)
+    try:
+        pids = m.heartbeats.pids
+        assert len({frozenset(os.sched_getaffinity(pid)) for pid in pids}) == len(pids) == 2, "a CPU each"
+        for held in (pids[:1], pids[1:], pids):
+            beats = m.heartbeats.beats
+            for pid in held:
+                os.kill(pid, signal.SIGSTOP)
+            try:
+                run_for(m, 0.4)  # four watchdogs
+                sent = m.heartbeats.beats - beats
+            finally:
+                for pid in held:
+                    os.kill(pid, signal.SIGCONT)
+            if held != pids:
+                assert m.state == "READY" and sent >= 8, (m.state, m.status.reason, sent)
+        wait_for(m, lambda: m.state == "PROTECTIVE_STOP", 2, "a protective stop")
+        assert "no heartbeat" in m.status.reason and m.stalls == 0
     finally:
         m.close()
 

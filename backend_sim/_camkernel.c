@@ -7,7 +7,8 @@ holds, and its exits: a ray that leaves through branch c's tube beyond or before
 another stage, starting where it left). Here every ray walks those stages, then the wall it ends on is
 shaded: depth, what it met, the mucosa's albedo (texture, bilinear and wrapped, and the cartilage rings),
 the light it gets from the lens and the cosine of incidence; a wall at a time, so that the branch's row
-is a constant of the loop. `capsules` intersects the forceps. Exposure and tone stay in camera.py.
+is a constant of the loop. `capsules` intersects the forceps; `compose` puts each ray's colour at its
+pixel. The exposure and the lens's blur stay in camera.py.
 */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -458,8 +459,47 @@ static PyObject *py_capsules(PyObject *self, PyObject *args) {
     return result;
 }
 
+PyDoc_STRVAR(compose_doc,
+"compose(bgr, pixels, image)\n\n"
+"Each ray's colour (bgr: P x 3 float32) into the image (N x 3 float32, N pixels) at its pixel (pixels: P int32,\n"
+"each in [0, N)).");
+
+static PyObject *py_compose(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[3];
+    if (!PyArg_ParseTuple(args, "OOO", &o[0], &o[1], &o[2])) return NULL;
+    Buf b[3];
+    memset(b, 0, sizeof b);
+    PyObject *result = NULL;
+    int ok = take(o[1], &b[1], -1, "i", 0, "pixels");
+    Py_ssize_t P = ok ? b[1].b.len / 4 : 0;
+    ok = ok && take(o[0], &b[0], 3 * P, "f", 0, "bgr") && take(o[2], &b[2], -1, "f", 1, "image");
+    Py_ssize_t N = ok ? b[2].b.len / 12 : 0;
+    if (ok && b[2].b.len != 12 * N) {
+        PyErr_SetString(PyExc_ValueError, "image: expected N x 3 float32");
+        ok = 0;
+    }
+    const int32_t *px = ok ? b[1].b.buf : NULL;
+    for (Py_ssize_t i = 0; ok && i < P; i++)
+        if (px[i] < 0 || px[i] >= N) {
+            PyErr_Format(PyExc_ValueError, "pixels: %d is outside the image's %zd", (int)px[i], N);
+            ok = 0;
+        }
+    if (ok) {
+        const float *bgr = b[0].b.buf;
+        float *img = b[2].b.buf;
+        for (Py_ssize_t i = 0; i < P; i++) memcpy(img + 3 * (Py_ssize_t)px[i], bgr + 3 * i, 12);
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    for (int i = 0; i < 3; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].b);
+    return result;
+}
+
 static PyMethodDef methods[] = {{"trace", py_trace, METH_VARARGS, trace_doc},
                                 {"capsules", py_capsules, METH_VARARGS, capsules_doc},
+                                {"compose", py_compose, METH_VARARGS, compose_doc},
                                 {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_camkernel",

@@ -23,7 +23,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +42,7 @@ except ImportError:  # built without a C compiler: the numpy renderer
 
 RENDERERS = ("c", "numpy") if _camkernel is not None else ("numpy",)  # the ray casters built here
 NUMPY_RENDER_SIZE = 160  # rays per side the numpy renderer casts live (scaled up): native costs it ~4x
+RENDER_THREADS = min(2, os.cpu_count() or 1)  # threads the compiled renderer traces a frame's rays on
 
 
 def default_render_size(width: int, height: int) -> int:
@@ -78,7 +81,7 @@ class Camera:
 
     def __init__(self, airway: Airway, width: int = 400, height: int = 400, fov_deg: float = 120.0,
                  distortion: float = 1.0, internal: int = NUMPY_RENDER_SIZE, depth_mm: float = 70.0,
-                 exposure: float = 60.0, seed: int = 7, renderer: str = RENDERERS[0]):
+                 exposure: float = 60.0, seed: int = 7, renderer: str = RENDERERS[0], threads: int = RENDER_THREADS):
         self.lens = Lens(fov_deg, distortion)  # validates both
         if renderer not in RENDERERS:
             raise ValueError(f"renderer {renderer!r}: this install has {', '.join(RENDERERS)}")
@@ -91,7 +94,15 @@ class Camera:
         self.depth_mm = float(depth_mm)
         self.exposure = float(exposure)
         rays, self._pixels = self._lens_rays(self.internal)
+        self._pixels32 = self._pixels.astype(np.int32)
         self._rays = np.ascontiguousarray(rays.T)  # (3, P): the stages multiply shapes × rays
+        self.threads = int(threads) if renderer == "c" else 1
+        if renderer == "c":  # the compiled renderer traces, shades and tones a part of the rays on each thread
+            if threads < 1:
+                raise ValueError(f"threads must be at least 1, not {threads}")
+            self._bounds = np.linspace(0, self._rays.shape[1], threads + 1).astype(int)
+            self._ray_parts = [np.ascontiguousarray(self._rays[:, a:b]) for a, b in zip(self._bounds, self._bounds[1:])]
+            self._pool = ThreadPoolExecutor(threads - 1, "camera") if threads > 1 else None
         self._circle = self._circle_mask(self.width, self.height)
         self._texture = _mucosa_texture(seed)
         if renderer == "c":  # four floats a texel: one load each
@@ -110,9 +121,10 @@ class Camera:
         return np.ascontiguousarray(rays, dtype=np.float32), np.flatnonzero(inside)
 
     def _circle_mask(self, w: int, h: int) -> np.ndarray:
-        """1 inside the image circle, 0 in the black corners; (h, w, 1) uint8 to multiply a frame by."""
+        """255 inside the image circle, 0 in the black corners; (h, w, 3) uint8 to mask a frame with."""
         yy, xx = np.mgrid[0:h, 0:w]
-        return (np.hypot((xx + 0.5) / w * 2 - 1, (yy + 0.5) / h * 2 - 1) <= 1.0).astype(np.uint8)[..., None]
+        inside = np.hypot((xx + 0.5) / w * 2 - 1, (yy + 0.5) / h * 2 - 1) <= 1.0
+        return np.repeat((255 * inside).astype(np.uint8)[..., None], 3, axis=2)
 
     def project(self, position, direction, up, points) -> np.ndarray:
         """Output-image pixel coordinates (x, y) of world points (..., 3) seen from a pose; NaN for
@@ -282,11 +294,21 @@ class Camera:
         P = self._rays.shape[1]
         t, kind = np.empty(P, np.float32), np.empty(P, np.int8)
         albedo, irradiance, cos_inc = np.empty((P, 3), np.float32), np.empty(P, np.float32), np.empty(P, np.float32)
-        _camkernel.trace(self._rays, np.ascontiguousarray(rows), i32(cone_off), i32(cones), i32(sphere_off),
-                         i32(spheres), i32(exit_off), i32(exit_rows).reshape(-1, 3), np.asarray(thresholds, float),
-                         self._texture4, 1 / TEXEL_MM, 2 * math.pi / RING_PERIOD_MM, MEMBRANOUS_HALF_ANGLE,
-                         t, kind, albedo, irradiance, cos_inc)
+        scene = (np.ascontiguousarray(rows), i32(cone_off), i32(cones), i32(sphere_off), i32(spheres), i32(exit_off),
+                 i32(exit_rows).reshape(-1, 3), np.asarray(thresholds, float), self._texture4, 1 / TEXEL_MM,
+                 2 * math.pi / RING_PERIOD_MM, MEMBRANOUS_HALF_ANGLE)
+        self._in_parts(lambda k, a, b: _camkernel.trace(self._ray_parts[k], *scene, t[a:b], kind[a:b], albedo[a:b],
+                                                        irradiance[a:b], cos_inc[a:b]))
         return _Trace(t=t, kind=kind, shape=None), albedo, irradiance, cos_inc
+
+    def _in_parts(self, work) -> None:
+        """work(k, a, b) for each part k of the rays, [a, b), each on a thread of its own (the kernels
+        leave the interpreter lock while they run)."""
+        parts = [(k, a, b) for k, (a, b) in enumerate(zip(self._bounds, self._bounds[1:]))]
+        others = [self._pool.submit(work, *part) for part in parts[1:]]
+        work(*parts[0])
+        for done in others:
+            done.result()
 
     def _cone_terms(self, a: np.ndarray, u: np.ndarray, cones) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per cone (start a, axis u in the camera frame): the lens's axial position h0 along it, 1 + k²
@@ -361,7 +383,11 @@ class Camera:
             hit = (tr.kind == CONE) | (tr.kind == SPHERE)
             if hit.any():
                 gain = self._auto_exposure(irradiance[hit])
-            bgr = _tone(albedo, gain * irradiance, cos_inc)
+            bgr = np.empty_like(albedo)
+
+            def tone(k, a, b):  # OpenCV's functions leave the interpreter lock while they work, as the kernels do
+                bgr[a:b] = _tone(albedo[a:b], gain * irradiance[a:b], cos_inc[a:b])
+            self._in_parts(tone)
         else:
             tr = self._trace(o, R)
             hit = (tr.kind == CONE) | (tr.kind == SPHERE)
@@ -378,12 +404,15 @@ class Camera:
 
         n = self.internal
         img = np.zeros((n * n, 3), np.float32)
-        img[self._pixels] = bgr
+        if self.renderer == "c":
+            _camkernel.compose(bgr, self._pixels32, img)
+        else:
+            img[self._pixels] = bgr
         img = img.reshape(n, n, 3)
         if (n, n) != (self.height, self.width):
             img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
         img = cv2.GaussianBlur(img, (3, 3), 0.8)  # the lens's softness; also hides the upscale's steps
-        return cv2.convertScaleAbs(img, alpha=255.0) * self._circle
+        return cv2.bitwise_and(cv2.convertScaleAbs(img, alpha=255.0), self._circle)
 
     def _wall(self, d, t, kind, branch, o, R):
         """For rays d (3, n) meeting the wall at depth t: the mucosa's albedo (n, 3 BGR), the light it
@@ -460,7 +489,8 @@ class Camera:
         t_best = np.full(len(d), np.inf, np.float32)
         normal = np.zeros((len(d), 3), np.float32)
         if self.renderer == "c":
-            _camkernel.capsules(self._rays, np.float32([[*a, *b, r] for a, b, r in parts]), t_best, normal)
+            caps = np.float32([[*a, *b, r] for a, b, r in parts])
+            self._in_parts(lambda k, a, b: _camkernel.capsules(self._ray_parts[k], caps, t_best[a:b], normal[a:b]))
         else:
             for a, b, r in parts:
                 t, n = _capsule_entry(d, a.astype(np.float32), b.astype(np.float32), np.float32(r))
@@ -605,13 +635,14 @@ def encode_jpeg(frame: np.ndarray, quality: int = 80) -> bytes:
 
 
 def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int = 2, internal: int = NUMPY_RENDER_SIZE,
-              renderer: str = RENDERERS[0]) -> dict:
-    """Per-frame milliseconds (median, p90) at 400×400 from `internal` rays per side on one core, along the route from the upper
-    trachea into RB2 (a segmental bronchus), by `renderer`: render, render + JPEG encode, and as the baseline the
-    raw cv2 JPEG encode and decode of the same frames."""
+              renderer: str = RENDERERS[0], threads: int = RENDER_THREADS) -> dict:
+    """Per-frame milliseconds (median, p90) at 400×400 from `internal` rays per side, along the route from the upper
+    trachea into RB2 (a segmental bronchus), by `renderer` (the compiled one on `threads` threads; OpenCV's own
+    threads off): render, render + JPEG encode, and as the baseline the raw cv2 JPEG encode and decode of the same
+    frames."""
     cv2.setNumThreads(1)
     airway = airway or Airway.load()
-    cam = Camera(airway, internal=internal, renderer=renderer)
+    cam = Camera(airway, internal=internal, renderer=renderer, threads=threads)
     route = airway.route(airway.path("trachea", "RB2"), step=step_mm)
     keep = np.r_[True, np.diff(route.s) > 0]  # junction points repeat
     points = route.points[keep]
@@ -634,7 +665,7 @@ def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int =
             render.append(t1 - t0), both.append(t2 - t0), enc.append(t3 - t2), dec.append(t4 - t3)
             sizes.append(len(jpeg))
     stats = lambda x: {"median_ms": round(float(np.median(x)) * 1e3, 2), "p90_ms": round(float(np.percentile(x, 90)) * 1e3, 2)}
-    return {"frames": len(render), "size": [cam.width, cam.height], "internal": cam.internal, "renderer": renderer, "threads": 1,
+    return {"frames": len(render), "size": [cam.width, cam.height], "internal": cam.internal, "renderer": renderer, "threads": cam.threads,
             "render": stats(render), "render_and_encode": stats(both),
             "baseline_jpeg_encode": stats(enc), "baseline_jpeg_decode": stats(dec),
             "jpeg_kb_median": round(float(np.median(sizes)) / 1024, 1)}

@@ -57,9 +57,13 @@ def test_headless_navigate_registers_follows_the_guidance_and_takes_a_biopsy(tmp
     sim_config.write_text(FAST_DRIVES)
     out = tmp_path / "navigate"
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
-    run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "demo", "--headless",
-                          "--scenario", "navigate", "--sim-config", str(sim_config), "--out", str(out)],
-                         env=env, capture_output=True, text=True, timeout=400)
+    try:  # ended before the suite's own timeout (180 s), so that a hung run says where it was
+        run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "demo", "--headless",
+                              "--scenario", "navigate", "--sim-config", str(sim_config), "--out", str(out)],
+                             env=env, capture_output=True, text=True, timeout=170)
+    except subprocess.TimeoutExpired as hung:
+        said = [x.decode(errors="replace") if isinstance(x, bytes) else x or "" for x in (hung.stdout, hung.stderr)]
+        raise AssertionError(f"the scenario ran past 170 s: {said[0][-2000:]}{said[1][-3000:]}") from None
     assert run.returncode == 0, run.stdout + run.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
     steps = {s["name"]: s for s in report["steps"]}

@@ -232,6 +232,26 @@ def test_the_compiled_tracer_refuses_tables_that_point_outside_themselves(airway
     assert (outs[1] == 0).all() and (outs[0] > 80.0).all()  # out through the open end, 90 mm on
 
 
+def test_a_frame_traced_on_two_threads_is_the_frame_traced_on_one(airway):
+    one, two = Camera(airway, internal=400, threads=1), Camera(airway, internal=400, threads=2)
+    for name, view in sample_views(airway).items():  # the forceps too (the last view): their capsules in parts
+        assert np.array_equal(one.render(**view), two.render(**view)), name
+    with pytest.raises(ValueError, match="threads must be at least 1, not 0"):
+        Camera(airway, threads=0)
+
+
+def test_the_compiled_composer_refuses_a_pixel_outside_the_image():
+    k = camera_module._camkernel
+    bgr, image = np.ones((3, 3), np.float32), np.zeros((4, 3), np.float32)
+    k.compose(bgr, np.int32([0, 2, 3]), image)
+    assert image[:, 0].tolist() == [1, 0, 1, 1]
+    for pixels in ([0, 4, 1], [-1, 0, 1]):
+        with pytest.raises(ValueError, match="pixels: -?\\d+ is outside the image's 4"):
+            k.compose(bgr, np.int32(pixels), np.zeros((4, 3), np.float32))
+    with pytest.raises(ValueError, match="image: expected N x 3 float32"):
+        k.compose(bgr, np.int32([0, 1, 2]), np.zeros(10, np.float32))
+
+
 def test_bad_camera_settings_are_refused(airway):
     with pytest.raises(ValueError, match="fov_deg"):
         Camera(airway, fov_deg=180)

@@ -279,7 +279,7 @@ def _heartbeat_stats(intervals_ms: list[float], watchdog_ms: float | None) -> di
 def _busy_session(endpoint: str, robot_id: str, seconds: float, n_burners: int) -> dict:
     """The real window on its camera page (30 fps video, the map) for `seconds`, holding a rotation jog
     by touch half of the time (5 s CW, 5 s rest, 5 s CCW, 5 s rest), beside `n_burners` CPU burners:
-    protective stops, GUI stalls and the heartbeat intervals the keeper measured."""
+    protective stops, GUI stalls and the intervals between the heartbeats the keepers sent."""
     from console.config import ConsoleConfig
     from console.wire.link import ZenohLink
     from console.model import ConsoleModel
@@ -321,7 +321,7 @@ def _busy_session(endpoint: str, robot_id: str, seconds: float, n_burners: int) 
                 if button is not None:
                     touch.release(button)
                 phase += 1
-                beats = model.heartbeats.beats  # the keeper's ring holds ~80 s: read it every phase
+                beats = model.heartbeats.beats  # the keepers' ring holds ~80 s: read it every phase
                 intervals += model.heartbeat_intervals_ms(beats - read)
                 read = beats
         return {"seconds": seconds, "cpu_burners": n_burners, "load_average_1min": round(os.getloadavg()[0], 2)

@@ -9,12 +9,12 @@ while however high a process's priority (a hypervisor took a virtual CPU of this
 100 ms at a time while it was busy, and a sleeping keeper's timer waits on its CPU), and then the
 other keeper's beats, every `KEEPERS` periods, still come well within the watchdog.
 
-It beats only while the GUI thread is alive: every poll of the GUI thread writes the time into
-shared memory (`gui_alive`), and once that is older than `stall_ms` the keeper falls silent, so a
+They beat only while the GUI thread is alive: every poll of the GUI thread writes the time into
+shared memory (`gui_alive`), and once that is older than `stall_ms` the keepers fall silent, so a
 frozen console still stops the robot. Where the OS says (Linux), time the GUI thread was runnable
 but held back from a CPU does not count (a busy machine is not a frozen console), up to
 `STALL_WALL_FACTOR` × `stall_ms` of silence. A console that exits or is killed closes the pipe to
-the keeper, and the keeper ends.
+the keepers, and they end.
 
 Sequence numbers: the keepers' are odd, the GUI process's even, so both streams stay strictly
 increasing and every echo in the slave's telemetry names one command of this console. A heartbeat's
@@ -61,7 +61,7 @@ class HeartbeatSpec:
 
 
 class Heartbeats:
-    """The GUI process's handle on its heartbeat keeper."""
+    """The GUI process's handle on its heartbeat keepers."""
 
     def __init__(self, spec: HeartbeatSpec):
         ctx = multiprocessing.get_context("spawn")  # the same on Linux, Windows and frozen
@@ -93,12 +93,12 @@ class Heartbeats:
 
     @property
     def started(self) -> bool:
-        """The keeper's session is open and it has sent its first heartbeat."""
+        """A keeper's session is open and it has sent its first heartbeat."""
         return self._state[_STARTED] > 0
 
     @property
     def stalled(self) -> bool:
-        """The keeper fell silent because the GUI thread stopped polling."""
+        """The keepers fell silent because the GUI thread stopped polling."""
         return self._state[_STALLED] > 0
 
     @property

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from PySide6 import QtCore
 
 from tests.helpers import FAST_DRIVES
@@ -51,19 +52,20 @@ def test_a_tap_on_the_map_picks_the_target_and_the_plan_follows(window):
     assert abs(tx[0] - want[0]) < 3.0 and abs(tz[0] - want[2]) < 3.0
 
 
+@pytest.mark.timeout(420)  # ~65 s, but 180 s when this shared machine ran 2.5x slower
 def test_headless_navigate_registers_follows_the_guidance_and_takes_a_biopsy(tmp_path):
     """The issue's scenario end to end: the real window, the real simulator, by simulated touch."""
     sim_config = tmp_path / "fast.toml"
     sim_config.write_text(FAST_DRIVES)
     out = tmp_path / "navigate"
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
-    try:  # ended before the suite's own timeout (180 s), so that a hung run says where it was
+    try:  # ended before the test's own timeout, so that a hung run says where it was
         run = subprocess.run([sys.executable, "-m", "console.cli", "--log-level", "WARNING", "demo", "--headless",
                               "--scenario", "navigate", "--sim-config", str(sim_config), "--out", str(out)],
-                             env=env, capture_output=True, text=True, timeout=170)
+                             env=env, capture_output=True, text=True, timeout=400)
     except subprocess.TimeoutExpired as hung:
         said = [x.decode(errors="replace") if isinstance(x, bytes) else x or "" for x in (hung.stdout, hung.stderr)]
-        raise AssertionError(f"the scenario ran past 170 s: {said[0][-2000:]}{said[1][-3000:]}") from None
+        raise AssertionError(f"the scenario ran past 400 s: {said[0][-2000:]}{said[1][-3000:]}") from None
     assert run.returncode == 0, run.stdout + run.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
     steps = {s["name"]: s for s in report["steps"]}

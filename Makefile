@@ -5,7 +5,7 @@ BIN     = $(VENV)/bin
 
 .PHONY: setup demo demo-headless test test-busy lowest bench bundle clean
 
-$(BIN)/.installed: pyproject.toml setup.py backend_sim/_rodkernel.c backend_sim/_camkernel.c backend_sim/_buffers.h Makefile
+$(BIN)/.installed: pyproject.toml setup.py backend_sim/_rodkernel.c backend_sim/_dynkernel.c backend_sim/_camkernel.c backend_sim/_buffers.h Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,packaging]'  # packaging: the frozen-bundle test builds one

@@ -247,7 +247,7 @@ def pyelastica_equilibrium() -> dict:
 
 
 RELEASE_BEND_DEG = 30.0  # the dynamic cross-check's pre-bend
-RELEASE_ELEMENTS = (10, 40)  # our planar rod: the energy study's mesh, and a fine one
+RELEASE_ELEMENTS = (10, 40)  # our planar rod: a coarse mesh, and the energy study's
 RELEASE_STEPS_PER_PERIOD = 500  # our step cap; at 200 the higher modes the release rings add ~0.5 % of L
 
 

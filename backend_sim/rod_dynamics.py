@@ -30,13 +30,16 @@ so each step dissipates exactly τ_r/h (ΔσᵀSΔσ h_s + Δκ²B D) ≥ 0: the
 fall, and rigid motions are not damped. With the same τ_r on all strains, linear modal damping
 is ζ_k = τ_r ω_k / 2 (stiffness-proportional), so τ_r is set from a first-mode damping ratio.
 
-Each step is a Newton solve with the exact Jacobian (3N unknowns, dense; at N = 10 numpy's call
-overhead, not arithmetic, is the cost), damped by a natural-monotonicity test. Steps are adaptive
+Each step is a Newton solve with the exact Jacobian (3N unknowns), damped by a natural-monotonicity
+test. In numpy the Jacobian is dense and numpy's call overhead, not arithmetic, is the cost; the
+compiled step (backend_sim/_dynkernel.c, `KERNELS`) takes the same iterations with the unknowns taken
+node by node, where the Jacobian is banded (5 on each side) and its LU costs O(N). Steps are adaptive
 (`simulate`): releasing the drive is a step moment at the free end, which rings every mode down
 to the shear–rotation mode (√(αcGA/ρI), 250× the first mode), and the elements whip around far
 faster than the first mode swings. The step is kept to ~0.2 rad of element rotation: about 80
 steps per first-mode period undamped, growing to the
-cap (20 per period) once damping has removed the higher modes. An explicit scheme would be held to
+cap (STEPS_PER_PERIOD, 40: the scheme's tan(ωh/2) = ωh/2 then lowers a mode's frequency by 0.2 %)
+once damping has removed the higher modes. An explicit scheme would be held to
 2/ω_max of the mesh for the whole run: ~1100 steps per period, 0.8 µs at the seed's E.
 
 Units: mm, s, tonne (so forces are N and energies N·mm = mJ); RodParams.density is kg/mm³.
@@ -53,8 +56,15 @@ import numpy as np
 
 from backend_sim.rod import RodParams
 
+try:
+    from backend_sim import _dynkernel
+except ImportError:  # built without a C compiler: the numpy step
+    _dynkernel = None
+
 log = logging.getLogger(__name__)
+KERNELS = ("c", "numpy") if _dynkernel is not None else ("numpy",)  # the time steps built here
 PROGRESS_EVERY_S = 5.0  # wall seconds between a long simulation's progress lines
+STEPS_PER_PERIOD = 40  # the step cap, per first-mode period
 KG_TO_TONNE = 1e-3  # mm·tonne/s² = N
 STANDARD_GRAVITY = 9810.0  # mm/s²
 
@@ -101,7 +111,11 @@ class NotConverged(RuntimeError):
 class PlanarRod:
     """The discretized rod: energies, forces, statics, linear modes and the time step."""
 
-    def __init__(self, params: RodParams = RodParams(), elements: int = 10, gravity: float = STANDARD_GRAVITY):
+    def __init__(self, params: RodParams = RodParams(), elements: int = 10, gravity: float = STANDARD_GRAVITY,
+                 kernel: str = KERNELS[0]):
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel {kernel!r}: this install has {', '.join(KERNELS)}")
+        self.kernel = kernel
         self.params = params
         N = self.elements = elements
         self.ds = params.length / N
@@ -336,6 +350,13 @@ class PlanarRod:
         """
         x0 = self._pack(st.p, st.theta)
         v0 = self._pack(st.v, st.omega)
+        if self.kernel == "c":  # the same step in backend_sim/_dynkernel.c
+            x, v1 = np.empty_like(x0), np.empty_like(x0)
+            it = _dynkernel.step(x0, v0, dt, retardation, (self.elements, self.ds, *self.shear_axial, self.bend_stiffness),
+                                 self.joint_length, self._weight, self._mass_diag, self._scale, tol, max_iter, x, v1)
+            if it < 0:
+                raise NotConverged(f"time step did not converge in {max_iter} iterations")
+            return State(*self._unpack(x), *self._unpack(v1)), it
         mass_term = 2.0 / dt**2 * self._mass_diag
         target = x0 + dt * v0
         q0 = self._constants(x0, 0.0, retardation / dt)
@@ -383,14 +404,14 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
 
     The step is the largest that keeps every element's rotation per step near `max_rotation`
     (rad; above twice that a step is redone at half the size, as is one whose Newton fails), capped
-    at dt_max (default: 1/20 of the first-mode period). The release sets off a whip of the higher
+    at dt_max (default: 1/STEPS_PER_PERIOD of the first-mode period). The release sets off a whip of the higher
     modes that needs small steps; once damping has calmed it the steps grow to dt_max. Energy
     conservation does not depend on the step: every step conserves (or, damped, dissipates) exactly.
     With a `progress` label, logs how far it has come every `progress_every` s of wall time
     (default PROGRESS_EVERY_S).
     """
     if dt_max is None:
-        dt_max = 1.0 / (20 * rod.modes()[0][0])
+        dt_max = 1.0 / (STEPS_PER_PERIOD * rod.modes()[0][0])
     rows = []
     its = []
     st, t, dt = start, 0.0, dt_max / 16

@@ -12,9 +12,9 @@ state the damped rod settles to). That ratio does not depend on the datum.
 
 Two moduli. The seed's E = 19 GPa makes the first bending mode ring at 1.14 kHz, so 10 s is 11 400 periods
 of a rod whose 33 J of elastic energy (1.3 g of rod) moves it at ~200 m/s; the release also rings the higher
-and the shear modes, which the steps must follow: ~20 min of this integrator for the undamped 10 s.
-The 10 s runs therefore use the effective modulus the force-map study identifies (E_eff ≈ 104 N/mm², first
-mode 84 Hz, 840 periods), and the seed's modulus is run over the first 50 ms (57 periods). Without gravity
+and the shear modes, which the steps must follow: ~2 min of the compiled step for the undamped 10 s (20 min
+of the numpy one). The 10 s runs use the effective modulus the force-map study identifies (E_eff ≈ 104 N/mm²,
+first mode 85 Hz, 850 periods), and the seed's modulus is run over the first 50 ms (58 periods). Without gravity
 the motion is the same at both moduli on a clock scaled by √E; gravity holds 1e-5 (19 GPa) or 2e-3
 (E_eff) of the energy.
 
@@ -34,7 +34,8 @@ from multiprocessing import get_context
 import numpy as np
 
 from backend_sim.rod import Loads, RodParams, solve
-from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate, tip_angle
+from backend_sim.rod_dynamics import (KERNELS, STANDARD_GRAVITY, STEPS_PER_PERIOD, PlanarRod, euler_bernoulli_f1, simulate,
+                                      tip_angle)
 from console.logs import stderr_only
 from console.report import Figure, Result, Series, Table
 
@@ -44,7 +45,8 @@ SEED_MODULUS = 19e3  # N/mm²
 EFFECTIVE_MODULUS = 104.0  # N/mm², the force-map study's identification (`experiment force-map`)
 BEND = math.radians(130.0)
 DAMPING_RATIO = 0.002  # first bending mode
-ELEMENTS = 10
+ELEMENTS = 40  # the first mode within 0.05 % of the converged rod's (Timoshenko's beam), 0.25 % with the step's shift
+CONVERGED_ELEMENTS = 160  # the mesh the first mode is measured against
 MAX_ROWS = 20000  # CSV and plot decimation
 
 
@@ -252,6 +254,7 @@ def _summary(results, und, dam, numbers, quick) -> str:
 
     tu = und["trajectory"]
     grav = tu.gravitational
+    converged = PlanarRod(RodParams(youngs_modulus=EFFECTIVE_MODULUS), CONVERGED_ELEMENTS).modes()[0][0]
     lines = [
         "# Energy balance" + (" (quick run: short spans, not the published numbers)" if quick else ""),
         "",
@@ -278,33 +281,44 @@ def _summary(results, und, dam, numbers, quick) -> str:
         "",
         f"First bending mode: model {und['f1_model']:.2f} Hz (linearised), late damped oscillation "
         f"{dam['f1_measured']:.2f} Hz, Euler–Bernoulli 1.8751²/(2π)·√(EI/(ρA L⁴)) = "
-        f"{und['f1_euler_bernoulli']:.2f} Hz: model/EB − 1 = {und['f1_model'] / und['f1_euler_bernoulli'] - 1:+.2%} "
-        "(shear and rotary inertia, ≈ −0.6 % for this L/D, plus the 10-element mesh, ≈ −0.8 %); the steps of "
-        "T1/20 shorten the measured period by a further ≈ −0.8 % (tan(ωh/2) = ωh/2 of the scheme).",
+        f"{und['f1_euler_bernoulli']:.2f} Hz: model/EB − 1 = {und['f1_model'] / und['f1_euler_bernoulli'] - 1:+.2%}, "
+        f"of which {converged / und['f1_euler_bernoulli'] - 1:+.2%} shear and rotary inertia (the rod converged, "
+        f"{CONVERGED_ELEMENTS} elements: {converged:.2f} Hz, Timoshenko's beam) and {und['f1_model'] / converged - 1:+.2%} "
+        f"the {ELEMENTS}-element mesh; the steps of T1/{STEPS_PER_PERIOD} lower the measured frequency by a further "
+        f"{math.atan(math.pi / STEPS_PER_PERIOD) / (math.pi / STEPS_PER_PERIOD) - 1:+.2%} (tan(ωh/2) = ωh/2 of the scheme).",
         "",
         f"Initial static bend vs backend_sim.rod.solve (drive + gravity): tip {und['bent_tip_vs_rod_solve_mm']:.3f} mm "
-        "apart (the 10-element mesh).",
+        f"apart (the {ELEMENTS}-element mesh).",
     ]
     if "19GPa-undamped" in numbers:
         s = numbers["19GPa-undamped"]
         span = s["duration_s"]
         lines += ["", f"At the seed's 19 GPa the first mode is {s['f1_model_Hz']:.0f} Hz; over {span * 1e3:g} ms "
                   f"({span * s['f1_model_Hz']:.0f} periods) the undamped error is {s['relative_energy_error']:.1e}. "
-                  f"10 s at 19 GPa is {10 * s['f1_model_Hz']:.0f} periods, ≈ {10 / span * s['wall_s'] / 3600:.1f} h "
-                  "of this integrator undamped at the rate measured here, so the 10 s runs use E_eff."]
+                  f"10 s at 19 GPa is {10 * s['f1_model_Hz']:.0f} periods, ≈ {10 / span * s['wall_s'] / 60:.0f} min "
+                  "of this integrator undamped at the rate measured here; the 10 s runs use E_eff."]
     return "\n".join(lines)
 
 
 def benchmark() -> dict:
-    """10 s of damped dynamics (the study's damped case) against two floors measured in the same run.
+    """10 s of damped dynamics (the study's damped case) against baselines measured in the same run, and the
+    first mode's distance from the converged rod's (160 elements: Timoshenko's beam) and from Euler–Bernoulli's.
 
-    Floors: one static solve of backend_sim.rod.solve (drive + gravity), and explicit leapfrog on the same
-    discrete rod at its stability limit h = 2/ω_max, timed over 2000 steps and extrapolated to 10 s.
+    Baselines: the numpy step on the same case over its first second (extrapolated per step), one static solve
+    of backend_sim.rod.solve (drive + gravity), and explicit leapfrog on the same discrete rod at its stability
+    limit h = 2/ω_max, timed over 2000 steps and extrapolated to 10 s.
     """
     case = Case("damped", "E_eff, damped", EFFECTIVE_MODULUS, DAMPING_RATIO, 10.0)
     r = run_case(case)
     tr = r["trajectory"]
     params = RodParams(youngs_modulus=EFFECTIVE_MODULUS)
+    mode = {"f1_model_hz": round(r["f1_model"], 3), "f1_converged_hz": round(PlanarRod(params, CONVERGED_ELEMENTS).modes()[0][0], 3)}
+    mode["mesh_error_percent"] = round(100 * (mode["f1_model_hz"] / mode["f1_converged_hz"] - 1), 2)
+    half = math.pi / STEPS_PER_PERIOD  # ωh/2 at the step cap; the scheme's frequency is (2/h) atan(ωh/2)
+    mode["step_shift_percent"] = round(100 * (math.atan(half) / half - 1), 2)
+    mode["total_error_percent"] = round(mode["mesh_error_percent"] + mode["step_shift_percent"], 2)
+    numpy_rod = PlanarRod(params, ELEMENTS, kernel="numpy")
+    numpy_tr = simulate(numpy_rod, numpy_rod.equilibrium(BEND), 1.0, numpy_rod.retardation_for(DAMPING_RATIO))
     t0 = time.perf_counter()
     solve(params, Loads(bend=BEND, gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
     static_s = time.perf_counter() - t0
@@ -320,12 +334,15 @@ def benchmark() -> dict:
         x = x + h * v
     explicit_step_s = (time.perf_counter() - t0) / n
     return {
-        "rod_dynamics_10s_damped_s": round(tr.wall_time, 2), "target_s": 30.0,
+        "rod_dynamics_10s_damped_s": round(tr.wall_time, 2), "target_s": 10.0, "kernel": KERNELS[0],
+        "elements": ELEMENTS, "steps_per_period_cap": STEPS_PER_PERIOD, "first_mode": mode,
         "modulus_N_per_mm2": EFFECTIVE_MODULUS, "damping_ratio": DAMPING_RATIO,
         "steps": tr.steps, "newton_per_step": round(float(tr.newton_iterations.mean()), 2),
         "dt_median_s": float(f"{np.median(np.diff(tr.t)):.3g}"),
         "ms_per_step": round(tr.wall_time / tr.steps * 1e3, 3),
         "relative_energy_left_at_10s": float(f"{r['fraction'][-1]:.3g}"),
+        "baseline_numpy_ms_per_step": round(numpy_tr.wall_time / numpy_tr.steps * 1e3, 3),
+        "baseline_numpy_10s_extrapolated_s": round(numpy_tr.wall_time / numpy_tr.steps * tr.steps, 1),
         "floor_static_solve_ms": round(static_s * 1e3, 2),
         "floor_explicit_step_us": float(f"{h * 1e6:.3g}"),
         "floor_explicit_10s_extrapolated_s": round(explicit_step_s * 10.0 / h, 1),

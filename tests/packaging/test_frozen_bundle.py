@@ -136,12 +136,14 @@ def test_every_module_of_ours_imports_inside_the_bundle(bundle):
     done = run(bundle / f"bronchoconsole-cli{EXE}", "-c", code, *modules, timeout=60)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.split() == [str(len(modules))]
-    # the compiled rod iteration and camera renderer went in with the simulator wherever the install built them
-    from backend_sim import camera, rod
+    # the compiled rod iteration, time step and camera renderer went in with the simulator wherever the install
+    # built them
+    from backend_sim import camera, rod, rod_dynamics
 
-    code = "from backend_sim import camera, rod; print(rod.KERNEL, camera.RENDERERS[0])"
+    code = ("from backend_sim import camera, rod, rod_dynamics; "
+            "print(rod.KERNEL, rod_dynamics.KERNELS[0], camera.RENDERERS[0])")
     kernels = run(bundle / f"bronchoconsole-cli{EXE}", "-c", code, timeout=60)
-    assert kernels.stdout.split() == [rod.KERNEL, camera.RENDERERS[0]], kernels.stderr[-3000:]
+    assert kernels.stdout.split() == [rod.KERNEL, rod_dynamics.KERNELS[0], camera.RENDERERS[0]], kernels.stderr[-3000:]
     version = run(bundle / f"bronchoconsole-cli{EXE}", "--version", timeout=60)
     assert version.stdout.split() == ["bronchoconsole", console.__version__]
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from backend_sim.rod import Loads, RodParams, solve
-from backend_sim.rod_dynamics import STANDARD_GRAVITY, PlanarRod, euler_bernoulli_f1, simulate, tip_angle
+from backend_sim.rod_dynamics import KERNELS, STANDARD_GRAVITY, NotConverged, PlanarRod, euler_bernoulli_f1, simulate, tip_angle
 
 SOFT = RodParams(youngs_modulus=104.0)  # the force-map study's effective modulus: an 84 Hz first mode
 BEND = math.radians(130.0)
@@ -39,6 +39,39 @@ def test_discrete_gradient_is_exact_and_its_jacobian_is_right():
         e[i] = 1e-6
         numeric[:, i] = (rod._force(q0, x1 + e, False) - rod._force(q0, x1 - e, False)) / 2e-6
     assert np.abs(J - numeric).max() < 1e-7 * np.abs(J).max()
+
+
+@pytest.mark.parametrize("elements", [10, 20])
+def test_the_compiled_step_takes_the_numpy_steps(elements):
+    # the same Newton iterations from the same guess: the same state to rounding, over a release's
+    # violent first part (large rotations per step, damped and not)
+    c, py = PlanarRod(SOFT, elements, kernel="c"), PlanarRod(SOFT, elements, kernel="numpy")
+    start = c.equilibrium(BEND)
+    for tau in (0.0, c.retardation_for(0.01)):
+        a, b = simulate(c, start, 0.01, tau), simulate(py, start, 0.01, tau)
+        assert np.array_equal(a.newton_iterations, b.newton_iterations) and a.steps > 30
+        assert np.abs(a.tip - b.tip).max() < 1e-9 * c.params.length
+        assert np.abs(a.total - b.total).max() < 1e-9 * releasable(c, start)
+        for one, other in ((a.final.v, b.final.v), (a.final.omega, b.final.omega)):
+            assert np.abs(one - other).max() < 1e-7 * np.abs(other).max()
+
+
+def test_the_install_compiled_the_step_and_it_says_when_it_fails():
+    assert KERNELS[0] == "c", "backend_sim._dynkernel was not built: is gcc there? then `make setup` again"
+    with pytest.raises(ValueError, match="kernel 'fortran': this install has"):
+        PlanarRod(SOFT, kernel="fortran")
+    rod = PlanarRod(SOFT)
+    start = rod.equilibrium(BEND)
+    with pytest.raises(NotConverged, match="did not converge in 1 iterations"):
+        rod.step(start, 5e-3, max_iter=1)  # a long step from the bend needs damped iterations
+    from backend_sim import _dynkernel
+    x = np.zeros(30)
+    with pytest.raises(ValueError, match="v0: expected 30 values"):
+        _dynkernel.step(x, np.zeros(29), 1e-3, 0.0, (10, 5.0, 1.0, 1.0, 1.0), np.ones(10), np.zeros(20), np.ones(30),
+                        np.ones(30), 1e-5, 40, np.zeros(30), np.zeros(30))
+    with pytest.raises(ValueError, match="dt > 0"):
+        _dynkernel.step(x, x, 0.0, 0.0, (10, 5.0, 1.0, 1.0, 1.0), np.ones(10), np.zeros(20), np.ones(30), np.ones(30),
+                        1e-5, 40, np.zeros(30), np.zeros(30))
 
 
 def test_undamped_release_conserves_energy_to_1e3_of_the_releasable_energy():

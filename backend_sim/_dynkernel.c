@@ -18,8 +18,8 @@ No Python objects are touched inside the loop, so it runs without the GIL.
 
 typedef struct {
     int N;
-    double ds, Sy, Sz, B, a;
-    const double *joint, *weight, *r0, *th0, *n0, *m0; /* N; 2 x N; 2 x N; N; 2 x N; N */
+    double ds, Sy, Sz, B, kappa0, a;                   /* kappa0: the drive's reference curvature */
+    const double *joint, *loads, *r0, *th0, *n0, *m0; /* N; 2 x N (external forces on the nodes); 2 x N; N; 2 x N; N */
 } Rod;
 
 /* The Jacobian is banded once the unknowns are taken node by node: (y_{e+1}, z_{e+1}, theta_e) at 3e, 3e+1,
@@ -82,9 +82,9 @@ static void force(const Rod *r, const double *x, double *F, double *J) {
             for (int k = 0; k < 5; k++)
                 if (dof[i] >= 0 && dof[k] >= 0) AT(J, banded(dof[i], N), banded(dof[k], N)) += blk[i][k];
     }
-    for (int k = 0; k < N; k++) { /* gravity, and the joints' moments */
-        F[k] -= r->weight[k];
-        F[N + k] -= r->weight[N + k];
+    for (int k = 0; k < N; k++) { /* the external forces, and the joints' moments */
+        F[k] -= r->loads[k];
+        F[N + k] -= r->loads[N + k];
     }
     for (int j = 0; j < N; j++) { /* joint j: between element j-1 (the clamp frame for j = 0) and j */
         double moment = r->m0[j] + a * r->B * (th1[j] - (j ? th1[j - 1] : 0.0)) / r->joint[j];
@@ -161,10 +161,10 @@ static double scaled_max(const double *dx, const double *scale, int n) {
 }
 
 PyDoc_STRVAR(step_doc,
-"step(x0, v0, dt, retardation, constants, joint, weight, mass, scale, tol, max_iter, x1, v1) -> iterations\n\n"
-"PlanarRod.step from x0, v0 (3N float64): what q0 gives the step (`_constants`, with kappa0 = 0), the first\n"
-"guess (`_predict`), Newton on mass (2/dt^2) (x - x0 - dt v0) + F(q0, x) = 0, and the velocities; constants =\n"
-"(N, ds, Sy, Sz, B), joint N, weight 2 x N, mass and scale 3N. Writes x1, v1 (3N) and returns the iterations\n"
+"step(x0, v0, dt, retardation, constants, joint, loads, mass, scale, tol, max_iter, x1, v1) -> iterations\n\n"
+"PlanarRod.step from x0, v0 (3N float64): what q0 gives the step (`_constants`), the first guess (`_predict`),\n"
+"Newton on mass (2/dt^2) (x - x0 - dt v0) + F(q0, x) = 0, and the velocities; constants = (N, ds, Sy, Sz, B,\n"
+"kappa0), joint N, loads 2 x N (`_loads`), mass and scale 3N. Writes x1, v1 (3N) and returns the iterations\n"
 "taken, or -1 past max_iter (or at a singular Jacobian), x1 and v1 then unspecified.");
 
 static PyObject *py_step(PyObject *self, PyObject *args) {
@@ -173,8 +173,8 @@ static PyObject *py_step(PyObject *self, PyObject *args) {
     Rod rod;
     double dt, retardation, tol;
     int max_iter;
-    if (!PyArg_ParseTuple(args, "OOdd(idddd)OOOOdiOO", &o[0], &o[1], &dt, &retardation, &rod.N, &rod.ds, &rod.Sy,
-                          &rod.Sz, &rod.B, &o[2], &o[3], &o[4], &o[5], &tol, &max_iter, &o[6], &o[7]))
+    if (!PyArg_ParseTuple(args, "OOdd(iddddd)OOOOdiOO", &o[0], &o[1], &dt, &retardation, &rod.N, &rod.ds, &rod.Sy,
+                          &rod.Sz, &rod.B, &rod.kappa0, &o[2], &o[3], &o[4], &o[5], &tol, &max_iter, &o[6], &o[7]))
         return NULL;
     if (rod.N < 1 || rod.N > 1000 || !(rod.ds > 0) || !(dt > 0)) {
         PyErr_SetString(PyExc_ValueError, "constants: N in [1, 1000] and ds > 0; dt > 0");
@@ -183,7 +183,7 @@ static PyObject *py_step(PyObject *self, PyObject *args) {
     const int N = rod.N, n = 3 * N;
     Buf b[8];
     memset(b, 0, sizeof b);
-    static const char *names[8] = {"x0", "v0", "joint", "weight", "mass", "scale", "x1", "v1"};
+    static const char *names[8] = {"x0", "v0", "joint", "loads", "mass", "scale", "x1", "v1"};
     const Py_ssize_t sizes[8] = {n, n, N, 2 * N, n, n, n, n};
     int ok = 1;
     for (int i = 0; i < 8 && ok; i++) ok = take(o[i], &b[i], sizes[i], "d", i >= 6, names[i]);
@@ -198,13 +198,14 @@ static PyObject *py_step(PyObject *self, PyObject *args) {
         const double *x0 = b[0].b.buf, *v0 = b[1].b.buf, *mass_diag = b[4].b.buf, *scale = b[5].b.buf;
         double *x = b[6].b.buf, *v1 = b[7].b.buf;
         rod.joint = b[2].b.buf;
-        rod.weight = b[3].b.buf;
+        rod.loads = b[3].b.buf;
         double *J = work, *dx = J + (size_t)n * WIDTH, *trial = dx + n, *check = trial + n, *target = check + n,
                *mass = target + n, *r0 = mass + n, *n0 = r0 + 2 * N, *m0 = n0 + 2 * N,
                *tmp = m0 + N;
         int it = 0, done = 0;
         Py_BEGIN_ALLOW_THREADS
-        /* q0 (`_constants`): the internal force S (1/2 - tau/dt) sigma0 and moment B (1/2 - tau/dt) kappa0 */
+        /* q0 (`_constants`): the internal force S (1/2 - tau/dt) sigma0, the moment B ((1/2 - tau/dt) kappa(q0) -
+           kappa0) */
         const double k_rate = retardation / dt;
         rod.a = 0.5 + k_rate;
         rod.th0 = x0 + 2 * N;
@@ -219,7 +220,7 @@ static PyObject *py_step(PyObject *self, PyObject *args) {
             double sy = c0 * r0[e] - s0 * r0[N + e], sz = s0 * r0[e] + c0 * r0[N + e] - 1.0;
             n0[e] = rod.Sy * (0.5 - k_rate) * sy;
             n0[N + e] = rod.Sz * (0.5 - k_rate) * sz;
-            m0[e] = rod.B * (0.5 - k_rate) * (rod.th0[e] - (e ? rod.th0[e - 1] : 0.0)) / rod.joint[e];
+            m0[e] = rod.B * ((0.5 - k_rate) * (rod.th0[e] - (e ? rod.th0[e - 1] : 0.0)) / rod.joint[e] - rod.kappa0);
             /* the first guess (`_predict`): angles advanced by omega dt, nodes re-chained with the strains kept */
             double th = rod.th0[e] + dt * v0[2 * N + e], c = cos(th), s = sin(th);
             ycum += rod.ds * (c * sy + s * (1 + sz));

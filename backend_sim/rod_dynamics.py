@@ -6,8 +6,10 @@ orientations θ_e (the angle of the body tangent d3 from the clamp axis), so the
 constant and diagonal: lumped node masses ρA·h_s (half at the tip) and element rotary inertias
 ρI·h_s. Per element the stretch/shear strain is σ = Q(θ)ᵀ (p_{e+1} − p_e)/h_s − e3 with
 S = (αc GA, EA); at each joint the bending strain is κ = Δθ/D (D = h_s between elements,
-h_s/2 from the clamp frame to the first element) with B = EI1. n = S σ, τ = B (κ − κ0).
-Energy: V = Σ ½ h_s σᵀSσ + Σ ½ D B (κ − κ0)² − Σ m_i g·p_i, T = ½ vᵀMv.
+h_s/2 from the clamp frame to the first element) with B = EI1. n = S σ, τ = B (κ − κ0), κ0 the
+tendon drive's reference curvature (bend/L; held, it is a pre-curved rod's rest shape), which may
+change during the motion, as may a force at the tip (`simulate(bend=, tip_force=)`).
+Energy: V = Σ ½ h_s σᵀSσ + Σ ½ D B (κ − κ0)² − Σ m_i g·p_i − f_tip·p_tip, T = ½ vᵀMv.
 
 Planar, and why. Motion stays in the plane that holds the bend and gravity (the seed's setup: the
 scope axis horizontal along +z, the drive bending it upward toward +y, gravity −y), so a planar
@@ -213,21 +215,28 @@ class PlanarRod:
         kappa[1:] -= theta[:-1]
         return kappa / self.joint_length
 
-    def _constants(self, x0: np.ndarray, kappa0: float, k_rate: float) -> tuple:
-        """What F(q0, ·) needs of q0. k_rate = τ_r/h: the internal force is S(σ̄ + k_rate Δσ)."""
+    def _loads(self, tip_force=(0.0, 0.0)) -> np.ndarray:
+        """The external forces on the nodes (2, N): their weights, and a force (y, z) in N at the tip."""
+        loads = self._weight.copy()
+        loads[:, -1] += tip_force
+        return loads
+
+    def _constants(self, x0: np.ndarray, kappa0: float, k_rate: float, loads: np.ndarray | None = None) -> tuple:
+        """What F(q0, ·) needs of q0. k_rate = τ_r/h: the internal force is S(σ̄ + k_rate Δσ); κ0 the
+        drive's reference curvature and `loads` the external forces (`_loads`), both held over the step."""
         N = self.elements
         r0, th0 = self._chords(x0), x0[2 * N:]
         c0, s0 = np.cos(th0), np.sin(th0)
         sig0 = np.array([c0 * r0[0] - s0 * r0[1], s0 * r0[0] + c0 * r0[1] - 1.0])
         n0 = self.shear_axial[:, None] * (0.5 - k_rate) * sig0
         m0 = self.bend_stiffness * ((0.5 - k_rate) * self._curvatures(th0) - kappa0)
-        return r0, th0, n0, m0, 0.5 + k_rate
+        return r0, th0, n0, m0, 0.5 + k_rate, self._weight if loads is None else loads
 
     def _force(self, q0: tuple, x: np.ndarray, jacobian: bool):
         """F(q0, q1) on the unknowns and, with `jacobian`, ∂F/∂q1 (dense)."""
         N, ds = self.elements, self.ds
         Sy, Sz = self.shear_axial
-        r0, th0, n0, m0, a = q0
+        r0, th0, n0, m0, a, loads = q0
         r1, th1 = self._chords(x), x[2 * N:]
         ang = np.concatenate([th1, 0.5 * (th1 + th0), 0.5 * (th1 - th0)])  # θ1, mid m, half-increment ψ
         cos, sin = np.cos(ang), np.sin(ang)
@@ -248,7 +257,7 @@ class PlanarRod:
         # the discrete internal force cos ψ Q(m) n̂ pulls node e+1 and pushes node e; gravity
         f = np.array([cp * Qn_y, cp * Qn_z])
         f[:, :-1] -= f[:, 1:].copy()
-        f -= self._weight
+        f -= loads
         moment = m0 + a * self.bend_stiffness * self._curvatures(th1)
         f_th = ds * sc * rQpn + moment
         f_th[:-1] -= moment[1:]
@@ -294,21 +303,22 @@ class PlanarRod:
         st.theta = k * (s[:-1] + self.ds / 2)
         return st
 
-    def gradient(self, st: State, kappa0: float = 0.0, jacobian: bool = False):
+    def gradient(self, st: State, kappa0: float = 0.0, jacobian: bool = False, tip_force=(0.0, 0.0)):
         """∇V at `st` (and the Hessian): the discrete gradient at q0 = q1, where ∂F/∂q1 = ½ Hessian."""
         x = self._pack(st.p, st.theta)
-        out = self._force(self._constants(x, kappa0, 0.0), x, jacobian)
+        out = self._force(self._constants(x, kappa0, 0.0, self._loads(tip_force)), x, jacobian)
         return (out[0], 2 * out[1]) if jacobian else out
 
-    def equilibrium(self, bend: float = 0.0, tol: float = 1e-12, max_iter: int = 50) -> State:
-        """Static equilibrium under the tendon drive (reference curvature bend/L) and gravity."""
+    def equilibrium(self, bend: float = 0.0, tol: float = 1e-12, max_iter: int = 50, tip_force=(0.0, 0.0)) -> State:
+        """Static equilibrium under the tendon drive (reference curvature bend/L), gravity and a force
+        (y, z) in N at the tip."""
         kappa0 = bend / self.params.length
         st = self.arc(bend)
         x = self._pack(st.p, st.theta)
         scale = np.concatenate([np.full(2 * self.elements, self.params.length), np.ones(self.elements)])
         for _ in range(max_iter):
             st.p, st.theta = self._unpack(x)
-            F, K = self.gradient(st, kappa0, jacobian=True)
+            F, K = self.gradient(st, kappa0, jacobian=True, tip_force=tip_force)
             dx = np.linalg.solve(K, F)
             x = x - dx
             if np.max(np.abs(dx) / scale) < tol:
@@ -339,9 +349,11 @@ class PlanarRod:
         r = np.array([c * sig0[0] + s * (1 + sig0[1]), -s * sig0[0] + c * (1 + sig0[1])])
         return np.concatenate([(r * self.ds).cumsum(axis=1).ravel(), th])
 
-    def step(self, st: State, dt: float, retardation: float = 0.0, tol: float = 1e-5,
-             max_iter: int = 40) -> tuple[State, int]:
-        """One discrete-gradient step of length dt (κ0 = 0: the drive is released).
+    def step(self, st: State, dt: float, retardation: float = 0.0, tol: float = 1e-5, max_iter: int = 40,
+             bend: float = 0.0, tip_force=(0.0, 0.0)) -> tuple[State, int]:
+        """One discrete-gradient step of length dt under the drive's `bend` (reference curvature bend/L;
+        0: released, or a pre-curved rod's rest shape) and a force (y, z) in N at the tip, both held over
+        the step.
 
         Newton with the exact Jacobian, damped by Deuflhard's natural monotonicity test (a trial
         update is kept only if the next Newton correction, with the same Jacobian, is smaller):
@@ -352,14 +364,16 @@ class PlanarRod:
         v0 = self._pack(st.v, st.omega)
         if self.kernel == "c":  # the same step in backend_sim/_dynkernel.c
             x, v1 = np.empty_like(x0), np.empty_like(x0)
-            it = _dynkernel.step(x0, v0, dt, retardation, (self.elements, self.ds, *self.shear_axial, self.bend_stiffness),
-                                 self.joint_length, self._weight, self._mass_diag, self._scale, tol, max_iter, x, v1)
+            it = _dynkernel.step(x0, v0, dt, retardation, (self.elements, self.ds, *self.shear_axial, self.bend_stiffness,
+                                                           bend / self.params.length),
+                                 self.joint_length, self._loads(tip_force), self._mass_diag, self._scale, tol, max_iter,
+                                 x, v1)
             if it < 0:
                 raise NotConverged(f"time step did not converge in {max_iter} iterations")
             return State(*self._unpack(x), *self._unpack(v1)), it
         mass_term = 2.0 / dt**2 * self._mass_diag
         target = x0 + dt * v0
-        q0 = self._constants(x0, 0.0, retardation / dt)
+        q0 = self._constants(x0, bend / self.params.length, retardation / dt, self._loads(tip_force))
         diagonal = np.arange(x0.size) * (x0.size + 1)
         scale = self._scale
 
@@ -399,8 +413,11 @@ def tip_angle(st: State) -> float:
 
 
 def simulate(rod: PlanarRod, start: State, duration: float, retardation: float = 0.0, dt_max: float | None = None,
-             max_rotation: float = 0.2, progress: str = "", progress_every: float | None = None) -> Trajectory:
-    """Free motion from `start` (κ0 = 0) for `duration` s with adaptive steps.
+             max_rotation: float = 0.2, progress: str = "", progress_every: float | None = None,
+             bend=0.0, tip_force=(0.0, 0.0)) -> Trajectory:
+    """Motion from `start` for `duration` s with adaptive steps, under the drive's `bend` (rad; 0: released)
+    and a force (y, z) in N at the tip, each a constant or a function of the time t (s), taken at each
+    step's middle: the drive and the load act during the motion.
 
     The step is the largest that keeps every element's rotation per step near `max_rotation`
     (rad; above twice that a step is redone at half the size, as is one whose Newton fails), capped
@@ -420,6 +437,8 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
         e = rod.energy(st)
         rows.append((t, e["elastic"], e["kinetic"], e["gravitational"], st.tip[0], st.tip[1], tip_angle(st)))
 
+    bend_at = bend if callable(bend) else lambda _t: bend
+    force_at = tip_force if callable(tip_force) else lambda _t: tip_force
     every = PROGRESS_EVERY_S if progress_every is None else progress_every
     wall = time.perf_counter()
     next_report = wall + every
@@ -431,7 +450,7 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
                      time.perf_counter() - wall)
         h = min(dt, duration - t)
         try:
-            new, it = rod.step(st, h, retardation)
+            new, it = rod.step(st, h, retardation, bend=bend_at(t + h / 2), tip_force=force_at(t + h / 2))
         except NotConverged:
             dt = h / 2
             if dt < dt_max * 1e-6:

@@ -54,6 +54,10 @@ def test_the_compiled_step_takes_the_numpy_steps(elements):
         assert np.abs(a.total - b.total).max() < 1e-9 * releasable(c, start)
         for one, other in ((a.final.v, b.final.v), (a.final.omega, b.final.omega)):
             assert np.abs(one - other).max() < 1e-7 * np.abs(other).max()
+    # the drive and a tip load acting during the motion
+    drive, load = (lambda t: BEND * min(1.0, t / 0.005)), (lambda t: (-0.02 * math.sin(500 * t), 0.01))
+    a, b = (simulate(rod, rod.straight(), 0.01, bend=drive, tip_force=load) for rod in (c, py))
+    assert np.array_equal(a.newton_iterations, b.newton_iterations) and np.abs(a.tip - b.tip).max() < 1e-9 * 50
 
 
 def test_the_install_compiled_the_step_and_it_says_when_it_fails():
@@ -67,11 +71,37 @@ def test_the_install_compiled_the_step_and_it_says_when_it_fails():
     from backend_sim import _dynkernel
     x = np.zeros(30)
     with pytest.raises(ValueError, match="v0: expected 30 values"):
-        _dynkernel.step(x, np.zeros(29), 1e-3, 0.0, (10, 5.0, 1.0, 1.0, 1.0), np.ones(10), np.zeros(20), np.ones(30),
+        _dynkernel.step(x, np.zeros(29), 1e-3, 0.0, (10, 5.0, 1.0, 1.0, 1.0, 0.0), np.ones(10), np.zeros(20), np.ones(30),
                         np.ones(30), 1e-5, 40, np.zeros(30), np.zeros(30))
     with pytest.raises(ValueError, match="dt > 0"):
-        _dynkernel.step(x, x, 0.0, 0.0, (10, 5.0, 1.0, 1.0, 1.0), np.ones(10), np.zeros(20), np.ones(30), np.ones(30),
+        _dynkernel.step(x, x, 0.0, 0.0, (10, 5.0, 1.0, 1.0, 1.0, 0.0), np.ones(10), np.zeros(20), np.ones(30), np.ones(30),
                         1e-5, 40, np.zeros(30), np.zeros(30))
+
+
+def test_the_drive_bends_the_rod_during_the_motion_to_its_static_shape():
+    rod = PlanarRod(SOFT, 20)
+    f1 = rod.modes()[0][0]
+    ramp = 2 / f1  # the tendons pull to 60° over two periods, then hold
+    tr = simulate(rod, rod.straight(), 12 / f1, rod.retardation_for(0.2), bend=lambda t: math.radians(60) * min(1.0, t / ramp))
+    mid = np.argmin(np.abs(tr.t - ramp / 2))
+    assert 0.1 < math.degrees(tr.tip_angle[mid]) < 45, "half way up the ramp, the rod is half way bent"
+    held = rod.equilibrium(math.radians(60))
+    assert np.linalg.norm(tr.final.tip - held.tip) < 1e-3 * SOFT.length
+    assert math.degrees(tip_angle(tr.final)) == pytest.approx(math.degrees(tip_angle(held)), abs=0.05)
+
+
+def test_a_tip_load_during_the_motion_overshoots_then_settles_where_the_statics_say():
+    rod = PlanarRod(SOFT, 20)
+    f1 = rod.modes()[0][0]
+    push = (-0.05, 0.0)  # N at the tip, downward, from t = 0 on
+    rest = rod.equilibrium(0.0)
+    tr = simulate(rod, rest, 15 / f1, rod.retardation_for(0.05), tip_force=push)  # ringing down to e^-4.7
+    loaded = rod.equilibrium(0.0, tip_force=push)
+    static = loaded.tip[0] - rest.tip[0]
+    assert (tr.tip[:, 0] - rest.tip[0]).min() < 1.6 * static, "a suddenly applied load nearly doubles the deflection"
+    assert abs(tr.final.tip[0] - loaded.tip[0]) < 0.02 * abs(static)
+    ref = solve(SOFT, Loads(tip_force=np.array([0.0, *push]), gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
+    assert np.linalg.norm(loaded.tip - ref.tip_position[1:]) < 1e-4 * SOFT.length  # the shooting solver agrees
 
 
 def test_undamped_release_conserves_energy_to_1e3_of_the_releasable_energy():

@@ -254,7 +254,7 @@ class PlanarRod:
         at_rest = psi == 0.0
         sc = sp / np.where(at_rest, 1.0, psi) + at_rest  # sin ψ / ψ (1 at ψ = 0)
         rQpn = rb_y * Qn_z - rb_z * Qn_y  # r̄ᵀ Q'(m) n̂
-        # the discrete internal force cos ψ Q(m) n̂ pulls node e+1 and pushes node e; gravity
+        # the discrete internal force cos ψ Q(m) n̂ pulls node e+1 and pushes node e; the external loads
         f = np.array([cp * Qn_y, cp * Qn_z])
         f[:, :-1] -= f[:, 1:].copy()
         f -= loads

@@ -94,18 +94,19 @@ class Camera:
         self.depth_mm = float(depth_mm)
         self.exposure = float(exposure)
         rays, self._pixels = self._lens_rays(self.internal)
-        self._pixels32 = self._pixels.astype(np.int32)
         self._rays = np.ascontiguousarray(rays.T)  # (3, P): the stages multiply shapes × rays
+        self._circle = self._circle_mask(self.width, self.height)
+        self._texture = _mucosa_texture(seed)
         self.threads = int(threads) if renderer == "c" else 1
-        if renderer == "c":  # the compiled renderer traces, shades and tones a part of the rays on each thread
+        if renderer == "c":
             if threads < 1:
                 raise ValueError(f"threads must be at least 1, not {threads}")
+            # a part of the rays traced, shaded and toned on each thread
             self._bounds = np.linspace(0, self._rays.shape[1], threads + 1).astype(int)
             self._ray_parts = [np.ascontiguousarray(self._rays[:, a:b]) for a, b in zip(self._bounds, self._bounds[1:])]
             self._pool = ThreadPoolExecutor(threads - 1, "camera") if threads > 1 else None
-        self._circle = self._circle_mask(self.width, self.height)
-        self._texture = _mucosa_texture(seed)
-        if renderer == "c":  # four floats a texel: one load each
+            self._pixels32 = self._pixels.astype(np.int32)
+            # four floats a texel: one load each
             self._texture4 = np.ascontiguousarray(np.dstack([self._texture, np.zeros(self._texture.shape[:2], np.float32)]))
         self._prepare_branches()
 

@@ -106,10 +106,6 @@ class Heartbeats:
         return {1.0: "raised", 0.0: "normal"}.get(self._state[_PRIORITY], "unknown")
 
     @property
-    def keepers(self) -> int:
-        return len(self._procs)
-
-    @property
     def pids(self) -> list[int]:
         return [proc.pid for proc in self._procs]
 

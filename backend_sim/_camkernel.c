@@ -37,6 +37,21 @@ enum { ROW = 24, MAX_STAGES_PER_RAY = 64 }; /* a ray's stages: a bound, should t
 #define MAX_SHAPES 8 /* a stage's cones and spheres */
 #define BLOCK 64      /* rays traced together: the loops over them are what the compiler vectorizes */
 
+/* With GCC or Clang on x86-64 the ray walk is built twice: for SSE2 (4 floats to a vector, every
+   x86-64 has it) and for AVX2 with FMA (8), which runs where the processor has those. */
+#ifndef HAVE_WIDE /* -DHAVE_WIDE=0 builds SSE2 alone */
+#if (defined(__GNUC__) || defined(__clang__)) && defined(__x86_64__)
+#define HAVE_WIDE 1
+#else
+#define HAVE_WIDE 0
+#endif
+#endif
+#if defined(__GNUC__) /* the walk and its helpers, inlined into each build (GCC will not by itself across targets) */
+#define INTO_WALK static inline __attribute__((always_inline))
+#else
+#define INTO_WALK static inline
+#endif
+
 typedef struct { /* a stage's shapes: cones first, then spheres */
     int n, mc, ids[MAX_SHAPES];
     float ux[MAX_SHAPES], uy[MAX_SHAPES], uz[MAX_SHAPES], ax[MAX_SHAPES], ay[MAX_SHAPES], az[MAX_SHAPES],
@@ -76,7 +91,7 @@ static void fill_stage(Stage *st, const double *rows, const int32_t *cones, int 
 }
 
 /* Entry and exit depths of m rays (dx, dy, dz) with cone j of a stage (camera.py `_stage`), and d.u */
-static void cone_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
+INTO_WALK void cone_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
                       const float *restrict dz, float *restrict t_in, float *restrict t_out, float *restrict dus) {
     const float ux = st->ux[j], uy = st->uy[j], uz = st->uz[j], ax = st->ax[j], ay = st->ay[j], az = st->az[j];
     const float q = st->q[j], C = st->C[j], kk = st->kk[j], h0 = st->h0[j], len = st->len[j];
@@ -92,7 +107,7 @@ static void cone_span(const Stage *st, int j, int m, const float *restrict dx, c
     }
 }
 
-static void sphere_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
+INTO_WALK void sphere_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
                         const float *restrict dz, float *restrict t_in, float *restrict t_out) {
     const float cx = st->cx[j], cy = st->cy[j], cz = st->cz[j], cc = st->cc[j];
     for (int i = 0; i < m; i++) {
@@ -104,7 +119,7 @@ static void sphere_span(const Stage *st, int j, int m, const float *restrict dx,
 
 /* The texture (n x n texels of 4 floats: B, G, R and padding) at texel (x, y), bilinear, wrapped; x along
    the airway (columns), y around it (rows) */
-static void texel(const Scene *sc, float x, float y, float *restrict out) {
+INTO_WALK void texel(const Scene *sc, float x, float y, float *restrict out) {
     const int n = sc->tex_n;
     const float fn = (float)n, inv_n = 1.0f / fn;
     float wx = x - fn * floorf(x * inv_n), wy = y - fn * floorf(y * inv_n); /* in [0, n] */
@@ -121,7 +136,7 @@ static void texel(const Scene *sc, float x, float y, float *restrict out) {
 
 /* |atan2(y, x)| in [0, pi], within 2e-4 rad (a polynomial in min/max): the wall's angle from the
    posterior line, mirrored at the anterior one. Branch-free, so that the loops below vectorize. */
-static inline float abs_atan2(float y, float x) {
+INTO_WALK float abs_atan2(float y, float x) {
     float ax = fabsf(x), ay = fabsf(y), mx = MAX(ax, ay), mn = MIN(ax, ay);
     float a = mn / MAX(mx, 1e-30f), q = a * a;
     float r = ((-0.0464964749f * q + 0.15931422f) * q - 0.327622764f) * q * a + a;
@@ -130,7 +145,7 @@ static inline float abs_atan2(float y, float x) {
 }
 
 /* cos(2 pi f) for any f, within 2.5e-5: reduced to a quarter turn, then a Taylor polynomial */
-static inline float cos_turns(float f) {
+INTO_WALK float cos_turns(float f) {
     f = fabsf(f - floorf(f) - 0.5f); /* cos(2 pi f) = -cos(2 pi (f - 1/2)), |f - 1/2| in [0, 1/2] */
     float g = f > 0.25f ? 0.5f - f : f, sign = f > 0.25f ? 1.0f : -1.0f; /* cos(pi - x) = -cos(x) */
     float x = 6.28318548f * g, x2 = x * x;
@@ -140,7 +155,7 @@ static inline float cos_turns(float f) {
 /* The wall m rays end on, all on one branch's cone (or all on its division's sphere) (camera.py `_wall`):
    r is the branch's row (as float). Writes the albedo (m x 3), the light from the lens per unit of
    exposure, and cos(incidence). */
-static void shade_span(const Scene *sc, const float *restrict r, int cone, int m, const float *restrict dx,
+INTO_WALK void shade_span(const Scene *sc, const float *restrict r, int cone, int m, const float *restrict dx,
                        const float *restrict dy, const float *restrict dz, const float *restrict t,
                        float *restrict albedo, float *restrict irradiance, float *restrict cos_inc) {
     float tx[BLOCK], ty[BLOCK], keep[BLOCK], add[BLOCK];
@@ -172,20 +187,149 @@ static void shade_span(const Scene *sc, const float *restrict r, int cone, int m
     }
 }
 
+/* Every ray of rays (3 x P) through the stages, then the wall it ends on shaded (see trace below) */
+INTO_WALK void walk(const Scene *scp, const Stage *stages, Queue *queues, const float *rows_f, Py_ssize_t S,
+               Py_ssize_t P, const float *rays, float *t_out, int8_t *kind, float *albedo, float *irr,
+               float *cosi) {
+    const Scene sc = *scp;
+    for (Py_ssize_t i0 = 0; i0 < P; i0 += BLOCK) {
+        int n = (int)(P - i0 < BLOCK ? P - i0 : BLOCK), pending = 1;
+        for (Py_ssize_t s = 0; s < S; s++) queues[s].m = 0;
+        for (int i = 0; i < n; i++) {
+            queues[0].idx[i] = i;
+            queues[0].t0[i] = 0.0f;
+        }
+        queues[0].m = n;
+        int shape_of[BLOCK], hops[BLOCK] = {0};
+        while (pending) { /* stages form a tree: every ray ends after a few */
+            pending = 0;
+            for (Py_ssize_t s = 0; s < S; s++) {
+                Queue *qu = queues + s;
+                int m = qu->m;
+                if (!m) continue;
+                qu->m = 0;
+                const Stage *st = stages + s;
+                float dx[BLOCK], dy[BLOCK], dz[BLOCK], t_in[MAX_SHAPES][BLOCK], t_ex[MAX_SHAPES][BLOCK],
+                    dus[MAX_SHAPES][BLOCK], t0[BLOCK];
+                int idx[BLOCK];
+                memcpy(idx, qu->idx, sizeof(int) * m);
+                memcpy(t0, qu->t0, sizeof(float) * m);
+                for (int i = 0; i < m; i++) {
+                    Py_ssize_t r = i0 + idx[i];
+                    dx[i] = rays[r];
+                    dy[i] = rays[P + r];
+                    dz[i] = rays[2 * P + r];
+                }
+                for (int j = 0; j < st->mc; j++) cone_span(st, j, m, dx, dy, dz, t_in[j], t_ex[j], dus[j]);
+                for (int j = st->mc; j < st->n; j++) sphere_span(st, j, m, dx, dy, dz, t_in[j], t_ex[j]);
+                for (int i = 0; i < m; i++) { /* where the ray leaves the union for good */
+                    float t = t0[i], further = -INFINITY;
+                    for (int it = 0; it < 16; it++) {
+                        float f = -INFINITY;
+                        for (int j = 0; j < st->n; j++)
+                            if (t_in[j][i] <= t + 1e-4f && t_ex[j][i] > f) f = t_ex[j][i];
+                        further = f;
+                        if (!(further > t)) break;
+                        t = MAX(t, further);
+                    }
+                    int w = 0; /* the first shape that reaches that far, as numpy's argmax picks */
+                    for (int j = 0; j < st->n; j++)
+                        if (t_in[j][i] <= t + 1e-4f && t_ex[j][i] == further) {
+                            w = j;
+                            break;
+                        }
+                    int k = w < st->mc ? CONE : SPHERE, shape = st->ids[w], next = -1;
+                    float h_end = 0.0f;
+                    if (k == CONE) {
+                        h_end = st->h0[w] + t * dus[w][i];
+                        if (h_end >= st->len[w] - 1e-3f || h_end <= 1e-3f) k = OPEN;
+                    }
+                    if (s == 0 && further <= 0.0f) k = OUTSIDE;
+                    if (k <= CONE)
+                        for (int e = sc.exit_off[s]; e < sc.exit_off[s + 1]; e++) {
+                            const int32_t *x = sc.exits + 3 * e;
+                            if (x[0] == shape && (x[1] ? h_end < sc.thresholds[e] : h_end > sc.thresholds[e])) {
+                                next = x[2];
+                                break;
+                            }
+                        }
+                    if (next >= 0 && ++hops[idx[i]] < MAX_STAGES_PER_RAY) { /* on, from where it left */
+                        Queue *to = queues + next;
+                        to->idx[to->m] = idx[i];
+                        to->t0[to->m++] = t * 0.9999f - 1e-4f;
+                        pending = 1;
+                    } else {
+                        Py_ssize_t r = i0 + idx[i];
+                        t_out[r] = t;
+                        kind[r] = (int8_t)k;
+                        shape_of[idx[i]] = shape;
+                    }
+                }
+            }
+        }
+        /* the walls, shaded a wall at a time: rays of a block mostly end on one or two */
+        int todo[BLOCK], nt = 0;
+        for (int i = 0; i < n; i++) {
+            Py_ssize_t r = i0 + i;
+            if (kind[r] == CONE || kind[r] == SPHERE) todo[nt++] = i;
+            else albedo[3 * r] = albedo[3 * r + 1] = albedo[3 * r + 2] = irr[r] = cosi[r] = 0.0f;
+        }
+        while (nt) {
+            int shape = shape_of[todo[0]], k = kind[i0 + todo[0]], same[BLOCK], ns = 0, rest = 0;
+            float sx[BLOCK], sy[BLOCK], sz[BLOCK], st_[BLOCK], s_alb[3 * BLOCK], s_irr[BLOCK], s_cos[BLOCK];
+            for (int j = 0; j < nt; j++) {
+                int i = todo[j];
+                Py_ssize_t r = i0 + i;
+                if (shape_of[i] == shape && kind[r] == k) {
+                    sx[ns] = rays[r];
+                    sy[ns] = rays[P + r];
+                    sz[ns] = rays[2 * P + r];
+                    st_[ns] = t_out[r];
+                    same[ns++] = i;
+                } else {
+                    todo[rest++] = i;
+                }
+            }
+            nt = rest;
+            shade_span(&sc, rows_f + ROW * shape, k == CONE, ns, sx, sy, sz, st_, s_alb, s_irr, s_cos);
+            for (int j = 0; j < ns; j++) {
+                Py_ssize_t r = i0 + same[j];
+                memcpy(albedo + 3 * r, s_alb + 3 * j, 3 * sizeof(float));
+                irr[r] = s_irr[j];
+                cosi[r] = s_cos[j];
+            }
+        }
+    }
+}
+
+#define WALK_ARGS const Scene *sc, const Stage *stages, Queue *queues, const float *rows_f, Py_ssize_t S, \
+    Py_ssize_t P, const float *rays, float *t_out, int8_t *kind, float *albedo, float *irr, float *cosi
+#define WALK_PASS sc, stages, queues, rows_f, S, P, rays, t_out, kind, albedo, irr, cosi
+static void walk_plain(WALK_ARGS) { walk(WALK_PASS); }
+#if HAVE_WIDE
+__attribute__((target("avx2,fma"))) static void walk_wide(WALK_ARGS) { walk(WALK_PASS); }
+static int wide_runs(void) { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+#else
+static void walk_wide(WALK_ARGS) { walk(WALK_PASS); }
+static int wide_runs(void) { return 0; }
+#endif
+
 PyDoc_STRVAR(trace_doc,
 "trace(rays, rows, cone_off, cones, sphere_off, spheres, exit_off, exits, thresholds, texture, inv_texel, ring_k,\n"
-"      membranous, t, kind, albedo, irradiance, cos_inc)\n\n"
+"      membranous, t, kind, albedo, irradiance, cos_inc, wide=True)\n\n"
 "Every ray (rays: 3 x P float32, camera frame) through the stages from stage 0 at the lens, then the wall it\n"
 "ends on shaded with the texture (n x n x 4 float32: B, G, R, padding).\n"
 "Writes t (P float32), kind (P int8: OPEN, CONE, SPHERE, OUTSIDE), and for CONE and SPHERE\n"
-"albedo (P x 3 float32 BGR), irradiance and cos_inc (P float32); other rays get zeros there.");
+"albedo (P x 3 float32 BGR), irradiance and cos_inc (P float32); other rays get zeros there.\n"
+"wide: the AVX2 build where the processor has it (WIDE); False, the SSE2 build.");
 
 static PyObject *py_trace(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *o[18];
     double inv_texel, ring_k, membranous;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOdddOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7], &o[8],
-                          &o[9], &inv_texel, &ring_k, &membranous, &o[13], &o[14], &o[15], &o[16], &o[17]))
+    int wide = 1;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOdddOOOOO|p", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7], &o[8],
+                          &o[9], &inv_texel, &ring_k, &membranous, &o[13], &o[14], &o[15], &o[16], &o[17], &wide))
         return NULL;
     Buf b[18];
     memset(b, 0, sizeof b);
@@ -243,118 +387,10 @@ static PyObject *py_trace(PyObject *self, PyObject *args) {
         Scene sc = {b[1].b.buf, stages, b[6].b.buf, b[7].b.buf, b[8].b.buf, b[9].b.buf,
                     (int)floor(sqrt((double)(b[9].b.len / 4) / 4) + 0.5), (float)inv_texel, (float)ring_k,
                     (float)membranous};
-        const float *rays = b[0].b.buf;
-        float *t_out = b[13].b.buf, *albedo = b[15].b.buf, *irr = b[16].b.buf, *cosi = b[17].b.buf;
-        int8_t *kind = b[14].b.buf;
+        void (*build)(WALK_ARGS) = wide && wide_runs() ? walk_wide : walk_plain;
         Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t i0 = 0; i0 < P; i0 += BLOCK) {
-            int n = (int)(P - i0 < BLOCK ? P - i0 : BLOCK), pending = 1;
-            for (Py_ssize_t s = 0; s < S; s++) queues[s].m = 0;
-            for (int i = 0; i < n; i++) {
-                queues[0].idx[i] = i;
-                queues[0].t0[i] = 0.0f;
-            }
-            queues[0].m = n;
-            int shape_of[BLOCK], hops[BLOCK] = {0};
-            while (pending) { /* stages form a tree: every ray ends after a few */
-                pending = 0;
-                for (Py_ssize_t s = 0; s < S; s++) {
-                    Queue *qu = queues + s;
-                    int m = qu->m;
-                    if (!m) continue;
-                    qu->m = 0;
-                    const Stage *st = stages + s;
-                    float dx[BLOCK], dy[BLOCK], dz[BLOCK], t_in[MAX_SHAPES][BLOCK], t_ex[MAX_SHAPES][BLOCK],
-                        dus[MAX_SHAPES][BLOCK], t0[BLOCK];
-                    int idx[BLOCK];
-                    memcpy(idx, qu->idx, sizeof(int) * m);
-                    memcpy(t0, qu->t0, sizeof(float) * m);
-                    for (int i = 0; i < m; i++) {
-                        Py_ssize_t r = i0 + idx[i];
-                        dx[i] = rays[r];
-                        dy[i] = rays[P + r];
-                        dz[i] = rays[2 * P + r];
-                    }
-                    for (int j = 0; j < st->mc; j++) cone_span(st, j, m, dx, dy, dz, t_in[j], t_ex[j], dus[j]);
-                    for (int j = st->mc; j < st->n; j++) sphere_span(st, j, m, dx, dy, dz, t_in[j], t_ex[j]);
-                    for (int i = 0; i < m; i++) { /* where the ray leaves the union for good */
-                        float t = t0[i], further = -INFINITY;
-                        for (int it = 0; it < 16; it++) {
-                            float f = -INFINITY;
-                            for (int j = 0; j < st->n; j++)
-                                if (t_in[j][i] <= t + 1e-4f && t_ex[j][i] > f) f = t_ex[j][i];
-                            further = f;
-                            if (!(further > t)) break;
-                            t = MAX(t, further);
-                        }
-                        int w = 0; /* the first shape that reaches that far, as numpy's argmax picks */
-                        for (int j = 0; j < st->n; j++)
-                            if (t_in[j][i] <= t + 1e-4f && t_ex[j][i] == further) {
-                                w = j;
-                                break;
-                            }
-                        int k = w < st->mc ? CONE : SPHERE, shape = st->ids[w], next = -1;
-                        float h_end = 0.0f;
-                        if (k == CONE) {
-                            h_end = st->h0[w] + t * dus[w][i];
-                            if (h_end >= st->len[w] - 1e-3f || h_end <= 1e-3f) k = OPEN;
-                        }
-                        if (s == 0 && further <= 0.0f) k = OUTSIDE;
-                        if (k <= CONE)
-                            for (int e = sc.exit_off[s]; e < sc.exit_off[s + 1]; e++) {
-                                const int32_t *x = sc.exits + 3 * e;
-                                if (x[0] == shape && (x[1] ? h_end < sc.thresholds[e] : h_end > sc.thresholds[e])) {
-                                    next = x[2];
-                                    break;
-                                }
-                            }
-                        if (next >= 0 && ++hops[idx[i]] < MAX_STAGES_PER_RAY) { /* on, from where it left */
-                            Queue *to = queues + next;
-                            to->idx[to->m] = idx[i];
-                            to->t0[to->m++] = t * 0.9999f - 1e-4f;
-                            pending = 1;
-                        } else {
-                            Py_ssize_t r = i0 + idx[i];
-                            t_out[r] = t;
-                            kind[r] = (int8_t)k;
-                            shape_of[idx[i]] = shape;
-                        }
-                    }
-                }
-            }
-            /* the walls, shaded a wall at a time: rays of a block mostly end on one or two */
-            int todo[BLOCK], nt = 0;
-            for (int i = 0; i < n; i++) {
-                Py_ssize_t r = i0 + i;
-                if (kind[r] == CONE || kind[r] == SPHERE) todo[nt++] = i;
-                else albedo[3 * r] = albedo[3 * r + 1] = albedo[3 * r + 2] = irr[r] = cosi[r] = 0.0f;
-            }
-            while (nt) {
-                int shape = shape_of[todo[0]], k = kind[i0 + todo[0]], same[BLOCK], ns = 0, rest = 0;
-                float sx[BLOCK], sy[BLOCK], sz[BLOCK], st_[BLOCK], s_alb[3 * BLOCK], s_irr[BLOCK], s_cos[BLOCK];
-                for (int j = 0; j < nt; j++) {
-                    int i = todo[j];
-                    Py_ssize_t r = i0 + i;
-                    if (shape_of[i] == shape && kind[r] == k) {
-                        sx[ns] = rays[r];
-                        sy[ns] = rays[P + r];
-                        sz[ns] = rays[2 * P + r];
-                        st_[ns] = t_out[r];
-                        same[ns++] = i;
-                    } else {
-                        todo[rest++] = i;
-                    }
-                }
-                nt = rest;
-                shade_span(&sc, rows_f + ROW * shape, k == CONE, ns, sx, sy, sz, st_, s_alb, s_irr, s_cos);
-                for (int j = 0; j < ns; j++) {
-                    Py_ssize_t r = i0 + same[j];
-                    memcpy(albedo + 3 * r, s_alb + 3 * j, 3 * sizeof(float));
-                    irr[r] = s_irr[j];
-                    cosi[r] = s_cos[j];
-                }
-            }
-        }
+        build(&sc, stages, queues, rows_f, S, P, b[0].b.buf, b[13].b.buf, b[14].b.buf, b[15].b.buf, b[16].b.buf,
+              b[17].b.buf);
         Py_END_ALLOW_THREADS
         result = Py_None;
         Py_INCREF(result);
@@ -497,13 +533,123 @@ static PyObject *py_compose(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* Branch-free, so that the tone loop vectorizes (also on SSE2, which has no floorf instruction):
+   2^x for x <= 0 within 1e-7 relative (0 below 2^-126), from the exponent's bits and a polynomial
+   for the fraction fitted here (the floor from float sums: GCC vectorizes no float-to-int conversion
+   of a clamped value); log2(x) for x > 0 within 1e-7 absolute, from the exponent's bits and
+   atanh's series of the mantissa. */
+INTO_WALK float bits_to_float(int32_t i) {
+    float f;
+    memcpy(&f, &i, 4);
+    return f;
+}
+
+INTO_WALK int32_t float_to_bits(float f) {
+    int32_t i;
+    memcpy(&i, &f, 4);
+    return i;
+}
+
+INTO_WALK float exp2_neg(float x) {
+    const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer, kept in the low bits */
+    x = MAX(x, -126.0f);
+    float r = (x + magic) - magic;
+    r -= r > x ? 1.0f : 0.0f; /* the floor */
+    float f = x - r; /* in [0, 1) */
+    float p = 1.0f + f * (0.693147063f + f * (0.240229309f + f * (0.0554852858f + f * (0.00967544224f +
+                          f * (0.00124679471f + f * 0.000216125292f)))));
+    float v = bits_to_float(float_to_bits(p) + (float_to_bits(r + magic) - float_to_bits(magic)) * (1 << 23));
+    return x <= -126.0f ? 0.0f : v;
+}
+
+INTO_WALK float log2_pos(float x) {
+    int32_t i = float_to_bits(x);
+    float e = (float)(((i >> 23) & 0xff) - 127), m = bits_to_float((i & 0x007fffff) | 0x3f800000); /* m in [1, 2) */
+    float big = m > 1.41421356f ? 1.0f : 0.0f;
+    m *= 1.0f - 0.5f * big; /* in [0.71, 1.41] */
+    float z = (m - 1.0f) / (m + 1.0f), z2 = z * z;
+    float ln = 2.0f * z * (1.0f + z2 * (1.0f / 3 + z2 * (1.0f / 5 + z2 * (1.0f / 7 + z2 * (1.0f / 9)))));
+    return e + big + 1.44269504f * ln;
+}
+
+/* 1 - e^-y, from its series below y = 1/32, where the difference would lose digits */
+INTO_WALK float one_minus_exp_neg(float y) {
+    float series = y * (1.0f - y * (0.5f - y * (1.0f / 6 - y * (1.0f / 24))));
+    float diff = 1.0f - exp2_neg(-1.44269504f * y);
+    return y < 0.03125f ? series : diff;
+}
+
+/* x^p for x >= 0, p > 0 (0 stays 0: log2 of 1e-30 times p underflows the exponential) */
+INTO_WALK float power(float x, float p) { return exp2_neg(p * log2_pos(MAX(x, 1e-30f))); }
+
+/* camera.py `_tone`: (1 - e^(-albedo E))^(1/2.2) per channel, plus shine * cos^sharpness * min(1, E/2) */
+INTO_WALK void tone(Py_ssize_t n, const float *restrict albedo, const float *restrict irr, const float *restrict cosi,
+                    float gain, float shine, float sharpness, float *restrict out) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        float e = gain * irr[i], c = cosi[i], b = albedo[3 * i], g = albedo[3 * i + 1], r = albedo[3 * i + 2];
+        float glint = shine * power(MIN(c, 1.0f), sharpness) * MIN(1.0f, 0.5f * e);
+        out[3 * i] = power(one_minus_exp_neg(b * e), 1.0f / 2.2f) + glint;
+        out[3 * i + 1] = power(one_minus_exp_neg(g * e), 1.0f / 2.2f) + glint;
+        out[3 * i + 2] = power(one_minus_exp_neg(r * e), 1.0f / 2.2f) + glint;
+    }
+}
+
+#if HAVE_WIDE
+__attribute__((target("avx2,fma"))) static void tone_wide(Py_ssize_t n, const float *albedo, const float *irr,
+                                                         const float *cosi, float gain, float shine, float sharpness,
+                                                         float *out) {
+    tone(n, albedo, irr, cosi, gain, shine, sharpness, out);
+}
+#endif
+
+PyDoc_STRVAR(tone_doc,
+"tone(albedo, irradiance, cos_inc, gain, shine, sharpness, bgr)\n\n"
+"Display colours (bgr: P x 3 float32) of P rays from their albedo (P x 3 float32), irradiance and cos_inc\n"
+"(P float32 each) at exposure gain: camera.py `_tone`. Only where WIDE: its SSE2 build would not vectorize\n"
+"(the interleaved colours), and OpenCV's is faster than that.");
+
+static PyObject *py_tone(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[4];
+    double gain, shine, sharpness;
+    if (!PyArg_ParseTuple(args, "OOOdddO", &o[0], &o[1], &o[2], &gain, &shine, &sharpness, &o[3])) return NULL;
+    if (!wide_runs()) {
+        PyErr_SetString(PyExc_RuntimeError, "tone: this build or processor has no AVX2 (WIDE is 0)");
+        return NULL;
+    }
+    Buf b[4];
+    memset(b, 0, sizeof b);
+    PyObject *result = NULL;
+    int ok = take(o[1], &b[1], -1, "f", 0, "irradiance");
+    Py_ssize_t P = ok ? b[1].b.len / 4 : 0;
+    ok = ok && take(o[0], &b[0], 3 * P, "f", 0, "albedo") && take(o[2], &b[2], P, "f", 0, "cos_inc") &&
+         take(o[3], &b[3], 3 * P, "f", 1, "bgr");
+#if HAVE_WIDE
+    if (ok) {
+        Py_BEGIN_ALLOW_THREADS
+        tone_wide(P, b[0].b.buf, b[1].b.buf, b[2].b.buf, (float)gain, (float)shine, (float)sharpness, b[3].b.buf);
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+#endif
+    for (int i = 0; i < 4; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].b);
+    return result;
+}
+
 static PyMethodDef methods[] = {{"trace", py_trace, METH_VARARGS, trace_doc},
                                 {"capsules", py_capsules, METH_VARARGS, capsules_doc},
                                 {"compose", py_compose, METH_VARARGS, compose_doc},
+                                {"tone", py_tone, METH_VARARGS, tone_doc},
                                 {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_camkernel",
                                     "The camera's ray casting and wall shading, compiled (backend_sim/camera.py).",
                                     -1, methods, NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__camkernel(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__camkernel(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m && PyModule_AddIntConstant(m, "WIDE", wide_runs()) < 0) Py_CLEAR(m); /* 1: trace's AVX2 build runs here */
+    return m;
+}

@@ -124,12 +124,14 @@ def force_map_sweep() -> dict:
 def cameras() -> dict:
     """The camera at 160 rays per side scaled up (the numpy renderer's live size) and native at 400 (the
     compiled one's), by the renderer the simulator runs and, where that is the compiled one, in the same run
-    by the compiled one on one thread and by the numpy one (the baselines)."""
+    by the compiled one on one thread, in its SSE2 build where the AVX2 one runs, and by the numpy one (the baselines)."""
     from backend_sim import camera
 
     out = {"camera": camera.benchmark(), "camera_native_400": camera.benchmark(internal=400)}
     if camera.RENDERERS[0] != "numpy":
         out["camera_native_400_one_thread"] = camera.benchmark(internal=400, threads=1)
+        if camera.WIDE:
+            out["camera_native_400_sse2"] = camera.benchmark(internal=400, wide=False)
         out["camera_numpy"] = camera.benchmark(renderer="numpy")
         out["camera_native_400_numpy"] = camera.benchmark(internal=400, renderer="numpy")
     return out

@@ -43,6 +43,8 @@ except ImportError:  # built without a C compiler: the numpy renderer
 RENDERERS = ("c", "numpy") if _camkernel is not None else ("numpy",)  # the ray casters built here
 NUMPY_RENDER_SIZE = 160  # rays per side the numpy renderer casts live (scaled up): native costs it ~4x
 RENDER_THREADS = min(2, os.cpu_count() or 1)  # threads the compiled renderer traces a frame's rays on
+WIDE = bool(_camkernel and _camkernel.WIDE)  # the compiled walk's AVX2 build runs on this processor
+SHINE, SHARPNESS = 0.45, 60  # the wet mucosa's glint: its strength and cos(incidence)'s power
 
 
 def default_render_size(width: int, height: int) -> int:
@@ -81,7 +83,8 @@ class Camera:
 
     def __init__(self, airway: Airway, width: int = 400, height: int = 400, fov_deg: float = 120.0,
                  distortion: float = 1.0, internal: int = NUMPY_RENDER_SIZE, depth_mm: float = 70.0,
-                 exposure: float = 60.0, seed: int = 7, renderer: str = RENDERERS[0], threads: int = RENDER_THREADS):
+                 exposure: float = 60.0, seed: int = 7, renderer: str = RENDERERS[0], threads: int = RENDER_THREADS,
+                 wide: bool = True):
         self.lens = Lens(fov_deg, distortion)  # validates both
         if renderer not in RENDERERS:
             raise ValueError(f"renderer {renderer!r}: this install has {', '.join(RENDERERS)}")
@@ -98,6 +101,8 @@ class Camera:
         self._circle = self._circle_mask(self.width, self.height)
         self._texture = _mucosa_texture(seed)
         self.threads = int(threads) if renderer == "c" else 1
+        # the compiled walk's AVX2 build where this processor has it; False: its SSE2 build (a baseline)
+        self.wide = bool(wide and renderer == "c" and WIDE)
         if renderer == "c":
             if threads < 1:
                 raise ValueError(f"threads must be at least 1, not {threads}")
@@ -299,7 +304,7 @@ class Camera:
                  i32(exit_rows).reshape(-1, 3), np.asarray(thresholds, float), self._texture4, 1 / TEXEL_MM,
                  2 * math.pi / RING_PERIOD_MM, MEMBRANOUS_HALF_ANGLE)
         self._in_parts(lambda k, a, b: _camkernel.trace(self._ray_parts[k], *scene, t[a:b], kind[a:b], albedo[a:b],
-                                                        irradiance[a:b], cos_inc[a:b]))
+                                                        irradiance[a:b], cos_inc[a:b], self.wide))
         return _Trace(t=t, kind=kind, shape=None), albedo, irradiance, cos_inc
 
     def _in_parts(self, work) -> None:
@@ -386,8 +391,11 @@ class Camera:
                 gain = self._auto_exposure(irradiance[hit])
             bgr = np.empty_like(albedo)
 
-            def tone(k, a, b):  # OpenCV's functions leave the interpreter lock while they work, as the kernels do
-                bgr[a:b] = _tone(albedo[a:b], gain * irradiance[a:b], cos_inc[a:b])
+            def tone(k, a, b):  # both leave the interpreter lock while they work
+                if self.wide:
+                    _camkernel.tone(albedo[a:b], irradiance[a:b], cos_inc[a:b], gain, SHINE, SHARPNESS, bgr[a:b])
+                else:
+                    bgr[a:b] = _tone(albedo[a:b], gain * irradiance[a:b], cos_inc[a:b])
             self._in_parts(tone)
         else:
             tr = self._trace(o, R)
@@ -535,7 +543,7 @@ def _ray_dot(d: np.ndarray, v: np.ndarray) -> np.ndarray:
     return d[:, 0] * v[0] + d[:, 1] * v[1] + d[:, 2] * v[2]
 
 
-def _tone(albedo, energy, cos_inc, shine: float = 0.45, sharpness: float = 60):
+def _tone(albedo, energy, cos_inc, shine: float = SHINE, sharpness: float = SHARPNESS):
     """Display colour: light on the surface, 1 − e^−E (a soft shoulder instead of clipping), display
     gamma, plus a specular glint where the surface faces the lens (wet mucosa, polished steel)."""
     energy = np.asarray(energy, np.float32)
@@ -636,14 +644,14 @@ def encode_jpeg(frame: np.ndarray, quality: int = 80) -> bytes:
 
 
 def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int = 2, internal: int = NUMPY_RENDER_SIZE,
-              renderer: str = RENDERERS[0], threads: int = RENDER_THREADS) -> dict:
+              renderer: str = RENDERERS[0], threads: int = RENDER_THREADS, wide: bool = True) -> dict:
     """Per-frame milliseconds (median, p90) at 400×400 from `internal` rays per side, along the route from the upper
     trachea into RB2 (a segmental bronchus), by `renderer` (the compiled one on `threads` threads; OpenCV's own
     threads off): render, render + JPEG encode, and as the baseline the raw cv2 JPEG encode and decode of the same
     frames."""
     cv2.setNumThreads(1)
     airway = airway or Airway.load()
-    cam = Camera(airway, internal=internal, renderer=renderer, threads=threads)
+    cam = Camera(airway, internal=internal, renderer=renderer, threads=threads, wide=wide)
     route = airway.route(airway.path("trachea", "RB2"), step=step_mm)
     keep = np.r_[True, np.diff(route.s) > 0]  # junction points repeat
     points = route.points[keep]
@@ -667,6 +675,7 @@ def benchmark(airway: Airway | None = None, step_mm: float = 2.0, repeats: int =
             sizes.append(len(jpeg))
     stats = lambda x: {"median_ms": round(float(np.median(x)) * 1e3, 2), "p90_ms": round(float(np.percentile(x, 90)) * 1e3, 2)}
     return {"frames": len(render), "size": [cam.width, cam.height], "internal": cam.internal, "renderer": renderer, "threads": cam.threads,
+            "wide": cam.wide,
             "render": stats(render), "render_and_encode": stats(both),
             "baseline_jpeg_encode": stats(enc), "baseline_jpeg_decode": stats(dec),
             "jpeg_kb_median": round(float(np.median(sizes)) / 1024, 1)}

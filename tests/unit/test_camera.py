@@ -240,6 +240,43 @@ def test_a_frame_traced_on_two_threads_is_the_frame_traced_on_one(airway):
         Camera(airway, threads=0)
 
 
+def test_the_avx2_build_runs_here_and_draws_the_sse2_builds_frames(airway):
+    # This processor has AVX2 and FMA, so the install must have built the wide walk and picked it.
+    flags = set(open("/proc/cpuinfo").read().split())
+    assert camera_module.WIDE == ({"avx2", "fma"} <= flags)
+    if not camera_module.WIDE:
+        pytest.skip("no AVX2 here: only the SSE2 build runs")
+    wide, plain = Camera(airway, internal=400), Camera(airway, internal=400, wide=False)
+    assert wide.wide and not plain.wide
+    for name, view in sample_views(airway).items():
+        a, b = wide.render(**view).astype(int), plain.render(**view).astype(int)
+        diff = np.abs(a - b).max(axis=2)
+        # FMA rounds once where SSE2 rounds twice, and the tone curve is computed, not OpenCV's
+        assert diff.mean() < 0.05 and (diff > 2).mean() < 1e-4, (name, diff.mean(), (diff > 2).mean())
+
+
+def test_the_compiled_tone_curve_is_the_formula_and_refuses_bad_arrays():
+    if not camera_module.WIDE:
+        pytest.skip("the compiled tone curve is built for AVX2 only")
+    k, rng = camera_module._camkernel, np.random.default_rng(3)
+    P = 5000
+    albedo = rng.uniform(0, 1, (P, 3)).astype(np.float32)
+    irradiance = (10.0 ** rng.uniform(-7, 0, P)).astype(np.float32)
+    cos_inc = rng.uniform(0, 1, P).astype(np.float32)
+    albedo[:10], irradiance[10:20], cos_inc[20:30], cos_inc[30:40] = 0, 0, 0, 1  # the edges: no light, grazing, facing
+    for gain, shine, sharpness in ((300.0, 0.45, 60.0), (3.0, 0.8, 8.0)):
+        e = gain * irradiance.astype(float)
+        exact = (1 - np.exp(-albedo * e[:, None])) ** (1 / 2.2) + (shine * cos_inc.astype(float) ** sharpness
+                                                                    * np.minimum(1, 0.5 * e))[:, None]
+        bgr = np.empty_like(albedo)
+        k.tone(albedo, irradiance, cos_inc, gain, shine, sharpness, bgr)
+        assert np.abs(bgr - exact).max() < 1e-6  # OpenCV's exp and pow are 3e-4 off
+    with pytest.raises(ValueError, match="albedo: expected 15000 values"):
+        k.tone(albedo[:-1], irradiance, cos_inc, 1.0, 0.45, 60.0, bgr)
+    with pytest.raises(ValueError, match="bgr: expected 15000 values of format 'f'"):
+        k.tone(albedo, irradiance, cos_inc, 1.0, 0.45, 60.0, np.empty((P, 3)))
+
+
 def test_the_compiled_composer_refuses_a_pixel_outside_the_image():
     k = camera_module._camkernel
     bgr, image = np.ones((3, 3), np.float32), np.zeros((4, 3), np.float32)

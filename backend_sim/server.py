@@ -22,7 +22,7 @@ from backend_sim.config import SimConfig
 from backend_sim.controller import Controller
 from backend_sim.instruments import CameraInstrument, EmInstrument, Every, TipInstrument, publisher
 from console.wire import protocol as p
-from console.wire.priority import raise_priority
+from console.wire.priority import hold_to_one_cpu, raise_priority
 from console.wire.zenoh_config import TlsSettings, session_config
 
 log = logging.getLogger("backend_sim.server")
@@ -168,6 +168,11 @@ class SimServer:
                     worker.wait_ready(60.0)
             gc.collect()
             gc.freeze()  # the start-up heap out of the collector's reach: full collections stay short in the loop
+            # The loop and zenoh's threads on one CPU, the models' processes (started above) on all:
+            # a CPU taken away then holds up the loop with the heartbeats' receipt, never only the receipt.
+            cpu = hold_to_one_cpu()
+            if cpu is not None:
+                log.info("the loop and its zenoh threads held to CPU %d", cpu)
             token = session.liveliness().declare_token(k.slave_alive)
             log.info("simulated robot %r ready", self.cfg.robot_id)
             self._loop(joints_pub, status_pub, tip, camera, em)

@@ -1,6 +1,7 @@
 """Raising a process above normal priority, for the processes that keep time for the robot's safety:
 the console (its GUI thread's polls keep the heartbeat going), its heartbeat keeper, and the simulated
-slave (which stands in for an embedded controller). Where the OS refuses, they run at normal priority."""
+slave (which stands in for an embedded controller). Where the OS refuses, they run at normal priority.
+And holding the simulated slave's threads to one CPU."""
 
 from __future__ import annotations
 
@@ -36,6 +37,22 @@ def raise_priority(nice: int = -10, realtime: bool = False) -> tuple[bool, str]:
         return True, f"nice {nice}"
     except OSError:  # an unprivileged user (or a thread that just ended): at normal priority
         return False, f"nice {os.getpriority(os.PRIO_PROCESS, 0)} (raising it needs CAP_SYS_NICE)"
+
+
+def hold_to_one_cpu() -> int | None:
+    """Hold every thread of this process to one CPU, the last it may use (Linux; threads started
+    afterwards inherit it): the simulated slave's loop and zenoh's receiving threads then stop and
+    resume together when a hypervisor takes that CPU away, and the loop, seeing it was held up, knows
+    it could not listen (docs/protocol.md). Returns the CPU, or None where the OS has no affinity."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    cpu = max(os.sched_getaffinity(0))
+    for tid in _threads():
+        try:
+            os.sched_setaffinity(tid, {cpu})
+        except OSError:  # a thread that just ended
+            pass
+    return cpu
 
 
 def lower_priority(steps: int) -> None:

@@ -273,6 +273,26 @@ def test_a_keeper_held_up_is_covered_by_the_other(sim):
         m.close()
 
 
+def test_the_simulators_loop_and_zenoh_threads_share_one_cpu_and_its_models_keep_all(sim):
+    """A CPU taken away must hold up the slave's loop together with its receipt of heartbeats (the loop,
+    seeing it was held up, then knows it could not listen); the models' processes (the camera renders
+    on two threads) keep every CPU."""
+    m = ready_model(sim)  # the simulator is up and has spoken zenoh: all its threads exist
+    try:
+        pid, allowed = sim.proc.pid, os.sched_getaffinity(0)
+        threads = os.listdir(f"/proc/{pid}/task")
+        held = {tid: frozenset(os.sched_getaffinity(int(tid))) for tid in threads}
+        assert len(threads) > 5 and set(held.values()) == {frozenset({max(allowed)})}, held
+        children = [int(c) for t in threads for c in open(f"/proc/{pid}/task/{t}/children").read().split()]
+        assert len(children) >= 3, children  # tip model, camera, EM tracker
+        for child in children:
+            assert os.sched_getaffinity(child) == allowed, child
+        run_for(m, 0.5)
+        assert m.state == "READY", m.status.reason
+    finally:
+        m.close()
+
+
 def test_killed_simulator_shows_disconnected_and_reconnects(sim):
     observer = RawPeer(sim, "observer")  # opened first: while it opens nobody polls the console's model
     m = ready_model(sim)

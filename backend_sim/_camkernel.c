@@ -92,7 +92,7 @@ static void fill_stage(Stage *st, const double *rows, const int32_t *cones, int 
 
 /* Entry and exit depths of m rays (dx, dy, dz) with cone j of a stage (camera.py `_stage`), and d.u */
 INTO_WALK void cone_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
-                      const float *restrict dz, float *restrict t_in, float *restrict t_out, float *restrict dus) {
+                         const float *restrict dz, float *restrict t_in, float *restrict t_out, float *restrict dus) {
     const float ux = st->ux[j], uy = st->uy[j], uz = st->uz[j], ax = st->ax[j], ay = st->ay[j], az = st->az[j];
     const float q = st->q[j], C = st->C[j], kk = st->kk[j], h0 = st->h0[j], len = st->len[j];
     for (int i = 0; i < m; i++) {
@@ -108,7 +108,7 @@ INTO_WALK void cone_span(const Stage *st, int j, int m, const float *restrict dx
 }
 
 INTO_WALK void sphere_span(const Stage *st, int j, int m, const float *restrict dx, const float *restrict dy,
-                        const float *restrict dz, float *restrict t_in, float *restrict t_out) {
+                           const float *restrict dz, float *restrict t_in, float *restrict t_out) {
     const float cx = st->cx[j], cy = st->cy[j], cz = st->cz[j], cc = st->cc[j];
     for (int i = 0; i < m; i++) {
         float dc = dx[i] * cx + dy[i] * cy + dz[i] * cz, disc = dc * dc - cc, root = sqrtf(MAX(disc, 0.0f));
@@ -156,8 +156,8 @@ INTO_WALK float cos_turns(float f) {
    r is the branch's row (as float). Writes the albedo (m x 3), the light from the lens per unit of
    exposure, and cos(incidence). */
 INTO_WALK void shade_span(const Scene *sc, const float *restrict r, int cone, int m, const float *restrict dx,
-                       const float *restrict dy, const float *restrict dz, const float *restrict t,
-                       float *restrict albedo, float *restrict irradiance, float *restrict cos_inc) {
+                          const float *restrict dy, const float *restrict dz, const float *restrict t,
+                          float *restrict albedo, float *restrict irradiance, float *restrict cos_inc) {
     float tx[BLOCK], ty[BLOCK], keep[BLOCK], add[BLOCK];
     const float turns = sc->ring_k / 6.28318548f, ax = r[0], ay = r[1], az = r[2], ux = r[3], uy = r[4], uz = r[5];
     const float cx = cone ? ax : r[12], cy = cone ? ay : r[13], cz = cone ? az : r[14], radial_h = cone ? 1.0f : 0.0f;
@@ -189,8 +189,8 @@ INTO_WALK void shade_span(const Scene *sc, const float *restrict r, int cone, in
 
 /* Every ray of rays (3 x P) through the stages, then the wall it ends on shaded (see trace below) */
 INTO_WALK void walk(const Scene *scp, const Stage *stages, Queue *queues, const float *rows_f, Py_ssize_t S,
-               Py_ssize_t P, const float *rays, float *t_out, int8_t *kind, float *albedo, float *irr,
-               float *cosi) {
+                    Py_ssize_t P, const float *rays, float *t_out, int8_t *kind, float *albedo, float *irr,
+                    float *cosi) {
     const Scene sc = *scp;
     for (Py_ssize_t i0 = 0; i0 < P; i0 += BLOCK) {
         int n = (int)(P - i0 < BLOCK ? P - i0 : BLOCK), pending = 1;

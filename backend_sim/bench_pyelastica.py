@@ -249,6 +249,7 @@ def pyelastica_equilibrium() -> dict:
 RELEASE_BEND_DEG = 30.0  # the dynamic cross-check's pre-bend
 RELEASE_ELEMENTS = (10, 40)  # our planar rod: a coarse mesh, and the energy study's
 RELEASE_STEPS_PER_PERIOD = 500  # our step cap; at 200 the higher modes the release rings add ~0.5 % of L
+RELEASE_ELEMENTS_3D = (10, 40)  # our 3-D rod: a coarse mesh, and the energy study's (numpy, dense: ~2 min)
 
 
 def _released_tip(ea, si: _Si, bend: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -269,13 +270,14 @@ def _released_tip(ea, si: _Si, bend: float) -> tuple[np.ndarray, np.ndarray, flo
 def pyelastica_release() -> dict:
     """The dynamic cross-check: a pre-bent rod released (rest shape straight, no gravity, undamped), its tip
     over the first period in PyElastica (50 elements) and in our planar rod (backend_sim.rod_dynamics) at
-    RELEASE_ELEMENTS, steps capped at 1/RELEASE_STEPS_PER_PERIOD of our first period; the largest distance between the two tips
+    RELEASE_ELEMENTS and our 3-D rod (backend_sim.rod_dynamics_3d) at RELEASE_ELEMENTS_3D, steps capped at 1/RELEASE_STEPS_PER_PERIOD of our first period; the largest distance between the two tips
     at PyElastica's sample times, over L."""
     try:
         import elastica as ea
     except ImportError:
         return dict(SKIPPED)
     from backend_sim.rod_dynamics import PlanarRod, simulate
+    from backend_sim.rod_dynamics_3d import SpatialRod, bend_toward
 
     rod = SimConfig.load().rod
     si, bend = _Si(rod), math.radians(RELEASE_BEND_DEG)
@@ -293,6 +295,16 @@ def pyelastica_release() -> dict:
         gap = np.hypot(*(theirs - np.column_stack([np.interp(times, tr.t, tr.tip[:, k]) for k in (0, 1)])).T)
         out[f"ours_{n}_elements"] = {"max_tip_gap_over_L": float(f"{gap.max() / rod.length:.3g}"),
                                      "wall_s": round(wall, 3), "steps": tr.steps}
+    for n in RELEASE_ELEMENTS_3D:  # the 3-D rod, bent in the same plane: it must stay there and move alike
+        ours = SpatialRod(params, n, gravity=(0.0, 0.0, 0.0))
+        t0 = time.perf_counter()
+        tr = simulate(ours, ours.equilibrium(bend_toward(bend)), float(times[-1]), 0.0,
+                      dt_max=1.0 / (RELEASE_STEPS_PER_PERIOD * ours.first_mode_hz()))
+        wall = time.perf_counter() - t0
+        gap = np.hypot(*(theirs - np.column_stack([np.interp(times, tr.t, tr.tip[:, k]) for k in (1, 2)])).T)
+        out[f"ours_3d_{n}_elements"] = {"max_tip_gap_over_L": float(f"{gap.max() / rod.length:.3g}"),
+                                        "out_of_plane_over_L": float(f"{np.abs(tr.tip[:, 0]).max() / rod.length:.2g}"),
+                                        "wall_s": round(wall, 3), "steps": tr.steps}
     return out
 
 

@@ -15,8 +15,8 @@ Planar, and why. Motion stays in the plane that holds the bend and gravity (the 
 scope axis horizontal along +z, the drive bending it upward toward +y, gravity −y), so a planar
 rod is the exact restriction of the 3D Cosserat rod to this experiment, not an approximation.
 With angles as coordinates the mass matrix is constant, which is what makes an exactly
-energy-conserving implicit step simple; a 3D rotation-vector version would need a
-configuration-dependent inertia and a discrete gradient on SO(3) for the same guarantee.
+energy-conserving implicit step simple. backend_sim/rod_dynamics_3d.py is the 3-D rod (frames as
+constrained directors, for the same constant mass matrix), in numpy.
 
 Integrator: a discrete-gradient (energy-momentum) scheme in the strain form of Simo & Tarnow /
 Romero & Armero. Over a step q0 → q1:
@@ -55,6 +55,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from backend_sim.rod import RodParams
 
@@ -69,6 +70,13 @@ PROGRESS_EVERY_S = 5.0  # wall seconds between a long simulation's progress line
 STEPS_PER_PERIOD = 40  # the step cap, per first-mode period
 KG_TO_TONNE = 1e-3  # mm·tonne/s² = N
 STANDARD_GRAVITY = 9810.0  # mm/s²
+_BLAS = ThreadpoolController()
+
+
+def one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread: the numpy steps' dense solves (120–720 unknowns)
+    are too small to share, and OpenBLAS's threads made a 180-unknown solve 25× slower on a busy machine."""
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 @dataclass
@@ -89,8 +97,8 @@ class Trajectory:
     elastic: np.ndarray  # (K,) N·mm
     kinetic: np.ndarray
     gravitational: np.ndarray  # datum: the clamp height (y = 0)
-    tip: np.ndarray  # (K, 2) tip (y, z), mm
-    tip_angle: np.ndarray  # (K,) rad, the tip tangent (tip_angle())
+    tip: np.ndarray  # (K, 2) tip (y, z), mm; (K, 3) (x, y, z) in 3-D
+    tip_angle: np.ndarray  # (K,) rad, the tip tangent's from the clamp axis (planar: signed, tip_angle())
     newton_iterations: np.ndarray  # (steps,)
     dt_max: float  # s, the step cap
     retardation: float  # τ_r, s
@@ -319,7 +327,8 @@ class PlanarRod:
         for _ in range(max_iter):
             st.p, st.theta = self._unpack(x)
             F, K = self.gradient(st, kappa0, jacobian=True, tip_force=tip_force)
-            dx = np.linalg.solve(K, F)
+            with one_blas_thread():
+                dx = np.linalg.solve(K, F)
             x = x - dx
             if np.max(np.abs(dx) / scale) < tol:
                 st.p, st.theta = self._unpack(x)
@@ -333,9 +342,21 @@ class PlanarRod:
         lam, vec = np.linalg.eigh(0.5 * (K + K.T) * w[:, None] * w[None, :])
         return np.sqrt(np.maximum(lam, 0.0)) / (2 * math.pi), vec * w[:, None]
 
+    def first_mode_hz(self) -> float:
+        return float(self.modes()[0][0])
+
     def retardation_for(self, damping_ratio: float) -> float:
         """Kelvin–Voigt retardation time τ_r giving the first bending mode this damping ratio (ζ = τ_r ω / 2)."""
-        return 2 * damping_ratio / (2 * math.pi * self.modes()[0][0])
+        return 2 * damping_ratio / (2 * math.pi * self.first_mode_hz())
+
+    @staticmethod
+    def rotation_between(a: State, b: State) -> float:
+        """The largest element rotation from a to b (rad): what `simulate` keeps small."""
+        return float(np.max(np.abs(b.theta - a.theta)))
+
+    @staticmethod
+    def tip_angle(st: State) -> float:
+        return tip_angle(st)
 
     def _predict(self, st: State, dt: float) -> np.ndarray:
         """Guess q1: angles advanced by ω dt, nodes re-chained from them with the strains kept.
@@ -412,12 +433,13 @@ def tip_angle(st: State) -> float:
     return float(1.5 * st.theta[-1] - 0.5 * st.theta[-2])
 
 
-def simulate(rod: PlanarRod, start: State, duration: float, retardation: float = 0.0, dt_max: float | None = None,
+def simulate(rod, start, duration: float, retardation: float = 0.0, dt_max: float | None = None,
              max_rotation: float = 0.2, progress: str = "", progress_every: float | None = None,
-             bend=0.0, tip_force=(0.0, 0.0)) -> Trajectory:
-    """Motion from `start` for `duration` s with adaptive steps, under the drive's `bend` (rad; 0: released)
-    and a force (y, z) in N at the tip, each a constant or a function of the time t (s), taken at each
-    step's middle: the drive and the load act during the motion.
+             bend=0.0, tip_force=None) -> Trajectory:
+    """Motion of a PlanarRod (or a rod_dynamics_3d.SpatialRod) from `start` for `duration` s with adaptive
+    steps, under the drive's `bend` (planar: rad, 0 released; 3-D: the body-frame rotation vector it asks
+    of the whole rod) and a force at the tip (N: (y, z), or (x, y, z) in 3-D), each a constant or a
+    function of the time t (s), taken at each step's middle: the drive and the load act during the motion.
 
     The step is the largest that keeps every element's rotation per step near `max_rotation`
     (rad; above twice that a step is redone at half the size, as is one whose Newton fails), capped
@@ -428,46 +450,49 @@ def simulate(rod: PlanarRod, start: State, duration: float, retardation: float =
     (default PROGRESS_EVERY_S).
     """
     if dt_max is None:
-        dt_max = 1.0 / (STEPS_PER_PERIOD * rod.modes()[0][0])
+        dt_max = 1.0 / (STEPS_PER_PERIOD * rod.first_mode_hz())
     rows = []
     its = []
     st, t, dt = start, 0.0, dt_max / 16
 
     def record():
         e = rod.energy(st)
-        rows.append((t, e["elastic"], e["kinetic"], e["gravitational"], st.tip[0], st.tip[1], tip_angle(st)))
+        rows.append((t, e["elastic"], e["kinetic"], e["gravitational"], rod.tip_angle(st), *st.tip))
 
     bend_at = bend if callable(bend) else lambda _t: bend
     force_at = tip_force if callable(tip_force) else lambda _t: tip_force
+    loaded = tip_force is not None
     every = PROGRESS_EVERY_S if progress_every is None else progress_every
     wall = time.perf_counter()
     next_report = wall + every
     record()
-    while t < duration * (1 - 1e-12):
-        if progress and time.perf_counter() >= next_report:
-            next_report += every
-            log.info("%s: %.3g of %g s simulated (%.0f %%) in %.0f s", progress, t, duration, 100 * t / duration,
-                     time.perf_counter() - wall)
-        h = min(dt, duration - t)
-        try:
-            new, it = rod.step(st, h, retardation, bend=bend_at(t + h / 2), tip_force=force_at(t + h / 2))
-        except NotConverged:
-            dt = h / 2
-            if dt < dt_max * 1e-6:
-                raise
-            continue
-        rotation = float(np.max(np.abs(new.theta - st.theta)))
-        if rotation > 2 * max_rotation:
-            dt = h / 2
-            continue
-        st, t = new, t + h
-        its.append(it)
-        record()
-        dt = min(dt_max, h * min(1.5, max(0.5, max_rotation / max(rotation, 1e-12))))
+    with one_blas_thread():
+        while t < duration * (1 - 1e-12):
+            if progress and time.perf_counter() >= next_report:
+                next_report += every
+                log.info("%s: %.3g of %g s simulated (%.0f %%) in %.0f s", progress, t, duration, 100 * t / duration,
+                         time.perf_counter() - wall)
+            h = min(dt, duration - t)
+            try:
+                load = {"tip_force": force_at(t + h / 2)} if loaded else {}  # none: each rod's own zero
+                new, it = rod.step(st, h, retardation, bend=bend_at(t + h / 2), **load)
+            except NotConverged:
+                dt = h / 2
+                if dt < dt_max * 1e-6:
+                    raise
+                continue
+            rotation = rod.rotation_between(st, new)
+            if rotation > 2 * max_rotation:
+                dt = h / 2
+                continue
+            st, t = new, t + h
+            its.append(it)
+            record()
+            dt = min(dt_max, h * min(1.5, max(0.5, max_rotation / max(rotation, 1e-12))))
     wall = time.perf_counter() - wall
     a = np.array(rows)
-    return Trajectory(t=a[:, 0], elastic=a[:, 1], kinetic=a[:, 2], gravitational=a[:, 3], tip=a[:, 4:6],
-                      tip_angle=a[:, 6], newton_iterations=np.array(its), dt_max=dt_max,
+    return Trajectory(t=a[:, 0], elastic=a[:, 1], kinetic=a[:, 2], gravitational=a[:, 3], tip=a[:, 5:],
+                      tip_angle=a[:, 4], newton_iterations=np.array(its), dt_max=dt_max,
                       retardation=retardation, wall_time=wall, final=st)
 
 

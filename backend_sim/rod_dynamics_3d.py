@@ -104,26 +104,25 @@ class SpatialRod:
                  for e in range(N)]  # (p_{e+1} − p_e)/h
         director = [[vec(self._director(e, k)) for k in range(3)] for e in range(N)]
         clamp = [vec([], np.eye(3)[k]) for k in range(3)]
-        terms, offsets, stiffness, kinds = [], [], [], []  # terms: (strain, u, w, coef)
+        terms, offsets, stiffness = [], [], []  # terms: (strain, u, w, coef); a constraint's stiffness is 0
 
-        def strain(parts, offset, stiff, kind):
+        def strain(parts, offset, stiff=0.0):
             s = len(offsets)
             terms.extend((s, u, w, c) for u, w, c in parts)
             offsets.append(offset)
             stiffness.append(stiff)
-            kinds.append(kind)
 
         S, B = self.params.shear_stiffness, self.params.bending_stiffness
         for e in range(N):  # σ_k = d_k · r − δ_k3, energy h_s ½ S_k σ_k²
             for k in range(3):
-                strain([(director[e][k], chord[e], 1.0)], -1.0 if k == 2 else 0.0, h * S[k], "elastic")
+                strain([(director[e][k], chord[e], 1.0)], -1.0 if k == 2 else 0.0, h * S[k])
         for j in range(N):  # κ = vee(skew(D_-ᵀ D_+))/D_j, energy D_j ½ B_c κ_c²
             minus, plus, dj = clamp if j == 0 else director[j - 1], director[j], self.joint_length[j]
             for c, (a, b) in enumerate(((2, 1), (0, 2), (1, 0))):  # κ_c = (R_ab − R_ba)/(2 D_j), R_ab = d-_a·d+_b
-                strain([(minus[a], plus[b], 0.5 / dj), (minus[b], plus[a], -0.5 / dj)], 0.0, dj * B[c], "bending")
+                strain([(minus[a], plus[b], 0.5 / dj), (minus[b], plus[a], -0.5 / dj)], 0.0, dj * B[c])
         for e in range(N):  # d_a · d_b − δ_ab = 0
             for a, b in _PAIRS:
-                strain([(director[e][a], director[e][b], 1.0)], -1.0 if a == b else 0.0, 0.0, "constraint")
+                strain([(director[e][a], director[e][b], 1.0)], -1.0 if a == b else 0.0)
         self._n_elastic = 6 * N  # the first strains are elastic (3N stretch/shear, then 3N bending), then 6N constraints
         nv = len(vectors)
         # vectors as a dense map: value(q) = E @ q + const, E (nv, 3, n_q)

@@ -64,15 +64,21 @@ def test_bend_chooses_the_main_bronchus_and_a_narrow_airway_stops_the_scope(sim)
 
         move(bend=0.0)  # straight: the insertion tube follows the lumen on its own
         peer.wait(lambda: abs(peer.latest_joints().axes[2].measured) < 0.5, 10, "straightened")
+        free = len(tips)
         move(axial=600.0)  # on toward the periphery, until an airway is too narrow for the scope
         wait_for(None, lambda: tips[-1].advance_limit > 0, 15, "the scope stopped by an airway")
         assert "narrower than the 5.2 mm scope" in tips[-1].reason
         peer.wait(lambda: abs(peer.latest_joints().axes[0].velocity) < 1e-9, 5, "axial at rest")
         axial = peer.latest_joints().axes[0].measured
-        # the drive brakes once the stop is reported: its braking distance (2 mm at the default 20 mm/s;
-        # 19 mm at this test's 150 mm/s) plus one 20 ms tip sample of travel
-        braking = 150.0**2 / (2 * 600.0) + 150.0 * 0.04
-        assert axial <= tips[-1].advance_limit + braking, "stopped at the airway, not at the stroke's end"
+        # The drive brakes once the stop is reported: its braking distance (2 mm at the default 20 mm/s;
+        # 19 mm at this test's 150 mm/s) plus its travel from the model's last free sample to the one that
+        # reports the stop (20 ms apart; more on a busy machine, where the worker answers later) and a
+        # sample's computing (20 ms at most).
+        stop = next(i for i in range(free, len(tips)) if tips[i].advance_limit > 0)
+        between = tips[stop].stamp - tips[stop - 1].stamp
+        braking = 150.0**2 / (2 * 600.0) + 150.0 * (between + 0.02)
+        assert axial <= tips[-1].advance_limit + braking, ("stopped at the airway, not at the stroke's end",
+                                                           axial, tips[-1].advance_limit, between)
         assert axial < 590.0
         status = peer.latest_status()
         assert status.last_refusal and "advance blocked" in status.last_refusal.reason

@@ -396,36 +396,43 @@ class PlanarRod:
         target = x0 + dt * v0
         q0 = self._constants(x0, bend / self.params.length, retardation / dt, self._loads(tip_force))
         diagonal = np.arange(x0.size) * (x0.size + 1)
-        scale = self._scale
 
-        def residual(x):
-            return mass_term * (x - target) + self._force(q0, x, False)
-
-        x = self._predict(st, dt)
-        for it in range(1, max_iter + 1):
+        def equations(x, jacobian):
+            if not jacobian:
+                return mass_term * (x - target) + self._force(q0, x, False)
             F, J = self._force(q0, x, True)
             J.flat[diagonal] += mass_term
-            dx = np.linalg.solve(J, mass_term * (x - target) + F)
-            size = (np.abs(dx) / scale).max()
-            if size < tol:
-                x -= dx
-                break
-            if size < 1e-2:  # the quadratic regime: take the full step
-                x -= dx
-                continue
-            lam = 1.0
-            while lam > 1e-3:
-                trial = x - lam * dx
-                if (np.abs(np.linalg.solve(J, residual(trial))) / scale).max() <= (1 - lam / 4) * size:
-                    break
-                lam /= 2
-            x = trial
-        else:
-            raise NotConverged(f"time step did not converge (last update {size:.1e})")
+            return mass_term * (x - target) + F, J
+
+        x, it = damped_newton(self._predict(st, dt), equations, self._scale, tol, max_iter)
         v1 = 2.0 / dt * (x - x0) - v0
         p1, th1 = self._unpack(x)
         v_nodes, omega = self._unpack(v1)
         return State(p1, th1, v_nodes, omega), it
+
+
+def damped_newton(x: np.ndarray, equations, scale: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, int]:
+    """Newton from x on equations(x, jacobian) (the residual, and with `jacobian` also its Jacobian), damped by
+    Deuflhard's natural monotonicity test: a trial update is kept only if the next correction, with the same
+    Jacobian, is smaller. Converged when the update, over `scale`, is below tol. Returns the solution and the
+    iterations taken; raises NotConverged."""
+    for it in range(1, max_iter + 1):
+        R, J = equations(x, True)
+        dx = np.linalg.solve(J, R)
+        size = float((np.abs(dx) / scale).max())
+        if size < tol:
+            return x - dx, it
+        if size < 1e-2:  # the quadratic regime: take the full step
+            x = x - dx
+            continue
+        lam = 1.0
+        while lam > 1e-3:
+            trial = x - lam * dx
+            if (np.abs(np.linalg.solve(J, equations(trial, False))) / scale).max() <= (1 - lam / 4) * size:
+                break
+            lam /= 2
+        x = trial
+    raise NotConverged(f"Newton did not converge in {max_iter} iterations (last update {size:.1e})")
 
 
 def tip_angle(st: State) -> float:

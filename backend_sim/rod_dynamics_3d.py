@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.rod import RodParams
-from backend_sim.rod_dynamics import KG_TO_TONNE, STANDARD_GRAVITY, NotConverged, PlanarRod, one_blas_thread
+from backend_sim.rod_dynamics import KG_TO_TONNE, STANDARD_GRAVITY, PlanarRod, damped_newton, one_blas_thread
 
 # The six independent entries of an element's DᵀD − I: (a, b) for d_a·d_b.
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -231,7 +231,7 @@ class SpatialRod:
         return float(np.abs(st.D.transpose(0, 2, 1) @ st.D - np.eye(3)).max())
 
     # --- the step ------------------------------------------------------------------------
-    def _residual(self, q0, q1, lam, eps0, G0, mass_term, target, ref, k_rate, loads, jacobian: bool):
+    def _residual(self, q1, lam, eps0, G0, mass_term, target, ref, k_rate, loads, jacobian: bool):
         """The step's equations (forces, constraints) and, with `jacobian`, their Jacobian in (q1, λ)."""
         ne = self._n_elastic
         eps1, G1 = self.strains(q1), self._gradients(q1)
@@ -252,27 +252,6 @@ class SpatialRod:
         n = 3 * self.elements
         return np.concatenate([np.full(n, self.params.length), np.ones(self.n_q - n + 6 * self.elements)])
 
-    def _newton(self, x, equations, tol: float, max_iter: int):
-        """Newton from x with the natural monotonicity test (rod_dynamics.PlanarRod.step)."""
-        scale = self._scale()
-        for it in range(1, max_iter + 1):
-            R, J = equations(x, True)
-            dx = np.linalg.solve(J, R)
-            size = float((np.abs(dx) / scale).max())
-            if size < tol:
-                return x - dx, it
-            if size < 1e-2:
-                x = x - dx
-                continue
-            lam = 1.0
-            while lam > 1e-3:
-                trial = x - lam * dx
-                if (np.abs(np.linalg.solve(J, equations(trial, False))) / scale).max() <= (1 - lam / 4) * size:
-                    break
-                lam /= 2
-            x = trial
-        raise NotConverged(f"Newton did not converge (last update {size:.1e})")
-
     def step(self, st: State3D, dt: float, retardation: float = 0.0, tol: float = 1e-5, max_iter: int = 40,
              bend=0.0, tip_force=(0.0, 0.0, 0.0)) -> tuple[State3D, int]:
         """One step of length dt under the drive's `bend` (`_reference`) and a tip force (N, global), both held
@@ -288,10 +267,10 @@ class SpatialRod:
         nq = self.n_q
 
         def equations(x, jacobian):
-            return self._residual(q0, x[:nq], x[nq:], eps0, G0, mass_term, target, ref, k_rate, loads, jacobian)
+            return self._residual(x[:nq], x[nq:], eps0, G0, mass_term, target, ref, k_rate, loads, jacobian)
 
-        x, it = self._newton(np.concatenate([self._predict(q0 + dt * v0), np.zeros(6 * self.elements)]),
-                             equations, tol, max_iter)
+        x, it = damped_newton(np.concatenate([self._predict(q0 + dt * v0), np.zeros(6 * self.elements)]),
+                              equations, self._scale(), tol, max_iter)
         q1 = x[:nq]
         v1 = 2.0 / dt * (q1 - q0) - v0
         v1[3 * self.elements:] = np.where(self._mass[3 * self.elements:] > 0, v1[3 * self.elements:],
@@ -322,8 +301,8 @@ class SpatialRod:
             return R, np.block([[K, G[ne:].T], [G[ne:], np.zeros((6 * self.elements,) * 2)]])
 
         with one_blas_thread():
-            x, _ = self._newton(np.concatenate([self.pack(self.straight()), np.zeros(6 * self.elements)]), equations,
-                                tol, max_iter)
+            x, _ = damped_newton(np.concatenate([self.pack(self.straight()), np.zeros(6 * self.elements)]), equations,
+                                 self._scale(), tol, max_iter)
         p, D = self.unpack(x[:nq])
         return State3D(p, D, np.zeros_like(p), np.zeros_like(D))
 

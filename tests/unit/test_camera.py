@@ -244,10 +244,8 @@ def test_the_avx2_build_runs_here_and_draws_the_sse2_builds_frames(airway):
     # This processor has AVX2 and FMA, so the install must have built the wide walk and picked it.
     flags = set(open("/proc/cpuinfo").read().split())
     assert camera_module.WIDE == ({"avx2", "fma"} <= flags)
-    if not camera_module.WIDE:
-        pytest.skip("no AVX2 here: only the SSE2 build runs")
     wide, plain = Camera(airway, internal=400), Camera(airway, internal=400, wide=False)
-    assert wide.wide and not plain.wide
+    assert wide.wide == camera_module.WIDE and not plain.wide  # without AVX2 both are the SSE2 build
     for name, view in sample_views(airway).items():
         a, b = wide.render(**view).astype(int), plain.render(**view).astype(int)
         diff = np.abs(a - b).max(axis=2)
@@ -256,13 +254,15 @@ def test_the_avx2_build_runs_here_and_draws_the_sse2_builds_frames(airway):
 
 
 def test_the_compiled_tone_curve_is_the_formula_and_refuses_bad_arrays():
-    if not camera_module.WIDE:
-        pytest.skip("the compiled tone curve is built for AVX2 only")
     k, rng = camera_module._camkernel, np.random.default_rng(3)
     P = 5000
     albedo = rng.uniform(0, 1, (P, 3)).astype(np.float32)
     irradiance = (10.0 ** rng.uniform(-7, 0, P)).astype(np.float32)
     cos_inc = rng.uniform(0, 1, P).astype(np.float32)
+    if not camera_module.WIDE:  # built for AVX2 only: elsewhere it says so, and the camera uses OpenCV's
+        with pytest.raises(RuntimeError, match="no AVX2"):
+            k.tone(albedo, irradiance, cos_inc, 1.0, 0.45, 60.0, np.empty_like(albedo))
+        return
     albedo[:10], irradiance[10:20], cos_inc[20:30], cos_inc[30:40] = 0, 0, 0, 1  # the edges: no light, grazing, facing
     for gain, shine, sharpness in ((300.0, 0.45, 60.0), (3.0, 0.8, 8.0)):
         e = gain * irradiance.astype(float)

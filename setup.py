@@ -11,7 +11,7 @@ from setuptools import Extension, setup
 # computed on both sides of a select (-fno-trapping-math) and sqrtf needs no errno; no -ffast-math:
 # the tracer relies on infinities.
 FLAGS = {"_rodkernel": ["/O2"] if os.name == "nt" else ["-O2"],
-         "_dynkernel": ["/O2"] if os.name == "nt" else ["-O2"],
+         "_dynkernel": ["/O2"] if os.name == "nt" else ["-O3"],
          "_camkernel": ["/O2"] if os.name == "nt" else ["-O3", "-fno-math-errno", "-fno-trapping-math"]}
 setup(ext_modules=[Extension(f"backend_sim.{name}", [f"backend_sim/{name}.c"], optional=True, extra_compile_args=flags,
                              depends=["backend_sim/_buffers.h"])

@@ -68,6 +68,7 @@ log = logging.getLogger(__name__)
 KERNELS = ("c", "numpy") if _dynkernel is not None else ("numpy",)  # the time steps built here
 PROGRESS_EVERY_S = 5.0  # wall seconds between a long simulation's progress lines
 STEPS_PER_PERIOD = 40  # the step cap, per first-mode period
+SIMPLIFIED_TOL = 0.1  # a correction with an old Jacobian must be this much below the Newton tolerance (`damped_newton`)
 KG_TO_TONNE = 1e-3  # mm·tonne/s² = N
 STANDARD_GRAVITY = 9810.0  # mm/s²
 _BLAS = ThreadpoolController()
@@ -411,11 +412,14 @@ class PlanarRod:
         return State(p1, th1, v_nodes, omega), it
 
 
-def damped_newton(x: np.ndarray, equations, scale: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, int]:
+def damped_newton(x: np.ndarray, equations, scale: np.ndarray, tol: float, max_iter: int,
+                  reuse: bool = False) -> tuple[np.ndarray, int]:
     """Newton from x on equations(x, jacobian) (the residual, and with `jacobian` also its Jacobian), damped by
     Deuflhard's natural monotonicity test: a trial update is kept only if the next correction, with the same
-    Jacobian, is smaller. Converged when the update, over `scale`, is below tol. Returns the solution and the
-    iterations taken; raises NotConverged."""
+    Jacobian, is smaller. Converged when the update, over `scale`, is below tol. With `reuse`, a full step in the
+    quadratic regime is followed by one correction with the same Jacobian (a simplified Newton step): converged
+    when it is below SIMPLIFIED_TOL · tol (it converges linearly, not quadratically), kept if it is smaller than
+    the full step's: most steps of the 3-D rod then need one Jacobian, not two. Returns the solution and the Jacobians evaluated; raises NotConverged."""
     for it in range(1, max_iter + 1):
         R, J = equations(x, True)
         dx = np.linalg.solve(J, R)
@@ -424,6 +428,13 @@ def damped_newton(x: np.ndarray, equations, scale: np.ndarray, tol: float, max_i
             return x - dx, it
         if size < 1e-2:  # the quadratic regime: take the full step
             x = x - dx
+            if reuse:
+                dx = np.linalg.solve(J, equations(x, False))
+                simplified = float((np.abs(dx) / scale).max())
+                if simplified < SIMPLIFIED_TOL * tol:
+                    return x - dx, it
+                if simplified < size:  # it contracts: keep it
+                    x = x - dx
             continue
         lam = 1.0
         while lam > 1e-3:

@@ -37,7 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from backend_sim.rod import RodParams
-from backend_sim.rod_dynamics import KG_TO_TONNE, STANDARD_GRAVITY, PlanarRod, damped_newton, one_blas_thread
+from backend_sim.rod_dynamics import (KERNELS, KG_TO_TONNE, SIMPLIFIED_TOL, STANDARD_GRAVITY, NotConverged, PlanarRod,
+                                      _dynkernel, damped_newton, one_blas_thread)
 
 # The six independent entries of an element's DᵀD − I: (a, b) for d_a·d_b.
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -49,6 +50,7 @@ class State3D:
     D: np.ndarray  # (N, 3, 3) element frames, directors as columns
     v: np.ndarray  # (N+1, 3) node velocities, mm/s
     Ddot: np.ndarray  # (N, 3, 3) director velocities, 1/s
+    lam: np.ndarray | None = None  # (6N,) the frames' constraint forces of the last step: the next step's first guess
 
     @property
     def tip(self) -> np.ndarray:
@@ -61,12 +63,28 @@ def bend_toward(beta: float, roll: float = 0.0) -> np.ndarray:
     return beta * np.array([-math.cos(roll), math.sin(roll), 0.0])
 
 
+def rotations(w: np.ndarray) -> np.ndarray:
+    """exp([w]×) for each rotation vector w (..., 3): Rodrigues' formula."""
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K -= np.swapaxes(K, -1, -2)
+    small = theta < 1e-4  # the series: sin θ/θ = 1 − θ²/6, (1 − cos θ)/θ² = 1/2 − θ²/24
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta**2 / 6, np.sin(t) / t)
+    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(t)) / t**2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
 class SpatialRod:
     """The discretized 3-D rod: energies, statics and the time step. Coordinates: x lateral, y up,
     z along the clamp's axis (the planar rod's (y, z) plane is x = 0); the clamp frame is I."""
 
     def __init__(self, params: RodParams = RodParams(), elements: int = 10,
-                 gravity=(0.0, -STANDARD_GRAVITY, 0.0)):
+                 gravity=(0.0, -STANDARD_GRAVITY, 0.0), kernel: str = KERNELS[0]):
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel {kernel!r}: this install has {', '.join(KERNELS)}")
+        self.kernel = kernel
         self.params = params
         N = self.elements = elements
         self.ds = params.length / N
@@ -81,6 +99,10 @@ class SpatialRod:
         self._mass = np.concatenate([np.repeat(self.node_mass, 3),
                                      np.tile(np.repeat([self.director_inertia] * 2 + [0.0], 3), N)])
         self._build_strains()
+        self._constants = (N, self.ds, *params.shear_stiffness, *params.bending_stiffness)  # the compiled step's
+        self._weights = np.zeros(self.n_q)
+        self._weights[:3 * N] = (self.node_mass[:, None] * self.gravity).ravel()
+        self._newton_scale = (params.length, self.multiplier_scale)
 
     # --- the strains as sums of dot products of vectors linear in the unknowns ---------------
     # A "vector" is Σ weight · (unknown 3-block) + constant; blocks: node i (1..N) is block i − 1,
@@ -131,7 +153,13 @@ class SpatialRod:
             for b, w in blocks:
                 E[v, :, 3 * b:3 * b + 3] += w * np.eye(3)
         self._E = E.reshape(nv * 3, self.n_q)
-        self._const = np.array(constants).ravel()
+        self._const = np.array(constants)
+        # the same map as a gather: each vector from at most two blocks (block 4N: a zero row)
+        self._v_block = np.full((nv, 2), 4 * N)
+        self._v_weight = np.zeros((nv, 2))
+        for v, blocks in enumerate(vectors):
+            for slot, (b, w) in enumerate(blocks):
+                self._v_block[v, slot], self._v_weight[v, slot] = b, w
         self._t_strain = np.array([s for s, *_ in terms])
         self._t_u, self._t_w = np.array([u for _, u, _, _ in terms]), np.array([w for _, _, w, _ in terms])
         self._t_coef = np.array([c for *_, c in terms])
@@ -147,7 +175,8 @@ class SpatialRod:
         self._h_index = h_u * self._n_blocks + h_w
 
     def _vectors(self, q: np.ndarray) -> np.ndarray:
-        return (self._E @ q + self._const).reshape(-1, 3)
+        blocks = np.concatenate([q.reshape(-1, 3), np.zeros((1, 3))])
+        return np.einsum("vsk,vs->vk", blocks[self._v_block], self._v_weight) + self._const
 
     def strains(self, q: np.ndarray) -> np.ndarray:
         V = self._vectors(q)
@@ -190,16 +219,20 @@ class SpatialRod:
         p[:, 2] = np.arange(N + 1) * self.ds
         return State3D(p, np.tile(np.eye(3), (N, 1, 1)), np.zeros((N + 1, 3)), np.zeros((N, 3, 3)))
 
-    def _reference(self, bend) -> np.ndarray:
-        """The strains' rest values: κ0 = bend/L at every joint (bend: the body-frame rotation vector the
-        drive asks of the whole rod, rad; 0 for none), zero elsewhere."""
+    def _kappa0(self, bend) -> np.ndarray:
+        """The drive's reference curvature κ0 = bend/L at every joint (bend: the body-frame rotation vector the
+        drive asks of the whole rod, rad; 0 for none)."""
         b = np.asarray(bend, float)
         if b.shape == () and b == 0.0:
-            b = np.zeros(3)
+            return np.zeros(3)
         if b.shape != (3,) or not np.isfinite(b).all():
             raise ValueError(f"bend: a rotation vector of 3 finite values (rad), not {bend!r}")
+        return b / self.params.length
+
+    def _reference(self, bend) -> np.ndarray:
+        """The strains' rest values: κ0 (`_kappa0`) at the joints, zero elsewhere."""
         ref = np.zeros(self._n_strains)
-        ref[3 * self.elements:self._n_elastic] = np.tile(b / self.params.length, self.elements)
+        ref[3 * self.elements:self._n_elastic] = np.tile(self._kappa0(bend), self.elements)
         return ref
 
     def _loads(self, tip_force) -> np.ndarray:
@@ -207,20 +240,29 @@ class SpatialRod:
         force = np.asarray(tip_force, float)
         if force.shape != (3,) or not np.isfinite(force).all():
             raise ValueError(f"tip_force: 3 finite values (N), not {tip_force!r}")
-        f = np.zeros(self.n_q)
-        f[:3 * self.elements] = (self.node_mass[:, None] * self.gravity).ravel()
+        f = self._weights.copy()
         f[3 * self.elements - 3:3 * self.elements] += force
         return f
 
+    def elastic_strains(self, st: State3D) -> np.ndarray:
+        """Stretch and shear of each element (3N), then bending and twist at each joint (3N)."""
+        if self.kernel == "c":
+            eps = np.empty(self._n_elastic)
+            _dynkernel.strains_spatial(self.pack(st), self._constants, self.joint_length, eps)
+            return eps
+        return self.strains(self.pack(st))[:self._n_elastic]
+
     def elastic_energy(self, st: State3D, bend=0.0) -> float:
-        e = (self.strains(self.pack(st)) - self._reference(bend))[:self._n_elastic]
-        return float(0.5 * (self._stiffness[:self._n_elastic] * e * e).sum())
+        e = self.elastic_strains(st)
+        e.reshape(2, self.elements, 3)[1] -= self._kappa0(bend)
+        return float(0.5 * np.dot(self._stiffness[:self._n_elastic], e * e))
 
     def gravitational_energy(self, st: State3D) -> float:
-        return float(-(self.node_mass[:, None] * st.p[1:] * self.gravity).sum())
+        return float(-np.dot(self._weights[:3 * self.elements], st.p[1:].ravel()))
 
     def kinetic_energy(self, st: State3D) -> float:
-        return float(0.5 * (self._mass * self._flat(st.v, st.Ddot) ** 2).sum())
+        v = self._flat(st.v, st.Ddot)
+        return float(0.5 * np.dot(self._mass, v * v))
 
     def energy(self, st: State3D) -> dict:
         return {"elastic": self.elastic_energy(st), "kinetic": self.kinetic_energy(st),
@@ -249,16 +291,31 @@ class SpatialRod:
         return R, J
 
     def _scale(self) -> np.ndarray:
+        """The Newton update's units: positions over L, directors as they are, multipliers over the multiplier
+        scale (a multiplier that far off moves a director about as far as its axial stiffness does)."""
         n = 3 * self.elements
-        return np.concatenate([np.full(n, self.params.length), np.ones(self.n_q - n + 6 * self.elements)])
+        return np.concatenate([np.full(n, self.params.length), np.ones(self.n_q - n),
+                               np.full(6 * self.elements, self.multiplier_scale)])
+
+    @property
+    def multiplier_scale(self) -> float:
+        """EA h_s, N·mm: the constraint forces' scale."""
+        return float(self.params.shear_stiffness[2] * self.ds)
 
     def step(self, st: State3D, dt: float, retardation: float = 0.0, tol: float = 1e-5, max_iter: int = 40,
              bend=0.0, tip_force=(0.0, 0.0, 0.0)) -> tuple[State3D, int]:
         """One step of length dt under the drive's `bend` (`_reference`) and a tip force (N, global), both held
-        over the step. Converged when the update is below tol (positions relative to L, directors and
-        multipliers absolute). Raises NotConverged."""
+        over the step. Converged when the update is below tol (in the units of `_scale`). Raises NotConverged."""
         q0 = self.pack(st)
         v0 = self._flat(st.v, st.Ddot)
+        if self.kernel == "c":  # the same step in backend_sim/_dynkernel.c
+            q1, v1, lam = np.empty(self.n_q), np.empty(self.n_q), self._multipliers(st)
+            it = _dynkernel.step_spatial(q0, v0, lam, dt, retardation, self._constants, self.joint_length, self._mass,
+                                         self._loads(tip_force), self._kappa0(bend),
+                                         self._newton_scale, (tol, SIMPLIFIED_TOL), max_iter, q1, v1)
+            if it < 0:
+                raise NotConverged(f"time step did not converge in {max_iter} iterations")
+            return State3D(*self.unpack(q1), *self.unpack(v1), lam), it
         eps0, G0 = self.strains(q0), self._gradients(q0)
         mass_term = 2.0 / dt**2 * self._mass
         target = q0 + dt * v0
@@ -269,19 +326,28 @@ class SpatialRod:
         def equations(x, jacobian):
             return self._residual(x[:nq], x[nq:], eps0, G0, mass_term, target, ref, k_rate, loads, jacobian)
 
-        x, it = damped_newton(np.concatenate([self._predict(q0 + dt * v0), np.zeros(6 * self.elements)]),
-                              equations, self._scale(), tol, max_iter)
+        x, it = damped_newton(np.concatenate([self._predict(st, dt), self._multipliers(st)]),
+                              equations, self._scale(), tol, max_iter, reuse=True)
         q1 = x[:nq]
         v1 = 2.0 / dt * (q1 - q0) - v0
         v1[3 * self.elements:] = np.where(self._mass[3 * self.elements:] > 0, v1[3 * self.elements:],
                                           (q1 - q0)[3 * self.elements:] / dt)  # d3 has no inertia: its rate only
         p1, D1 = self.unpack(q1)
         pv, Dv = self.unpack(v1)
-        return State3D(p1, D1, pv, Dv), it
+        return State3D(p1, D1, pv, Dv, x[nq:]), it
 
-    def _predict(self, q: np.ndarray) -> np.ndarray:
-        """The guess with its frames made orthonormal again (the nearest rotation)."""
-        p, D = self.unpack(q)
+    def _multipliers(self, st: State3D) -> np.ndarray:
+        return np.zeros(6 * self.elements) if st.lam is None else np.array(st.lam, float)
+
+    def _predict(self, st: State3D, dt: float) -> np.ndarray:
+        """Guess q1: each frame turned by its angular velocity over dt, the nodes re-chained from the frames with
+        the strains kept (as the planar rod's guess), the frames made rotations again (the nearest)."""
+        W = st.D.transpose(0, 2, 1) @ st.Ddot  # ≈ skew(ω), ω in the element frame
+        w = 0.5 * dt * np.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], axis=1)
+        D = st.D @ rotations(w)
+        chords = D @ np.einsum("eji,ej->ei", st.D, np.diff(st.p, axis=0))[:, :, None]  # D1 D0ᵀ (p_{e+1} − p_e)
+        p = np.zeros_like(st.p)
+        p[1:] = np.cumsum(chords[:, :, 0], axis=0)
         u, _, vt = np.linalg.svd(D)
         return self._flat(p, u @ vt)
 
@@ -304,14 +370,14 @@ class SpatialRod:
             x, _ = damped_newton(np.concatenate([self.pack(self.straight()), np.zeros(6 * self.elements)]), equations,
                                  self._scale(), tol, max_iter)
         p, D = self.unpack(x[:nq])
-        return State3D(p, D, np.zeros_like(p), np.zeros_like(D))
+        return State3D(p, D, np.zeros_like(p), np.zeros_like(D), x[nq:])
 
     retardation_for = PlanarRod.retardation_for  # from the first mode alone
 
     def rotation_between(self, a: State3D, b: State3D) -> float:
         """The largest element rotation from a to b (rad): what the adaptive step keeps small."""
-        R = a.D.transpose(0, 2, 1) @ b.D
-        return float(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)).max())
+        trace = np.einsum("eij,eij->e", a.D, b.D).min()  # tr(a.Dᵀ b.D) of the most turned element
+        return float(np.arccos(np.clip((trace - 1) / 2, -1.0, 1.0)))
 
     def tip_angle(self, st: State3D) -> float:
         """The tip tangent's angle from the clamp axis (rad)."""

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from backend_sim import rod
-from backend_sim.rod_dynamics import PlanarRod, simulate
+from backend_sim.rod_dynamics import KERNELS, NotConverged, PlanarRod, simulate
 from backend_sim.rod_dynamics_3d import SpatialRod, bend_toward
 
 L = rod.RodParams().length
@@ -90,3 +90,53 @@ def test_bad_loads_are_refused_naming_them():
         r.equilibrium(tip_force=(0.0, 1.0))
     with pytest.raises(ValueError, match="bend"):
         r.step(r.straight(), 1e-5, bend=(0.0, math.nan, 0.0))
+
+
+@pytest.mark.parametrize("elements", [4, 10])
+def test_the_compiled_step_takes_the_numpy_steps(elements):
+    # The same Newton iterations from the same guess, the constraints eliminated in C where numpy solves the
+    # whole system: the same motion to rounding, released out of every plane, damped and not, then driven
+    # across gravity under a tip load that changes during the motion.
+    assert KERNELS[0] == "c", "backend_sim._dynkernel was not built: is gcc there? then `make setup` again"
+    c, py = SpatialRod(SOFT, elements, kernel="c"), SpatialRod(SOFT, elements, kernel="numpy")
+    start = py.equilibrium(bend_toward(math.radians(60), ACROSS), DOWN_AND_BACK)
+    span = 0.5 / c.first_mode_hz()
+    for tau in (0.0, c.retardation_for(0.01)):
+        a, b = simulate(c, start, span, tau), simulate(py, start, span, tau)
+        assert np.array_equal(a.newton_iterations, b.newton_iterations) and a.steps > 20
+        assert np.abs(a.tip - b.tip).max() < 1e-9 * L
+        assert np.abs(a.total - b.total).max() < 1e-9 * np.abs(a.elastic).max()
+        assert np.abs(a.final.Ddot - b.final.Ddot).max() < 1e-7 * np.abs(b.final.Ddot).max()
+        assert np.abs(a.final.lam - b.final.lam).max() < 1e-7 * np.abs(b.final.lam).max()
+
+    def drive(t):
+        return bend_toward(math.radians(60) * min(1.0, t / span), ACROSS)
+
+    def load(t):
+        return np.array([0.05 * math.sin(2 * math.pi * t / span), -0.05, 0.0])
+
+    a, b = (simulate(r, r.straight(), span, bend=drive, tip_force=load) for r in (c, py))
+    assert np.array_equal(a.newton_iterations, b.newton_iterations) and np.abs(a.tip - b.tip).max() < 1e-9 * L
+    assert np.ptp(a.tip[:, 0]) > 0.1 * L  # it was driven across
+
+
+def test_the_compiled_step_refuses_bad_arrays_and_says_when_it_fails():
+    r = SpatialRod(SOFT, elements=4)
+    with pytest.raises(NotConverged, match="did not converge in 1 iterations"):
+        r.step(r.equilibrium(bend_toward(math.radians(60))), 5e-3, max_iter=1)  # a long step from the bend
+    from backend_sim import _dynkernel
+    q = r.pack(r.straight())
+    args = [q, np.zeros(r.n_q), np.zeros(24), 1e-4, 0.0, r._constants, r.joint_length, r._mass, r._loads((0, 0, 0)),
+            np.zeros(3), (L, 1.0), (1e-5, 0.1), 40, np.empty(r.n_q), np.empty(r.n_q)]
+    with pytest.raises(ValueError, match="lam: expected 24 values"):
+        _dynkernel.step_spatial(*args[:2], np.zeros(23), *args[3:])
+    with pytest.raises(ValueError, match="dt > 0"):
+        _dynkernel.step_spatial(*args[:3], 0.0, *args[4:])
+    with pytest.raises(ValueError, match="eps: expected 24 values"):
+        _dynkernel.strains_spatial(q, r._constants, r.joint_length, np.empty(23))
+    eps = np.empty(24)
+    _dynkernel.strains_spatial(q, r._constants, r.joint_length, eps)
+    assert np.abs(eps).max() < 1e-15  # straight: unstrained
+    bent = r.equilibrium(bend_toward(math.radians(60), ACROSS), DOWN_AND_BACK)
+    _dynkernel.strains_spatial(r.pack(bent), r._constants, r.joint_length, eps)
+    assert np.abs(eps - r.strains(r.pack(bent))[:24]).max() < 1e-14 and np.abs(eps).max() > 1e-3

@@ -345,13 +345,14 @@ static void elastic(const Spatial *s, int idx, double eps1, Strain *st, double *
 }
 
 /* The step's residual at (q, lam): forces F (12N) and constraints g (6N); with tape, every strain recorded there;
-   with eps, the elastic strains at q (6N). qm: 12N of work (the midpoint). Returns the tape's end. */
+   with eps, the elastic strains at q (6N), and without F those alone. qm: 12N of work (the midpoint). Returns
+   the tape's end. */
 static Strain *spatial_equations(const Spatial *s, const double *q, const double *lam, double *F, double *g,
                                  Strain *tape, double *eps, double *qm) {
     const int N = s->N, n = QB * N;
     const double h = s->h;
     Strain scratch, *st; /* on the tape, or nowhere */
-    for (int i = 0; i < n; i++) {
+    for (int i = 0; F && i < n; i++) {
         qm[i] = 0.5 * (s->q0[i] + q[i]);
         F[i] = s->mass[i] * (q[i] - s->target[i]) - s->loads[i];
     }
@@ -361,10 +362,14 @@ static Strain *spatial_equations(const Spatial *s, const double *q, const double
         double r1[3], rm[3];
         for (int k = 0; k < 3; k++) {
             r1[k] = (P1[k] - p1[k]) / h;
-            rm[k] = (Pm[k] - pm[k]) / h;
+            rm[k] = F ? (Pm[k] - pm[k]) / h : 0.0;
         }
         for (int k = 0; k < 3; k++) {
             const double *d1 = q + QB * e + 3 + 3 * k, *dm = qm + QB * e + 3 + 3 * k;
+            if (!F) {
+                eps[3 * e + k] = dot3(d1, r1) - (k == 2);
+                continue;
+            }
             st = tape ? tape++ : &scratch;
             st->n = st->nh = 0;
             grad(st, 4 * e + 1 + k, 1.0, rm, r1);
@@ -385,6 +390,10 @@ static Strain *spatial_equations(const Spatial *s, const double *q, const double
             const double *Pam = qm + QB * j + 3 + 3 * a, *Pbm = qm + QB * j + 3 + 3 * b;
             const double *ma1 = j ? q + QB * (j - 1) + 3 + 3 * a : EYE3[a], *mb1 = j ? q + QB * (j - 1) + 3 + 3 * b : EYE3[b];
             const double *mam = j ? qm + QB * (j - 1) + 3 + 3 * a : EYE3[a], *mbm = j ? qm + QB * (j - 1) + 3 + 3 * b : EYE3[b];
+            if (!F) {
+                eps[3 * N + 3 * j + c] = f * (dot3(ma1, Pb1) - dot3(mb1, Pa1));
+                continue;
+            }
             st = tape ? tape++ : &scratch;
             st->n = st->nh = 0;
             grad(st, 4 * j + 1 + b, f, mam, ma1);
@@ -398,6 +407,7 @@ static Strain *spatial_equations(const Spatial *s, const double *q, const double
             elastic(s, 3 * N + 3 * j + c, f * (dot3(ma1, Pb1) - dot3(mb1, Pa1)), st, F, eps);
         }
     }
+    if (!F) return tape;
     for (int e = 0; e < N; e++) /* the constraints, and their forces Gm^T lam */
         for (int p = 0; p < 6; p++) {
             const int a = PAIRS[p][0], b = PAIRS[p][1];
@@ -423,21 +433,31 @@ static Strain *spatial_equations(const Spatial *s, const double *q, const double
 }
 
 /* out = Jqq v, from the tape */
-static void jmul(int n, const double *mass, const Strain *tape, const Strain *end, const double *v, double *out) {
+static void jmul(int n, const double *restrict mass, const Strain *tape, const Strain *end, const double *restrict v,
+                 double *restrict out) {
     for (int i = 0; i < n; i++) out[i] = mass[i] * v[i];
     for (const Strain *st = tape; st < end; st++) {
         if (st->stiff != 0.0) {
             double s1 = 0.0;
             for (int i = 0; i < st->n; i++) s1 += dot3(st->g[i].g1, v + 3 * st->g[i].b);
             s1 *= st->stiff;
-            for (int i = 0; i < st->n; i++)
-                for (int k = 0; k < 3; k++) out[3 * st->g[i].b + k] += s1 * st->g[i].gm[k];
-        }
-        for (int i = 0; i < st->nh; i++)
-            for (int k = 0; k < 3; k++) {
-                out[3 * st->hu[i] + k] += st->hc[i] * v[3 * st->hw[i] + k];
-                out[3 * st->hw[i] + k] += st->hc[i] * v[3 * st->hu[i] + k];
+            for (int i = 0; i < st->n; i++) {
+                double *restrict o = out + 3 * st->g[i].b;
+                const double *gm = st->g[i].gm;
+                o[0] += s1 * gm[0];
+                o[1] += s1 * gm[1];
+                o[2] += s1 * gm[2];
             }
+        }
+        for (int i = 0; i < st->nh; i++) {
+            const double c = st->hc[i];
+            double *restrict ou = out + 3 * st->hu[i], *restrict ow = out + 3 * st->hw[i];
+            const double *vu = v + 3 * st->hu[i], *vw = v + 3 * st->hw[i];
+            for (int k = 0; k < 3; k++) {
+                ou[k] += c * vw[k];
+                ow[k] += c * vu[k];
+            }
+        }
     }
 }
 
@@ -617,12 +637,16 @@ static int spatial_factor(int N, const double *q, const double *qm, const double
                     r[k].g1[c] += p.g1[c];
                 }
         }
-        for (int i = 0; i < nr; i++)
+        for (int i = 0; i < nr; i++) {
+            const double a0 = st->stiff * r[i].gm[0], a1 = st->stiff * r[i].gm[1], a2 = st->stiff * r[i].gm[2];
             for (int j = 0; j < nr; j++) {
-                double *m = rblock(E, r[i].b, r[j].b);
-                for (int u = 0; u < 3; u++)
-                    for (int v = 0; v < 3; v++) m[u * 6 + v] += st->stiff * r[i].gm[u] * r[j].g1[v];
+                double *restrict m = rblock(E, r[i].b, r[j].b);
+                const double b0 = r[j].g1[0], b1 = r[j].g1[1], b2 = r[j].g1[2];
+                m[0] += a0 * b0, m[1] += a0 * b1, m[2] += a0 * b2;
+                m[6] += a1 * b0, m[7] += a1 * b1, m[8] += a1 * b2;
+                m[12] += a2 * b0, m[13] += a2 * b1, m[14] += a2 * b2;
             }
+        }
         for (int i = 0; i < st->nh; i++) {
             int u = st->hu[i], w = st->hw[i];
             if (u % 4 == 0 || w % 4 == 0) {
@@ -844,7 +868,7 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
             }
         /* what q0 gives the step: the stresses' part (1/2 - tau/dt) eps0 - kappa0, from the strains at q0 */
         for (int i = 0; i < 6 * N; i++) base[i] = 0.0;
-        spatial_equations(&s, q0, lam, F, g, NULL, eps0, qm);
+        spatial_equations(&s, q0, lam, NULL, NULL, NULL, eps0, qm);
         for (int i = 0; i < 6 * N; i++)
             base[i] = stiff[i] * ((0.5 - k_rate) * eps0[i] - (i >= 3 * N ? kappa0[i % 3] : 0.0));
         /* the first guess (`_predict`): each frame turned by its angular velocity over dt, the nodes re-chained
@@ -941,23 +965,17 @@ static PyObject *py_strains_spatial(PyObject *self, PyObject *args) {
     const Py_ssize_t sizes[3] = {n, N, 6 * N};
     int ok = 1;
     for (int i = 0; i < 3 && ok; i++) ok = take(o[i], &b[i], sizes[i], "d", i == 2, names[i]);
-    double *work = ok ? calloc(6 * (size_t)n + 18 * (size_t)N, sizeof(double)) : NULL; /* zero: no loads, no mass */
-    if (ok && !work) {
+    double *q = ok ? malloc(sizeof(double) * 2 * (size_t)n) : NULL; /* and the (unused) midpoint */
+    if (ok && !q) {
         PyErr_NoMemory();
         ok = 0;
     }
     if (ok) {
-        double *q = work, *qm = q + n, *F = qm + n;
-        s.mass = s.target = s.loads = F + n;
-        s.base = s.stiff = s.mass + n;
-        double *g = s.base + 6 * N, *lam = g + 6 * N;
-        s.a = 0.5;
         s.joint = b[1].b.buf;
-        s.q0 = q;
         to_blocks(N, b[0].b.buf, q);
-        spatial_equations(&s, q, lam, F, g, NULL, b[2].b.buf, qm);
+        spatial_equations(&s, q, NULL, NULL, NULL, NULL, b[2].b.buf, q + n);
     }
-    free(work);
+    free(q);
     for (int i = 0; i < 3; i++)
         if (b[i].held) PyBuffer_Release(&b[i].b);
     return ok ? Py_NewRef(Py_None) : NULL;

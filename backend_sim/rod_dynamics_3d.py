@@ -40,6 +40,7 @@ from backend_sim.rod import RodParams
 from backend_sim.rod_dynamics import (KERNELS, KG_TO_TONNE, SIMPLIFIED_TOL, STANDARD_GRAVITY, NotConverged, PlanarRod,
                                       _dynkernel, damped_newton, one_blas_thread)
 
+_NO_FORCE = (0.0, 0.0, 0.0)  # a step's default tip force: the node weights alone, not rebuilt each step
 # The six independent entries of an element's DᵀD − I: (a, b) for d_a·d_b.
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
@@ -103,6 +104,7 @@ class SpatialRod:
         self._weights = np.zeros(self.n_q)
         self._weights[:3 * N] = (self.node_mass[:, None] * self.gravity).ravel()
         self._newton_scale = (params.length, self.multiplier_scale)
+        self._no_bend = np.zeros(3)
 
     # --- the strains as sums of dot products of vectors linear in the unknowns ---------------
     # A "vector" is Σ weight · (unknown 3-block) + constant; blocks: node i (1..N) is block i − 1,
@@ -222,9 +224,11 @@ class SpatialRod:
     def _kappa0(self, bend) -> np.ndarray:
         """The drive's reference curvature κ0 = bend/L at every joint (bend: the body-frame rotation vector the
         drive asks of the whole rod, rad; 0 for none)."""
+        if isinstance(bend, float) and bend == 0.0:  # released: the common case, kept cheap
+            return self._no_bend
         b = np.asarray(bend, float)
         if b.shape == () and b == 0.0:
-            return np.zeros(3)
+            return self._no_bend
         if b.shape != (3,) or not np.isfinite(b).all():
             raise ValueError(f"bend: a rotation vector of 3 finite values (rad), not {bend!r}")
         return b / self.params.length
@@ -237,6 +241,8 @@ class SpatialRod:
 
     def _loads(self, tip_force) -> np.ndarray:
         """External forces on the unknowns: node weights and a tip force (N)."""
+        if tip_force is _NO_FORCE:
+            return self._weights
         force = np.asarray(tip_force, float)
         if force.shape != (3,) or not np.isfinite(force).all():
             raise ValueError(f"tip_force: 3 finite values (N), not {tip_force!r}")
@@ -303,7 +309,7 @@ class SpatialRod:
         return float(self.params.shear_stiffness[2] * self.ds)
 
     def step(self, st: State3D, dt: float, retardation: float = 0.0, tol: float = 1e-5, max_iter: int = 40,
-             bend=0.0, tip_force=(0.0, 0.0, 0.0)) -> tuple[State3D, int]:
+             bend=0.0, tip_force=_NO_FORCE) -> tuple[State3D, int]:
         """One step of length dt under the drive's `bend` (`_reference`) and a tip force (N, global), both held
         over the step. Converged when the update is below tol (in the units of `_scale`). Raises NotConverged."""
         q0 = self.pack(st)
@@ -351,7 +357,7 @@ class SpatialRod:
         u, _, vt = np.linalg.svd(D)
         return self._flat(p, u @ vt)
 
-    def equilibrium(self, bend=0.0, tip_force=(0.0, 0.0, 0.0), tol: float = 1e-12, max_iter: int = 60) -> State3D:
+    def equilibrium(self, bend=0.0, tip_force=_NO_FORCE, tol: float = 1e-12, max_iter: int = 60) -> State3D:
         """Static equilibrium under the drive's `bend` (`_reference`), gravity and a tip force (N)."""
         ref, loads = self._reference(bend), self._loads(tip_force)
         ne, nq = self._n_elastic, self.n_q
@@ -376,12 +382,12 @@ class SpatialRod:
 
     def rotation_between(self, a: State3D, b: State3D) -> float:
         """The largest element rotation from a to b (rad): what the adaptive step keeps small."""
-        trace = np.einsum("eij,eij->e", a.D, b.D).min()  # tr(a.Dᵀ b.D) of the most turned element
-        return float(np.arccos(np.clip((trace - 1) / 2, -1.0, 1.0)))
+        trace = float(np.einsum("eij,eij->e", a.D, b.D).min())  # tr(a.Dᵀ b.D) of the most turned element
+        return math.acos(min(1.0, max(-1.0, (trace - 1) / 2)))
 
     def tip_angle(self, st: State3D) -> float:
         """The tip tangent's angle from the clamp axis (rad)."""
-        return float(math.acos(np.clip(st.D[-1][2, 2], -1.0, 1.0)))
+        return math.acos(min(1.0, max(-1.0, float(st.D[-1, 2, 2]))))
 
     def first_mode_hz(self) -> float:
         """The first mode about the straight rod (Hz): the linearized equations on the constraints' tangent

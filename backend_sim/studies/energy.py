@@ -46,7 +46,9 @@ SEED_MODULUS = 19e3  # N/mm²
 EFFECTIVE_MODULUS = 104.0  # N/mm², the force-map study's identification (`experiment force-map`)
 BEND = math.radians(130.0)
 DAMPING_RATIO = 0.002  # first bending mode
-SPATIAL_SPAN_S = 0.02  # the 3-D rod's share of the benchmark: its first 20 ms (~90 steps)
+SPATIAL_SPAN_S = 0.02  # the numpy 3-D step's share of the benchmark: its first 20 ms (~90 steps)
+SPATIAL_ROLL = math.pi / 2  # the 3-D case: the drive bends the section across gravity (a scope rolled by 90°)
+SPATIAL_ELEMENTS = (20, 40)  # the 3-D meshes timed: first mode 0.41 % and 0.25 % from Timoshenko's with the step's shift
 ELEMENTS = 40  # the first mode within 0.05 % of the converged rod's (Timoshenko's beam), 0.25 % with the step's shift
 CONVERGED_ELEMENTS = 160  # the mesh the first mode is measured against
 MAX_ROWS = 20000  # CSV and plot decimation
@@ -306,8 +308,10 @@ def benchmark() -> dict:
     """10 s of damped dynamics (the study's damped case) against baselines measured in the same run, and the
     first mode's distance from the converged rod's (160 elements: Timoshenko's beam) and from Euler–Bernoulli's.
 
-    Baselines: the numpy step on the same case over its first second (extrapolated per step), the 3-D rod
-    (numpy) over its first SPATIAL_SPAN_S (likewise), one static solve
+    In 3-D (`spatial_10s_damped`): the compiled 3-D step, bent across gravity and released, 10 s at each of
+    SPATIAL_ELEMENTS, against the numpy 3-D step over its first SPATIAL_SPAN_S (extrapolated per step).
+
+    Baselines: the numpy step on the same case over its first second (extrapolated per step), one static solve
     of backend_sim.rod.solve (drive + gravity), and explicit leapfrog on the same discrete rod at its stability
     limit h = 2/ω_max, timed over 2000 steps and extrapolated to 10 s.
     """
@@ -320,9 +324,23 @@ def benchmark() -> dict:
     half = math.pi / STEPS_PER_PERIOD  # ωh/2 at the step cap; the scheme's frequency is (2/h) atan(ωh/2)
     mode["step_shift_percent"] = round(100 * (math.atan(half) / half - 1), 2)
     mode["total_error_percent"] = round(mode["mesh_error_percent"] + mode["step_shift_percent"], 2)
-    spatial = SpatialRod(params, ELEMENTS)  # the 3-D rod (numpy) on the same case, over its first SPATIAL_SPAN_S
-    spatial_tr = simulate(spatial, spatial.equilibrium(bend_toward(BEND)), SPATIAL_SPAN_S,
-                          spatial.retardation_for(DAMPING_RATIO))
+    spatial = {}
+    for n in SPATIAL_ELEMENTS:  # in 3-D, bent across gravity and released: 10 s with the compiled step
+        r3 = SpatialRod(params, n)
+        tr3 = simulate(r3, r3.equilibrium(bend_toward(BEND, SPATIAL_ROLL)), case.duration,
+                       r3.retardation_for(DAMPING_RATIO), progress=f"energy benchmark 3-D {n}")
+        spatial[f"{n}_elements"] = {
+            "wall_s": round(tr3.wall_time, 2), "steps": tr3.steps,
+            "jacobians_per_step": round(float(tr3.newton_iterations.mean()), 2),
+            "ms_per_step": round(tr3.wall_time / tr3.steps * 1e3, 3),
+            "first_mode_error_percent": round(100 * (r3.first_mode_hz() / mode["f1_converged_hz"] - 1)
+                                              + mode["step_shift_percent"], 2)}
+    numpy_3d = SpatialRod(params, ELEMENTS, kernel="numpy")  # the same case, numpy, over its first SPATIAL_SPAN_S
+    numpy_3d_tr = simulate(numpy_3d, numpy_3d.equilibrium(bend_toward(BEND, SPATIAL_ROLL)), SPATIAL_SPAN_S,
+                           numpy_3d.retardation_for(DAMPING_RATIO))
+    spatial["baseline_numpy_ms_per_step"] = round(numpy_3d_tr.wall_time / numpy_3d_tr.steps * 1e3, 1)
+    spatial["baseline_numpy_10s_extrapolated_s"] = round(
+        numpy_3d_tr.wall_time / numpy_3d_tr.steps * spatial[f"{ELEMENTS}_elements"]["steps"], 0)
     numpy_rod = PlanarRod(params, ELEMENTS, kernel="numpy")
     numpy_tr = simulate(numpy_rod, numpy_rod.equilibrium(BEND), 1.0, numpy_rod.retardation_for(DAMPING_RATIO))
     t0 = time.perf_counter()
@@ -349,8 +367,7 @@ def benchmark() -> dict:
         "relative_energy_left_at_10s": float(f"{r['fraction'][-1]:.3g}"),
         "baseline_numpy_ms_per_step": round(numpy_tr.wall_time / numpy_tr.steps * 1e3, 3),
         "baseline_numpy_10s_extrapolated_s": round(numpy_tr.wall_time / numpy_tr.steps * tr.steps, 1),
-        "spatial_numpy_ms_per_step": round(spatial_tr.wall_time / spatial_tr.steps * 1e3, 1),
-        "spatial_numpy_10s_extrapolated_s": round(spatial_tr.wall_time / spatial_tr.steps * tr.steps, 0),
+        "spatial_10s_damped": spatial,
         "floor_static_solve_ms": round(static_s * 1e3, 2),
         "floor_explicit_step_us": float(f"{h * 1e6:.3g}"),
         "floor_explicit_10s_extrapolated_s": round(explicit_step_s * 10.0 / h, 1),

@@ -1,7 +1,7 @@
-"""The compiled parts: the rod solver's Newton iteration (backend_sim/_rodkernel.c), the dynamic rod's time
-step (backend_sim/_dynkernel.c) and the camera's ray casting (backend_sim/_camkernel.c). All optional: where
-no C compiler is found the install still succeeds and backend_sim/rod.py, rod_dynamics.py and camera.py run
-their numpy versions (docs/rod.md, docs/camera.md)."""
+"""The compiled parts: the rod solver's Newton iteration (backend_sim/_rodkernel.c), the dynamic rods' time
+steps, planar and 3-D (backend_sim/_dynkernel.c), and the camera's ray casting (backend_sim/_camkernel.c).
+All optional: where no C compiler is found the install still succeeds and backend_sim/rod.py,
+rod_dynamics.py, rod_dynamics_3d.py and camera.py run their numpy versions (docs/rod.md, docs/camera.md)."""
 
 import os
 

@@ -1,6 +1,7 @@
-/* The dynamic rod's time step (backend_sim/rod_dynamics.py `PlanarRod.step`), compiled.
+/* The dynamic rods' time steps, compiled: the planar rod's (backend_sim/rod_dynamics.py `PlanarRod.step`) here,
+the 3-D rod's (backend_sim/rod_dynamics_3d.py `SpatialRod.step`) in the second half of the file.
 
-The same discrete-gradient step, iteration for iteration: the force F(q0, q1) and its exact Jacobian as
+The planar step: the same discrete-gradient step, iteration for iteration: the force F(q0, q1) and its exact Jacobian as
 `PlanarRod._force` writes them (element blocks coupling nodes e, e+1 and the angle of element e; joint
 blocks coupling neighbouring angles), plus the mass term, solved by a banded LU with partial pivoting; the update
 damped by Deuflhard's natural monotonicity test, as in Python, but with the Jacobian's factors reused for
@@ -795,9 +796,10 @@ static void nearest_rotation(double *X) { /* the polar factor, by X <- (X + X^-T
 }
 
 PyDoc_STRVAR(step_spatial_doc,
-"step_spatial(q0, v0, lam, dt, retardation, constants, joint, mass, loads, kappa0, scale, tols, max_iter, q1,\n"
-"v1) -> iterations\n\n"
-"SpatialRod.step from q0, v0 (12N float64, SpatialRod.pack's order): the first guess (`_predict`), Newton on\n"
+"step_spatial(q0, v0, a0, lam, dt, retardation, constants, joint, mass, loads, kappa0, scale, tols, max_iter,\n"
+"q1, v1) -> iterations\n\n"
+"SpatialRod.step from q0, v0 (12N float64, SpatialRod.pack's order) and the directors' accelerations a0 (9N, the\n"
+"same order): the first guess (`_predict`), Newton on\n"
 "the step's equations from the multipliers lam (6N, overwritten by the solution's), and the velocities;\n"
 "constants = (N, ds, S1, S2, S3, B1, B2, B3), joint N, mass and loads 12N (SpatialRod._mass, _loads), kappa0 3\n"
 "(the drive's reference curvature, element frame), scale = (L, SpatialRod.multiplier_scale) (the update's\n"
@@ -807,11 +809,11 @@ PyDoc_STRVAR(step_spatial_doc,
 
 static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *o[9];
+    PyObject *o[10];
     Spatial s;
     double dt, retardation, tol, simplified_tol, scale[2];
     int max_iter;
-    if (!PyArg_ParseTuple(args, "OOOdd(iddddddd)OOOO(dd)(dd)iOO", &o[0], &o[1], &o[2], &dt, &retardation, &s.N, &s.h,
+    if (!PyArg_ParseTuple(args, "OOOOdd(iddddddd)OOOO(dd)(dd)iOO", &o[0], &o[1], &o[9], &o[2], &dt, &retardation, &s.N, &s.h,
                           &s.S[0], &s.S[1], &s.S[2], &s.B[0], &s.B[1], &s.B[2], &o[3], &o[4], &o[5], &o[6], &scale[0], &scale[1], &tol, &simplified_tol,
                           &max_iter, &o[7], &o[8]))
         return NULL;
@@ -820,12 +822,12 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
         return NULL;
     }
     const int N = s.N, n = QB * N;
-    Buf b[9];
+    Buf b[10];
     memset(b, 0, sizeof b);
-    static const char *names[9] = {"q0", "v0", "lam", "joint", "mass", "loads", "kappa0", "q1", "v1"};
-    const Py_ssize_t sizes[9] = {n, n, 6 * N, N, n, n, 3, n, n};
+    static const char *names[10] = {"q0", "v0", "lam", "joint", "mass", "loads", "kappa0", "q1", "v1", "a0"};
+    const Py_ssize_t sizes[10] = {n, n, 6 * N, N, n, n, 3, n, n, 9 * N};
     int ok = 1;
-    for (int i = 0; i < 9 && ok; i++) ok = take(o[i], &b[i], sizes[i], "d", i == 2 || i >= 7, names[i]);
+    for (int i = 0; i < 10 && ok; i++) ok = take(o[i], &b[i], sizes[i], "d", i == 2 || i == 7 || i == 8, names[i]);
     PyObject *result = NULL;
     double *work = ok ? malloc(sizeof(double) * (16 * (size_t)n + 40 * (size_t)N)) : NULL;
     Elem *E = ok ? malloc(sizeof(Elem) * (size_t)N) : NULL;
@@ -876,8 +878,11 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
         double node[3] = {0.0, 0.0, 0.0};
         for (int e = 0; e < N; e++) {
             double X0[9], V[9], Q[9], X[9], local[3];
+            const double *acc = (const double *)b[9].b.buf + 9 * e; /* director a at 3a */
             frame(q0, e, X0);
             frame(vb, e, V);
+            for (int i = 0; i < 3; i++)
+                for (int a = 0; a < 3; a++) V[3 * i + a] += 0.5 * dt * acc[3 * a + i];
             double W[9]; /* X0^T V */
             for (int i = 0; i < 3; i++)
                 for (int j = 0; j < 3; j++) W[3 * i + j] = X0[i] * V[j] + X0[3 + i] * V[3 + j] + X0[6 + i] * V[6 + j];
@@ -937,7 +942,7 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
     free(work);
     free(E);
     free(tape);
-    for (int i = 0; i < 9; i++)
+    for (int i = 0; i < 10; i++)
         if (b[i].held) PyBuffer_Release(&b[i].b);
     return result;
 }
@@ -987,7 +992,7 @@ static PyMethodDef methods[] = {{"step", py_step, METH_VARARGS, step_doc},
                                 {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_dynkernel",
-                                    "The dynamic rod's time step, compiled (backend_sim/rod_dynamics.py).", -1, methods,
+                                    "The dynamic rods' time steps, compiled (backend_sim/rod_dynamics.py, rod_dynamics_3d.py).", -1, methods,
                                     NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__dynkernel(void) { return PyModule_Create(&module); }

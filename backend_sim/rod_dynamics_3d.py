@@ -23,10 +23,15 @@ unknowns, so quadratic: ε(q1) − ε(q0) = ∇ε(q_mid)·(q1 − q0) exactly. W
 the Newton tolerance for any step size (Gonzalez's discrete gradient, here in closed form), and the
 constraints hold at every step. Kelvin–Voigt damping enters as in the planar rod: the stresses
 carry τ_r C Δε / h, and each step dissipates τ_r/h ΔεᵀCΔε ≥ 0. Newton uses the exact Jacobian,
-damped by the natural monotonicity test; `simulate` (rod_dynamics.simulate) adapts the step.
+damped by the natural monotonicity test, and after a full step one correction with the same Jacobian
+(`damped_newton`'s reuse); the first guess turns each frame at its mid-step rate and carries the last
+step's multipliers. `simulate` (rod_dynamics.simulate) adapts the step.
 
-This is numpy, dense: a step at 10 elements takes a few ms, so 10 s of damped motion takes minutes,
-not the compiled planar step's seconds (docs/experiments.md).
+Two kernels take the same iterations (`KERNELS`): numpy solves the whole system densely (12 unknowns and
+6 multipliers an element: ~0.1 s a step at 40 elements), and the compiled step
+(backend_sim/_dynkernel.c `step_spatial`) eliminates the constraints element by element, exactly, and
+solves what is left (a node and a rotation an element) as a block-tridiagonal system: 0.1–0.2 ms a step at
+40 elements, so 10 s of damped motion takes seconds (docs/experiments.md).
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ class State3D:
     v: np.ndarray  # (N+1, 3) node velocities, mm/s
     Ddot: np.ndarray  # (N, 3, 3) director velocities, 1/s
     lam: np.ndarray | None = None  # (6N,) the frames' constraint forces of the last step: the next step's first guess
+    Dddot: np.ndarray | None = None  # (N, 3, 3) director accelerations over the last step, 1/s²: for the next guess
 
     @property
     def tip(self) -> np.ndarray:
@@ -105,6 +111,7 @@ class SpatialRod:
         self._weights[:3 * N] = (self.node_mass[:, None] * self.gravity).ravel()
         self._newton_scale = (params.length, self.multiplier_scale)
         self._no_bend = np.zeros(3)
+        self._no_acceleration = np.zeros(9 * N)
 
     # --- the strains as sums of dot products of vectors linear in the unknowns ---------------
     # A "vector" is Σ weight · (unknown 3-block) + constant; blocks: node i (1..N) is block i − 1,
@@ -316,12 +323,15 @@ class SpatialRod:
         v0 = self._flat(st.v, st.Ddot)
         if self.kernel == "c":  # the same step in backend_sim/_dynkernel.c
             q1, v1, lam = np.empty(self.n_q), np.empty(self.n_q), self._multipliers(st)
-            it = _dynkernel.step_spatial(q0, v0, lam, dt, retardation, self._constants, self.joint_length, self._mass,
+            acc = self._no_acceleration if st.Dddot is None else st.Dddot.transpose(0, 2, 1).ravel()
+            it = _dynkernel.step_spatial(q0, v0, acc, lam, dt, retardation, self._constants, self.joint_length, self._mass,
                                          self._loads(tip_force), self._kappa0(bend),
                                          self._newton_scale, (tol, SIMPLIFIED_TOL), max_iter, q1, v1)
             if it < 0:
                 raise NotConverged(f"time step did not converge in {max_iter} iterations")
-            return State3D(*self.unpack(q1), *self.unpack(v1), lam), it
+            p1, D1 = self.unpack(q1)
+            pv, Dv = self.unpack(v1)
+            return State3D(p1, D1, pv, Dv, lam, (Dv - st.Ddot) / dt), it
         eps0, G0 = self.strains(q0), self._gradients(q0)
         mass_term = 2.0 / dt**2 * self._mass
         target = q0 + dt * v0
@@ -340,15 +350,17 @@ class SpatialRod:
                                           (q1 - q0)[3 * self.elements:] / dt)  # d3 has no inertia: its rate only
         p1, D1 = self.unpack(q1)
         pv, Dv = self.unpack(v1)
-        return State3D(p1, D1, pv, Dv, x[nq:]), it
+        return State3D(p1, D1, pv, Dv, x[nq:], (Dv - st.Ddot) / dt), it
 
     def _multipliers(self, st: State3D) -> np.ndarray:
         return np.zeros(6 * self.elements) if st.lam is None else np.array(st.lam, float)
 
     def _predict(self, st: State3D, dt: float) -> np.ndarray:
-        """Guess q1: each frame turned by its angular velocity over dt, the nodes re-chained from the frames with
-        the strains kept (as the planar rod's guess), the frames made rotations again (the nearest)."""
-        W = st.D.transpose(0, 2, 1) @ st.Ddot  # ≈ skew(ω), ω in the element frame
+        """Guess q1: each frame turned by its angular velocity over dt (that at mid-step, from the last step's
+        acceleration), the nodes re-chained from the frames with the strains kept (as the planar rod's guess), the
+        frames made rotations again (the nearest)."""
+        rate = st.Ddot if st.Dddot is None else st.Ddot + 0.5 * dt * st.Dddot  # the rate over the step, to 2nd order
+        W = st.D.transpose(0, 2, 1) @ rate  # ≈ skew(ω), ω in the element frame
         w = 0.5 * dt * np.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], axis=1)
         D = st.D @ rotations(w)
         chords = D @ np.einsum("eji,ej->ei", st.D, np.diff(st.p, axis=0))[:, :, None]  # D1 D0ᵀ (p_{e+1} − p_e)

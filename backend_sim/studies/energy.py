@@ -61,16 +61,21 @@ class Case:
     modulus: float  # N/mm²
     damping_ratio: float
     duration: float  # s
+    spatial: bool = False  # the 3-D rod, its drive bending it across gravity (SPATIAL_ROLL)
 
 
 def run_case(case: Case, progress_every: float | None = None) -> dict:
     """Static bend, release, free motion; the trajectory and its figures of merit."""
     params = RodParams(youngs_modulus=case.modulus)
-    rod = PlanarRod(params, ELEMENTS)
-    bent = rod.equilibrium(BEND)
-    rest = rod.equilibrium(0.0)
+    if case.spatial:
+        rod = SpatialRod(params, ELEMENTS)
+        bent, rest = rod.equilibrium(bend_toward(BEND, SPATIAL_ROLL)), rod.equilibrium()
+        f1 = rod.first_mode_hz()
+    else:
+        rod = PlanarRod(params, ELEMENTS)
+        bent, rest = rod.equilibrium(BEND), rod.equilibrium(0.0)
+        f1 = rod.modes()[0][0]
     e_min = sum(rod.energy(rest).values())
-    f1 = rod.modes()[0][0]
     tr = simulate(rod, bent, case.duration, rod.retardation_for(case.damping_ratio), progress=f"energy {case.key}",
                   progress_every=progress_every)
     releasable = tr.total[0] - e_min
@@ -81,21 +86,29 @@ def run_case(case: Case, progress_every: float | None = None) -> dict:
     out["drift"] = float(np.max(np.abs(tr.total - tr.total[0])) / releasable)
     out["max_rise"] = float(np.max(np.diff(tr.total)) / releasable)  # > 0 would mean the damped energy grew
     # Static check against the shooting solver (same parameters, drive + gravity)
-    ref = solve(params, Loads(bend=BEND, gravity=np.array([0.0, -STANDARD_GRAVITY, 0.0])))
-    out["bent_tip_vs_rod_solve_mm"] = float(np.linalg.norm(bent.tip - ref.tip_position[1:]))
+    gravity = np.array([0.0, -STANDARD_GRAVITY, 0.0])
+    if case.spatial:
+        ref = solve(params, Loads(precurvature=bend_toward(BEND, SPATIAL_ROLL) / params.length, gravity=gravity))
+        out["bent_tip_vs_rod_solve_mm"] = float(np.linalg.norm(bent.tip - ref.tip_position))
+        swing = tr.tip[:, 0] - rest.tip[0]  # across: the tip's x
+    else:
+        ref = solve(params, Loads(bend=BEND, gravity=gravity))
+        out["bent_tip_vs_rod_solve_mm"] = float(np.linalg.norm(bent.tip - ref.tip_position[1:]))
+        swing = tr.tip_angle - tip_angle(rest)
     if case.damping_ratio > 0:
-        out.update(_decay(tr, fraction, f1, case.damping_ratio, tip_angle(rest)))
+        out.update(_decay(tr, fraction, f1, case.damping_ratio, swing))
     return out
 
 
-def _decay(tr, fraction: np.ndarray, f1: float, zeta: float, rest_angle: float) -> dict:
-    """Fitted energy decay rate, and log decrement / frequency from the tip's late small oscillations."""
+def _decay(tr, fraction: np.ndarray, f1: float, zeta: float, swing: np.ndarray) -> dict:
+    """Fitted energy decay rate, and log decrement / frequency from the tip's late small oscillations (`swing`:
+    the tip's signed excursion from rest)."""
     fit = (tr.t > 5 / f1) & (fraction > 1e-7)  # after five periods the more damped higher modes are gone
     slope, intercept = np.polyfit(tr.t[fit], np.log(fraction[fit]), 1)
     # Small-amplitude window: from where the releasable energy is below 1e-3 (amplitude ~3 %).
     start = int(np.argmax(fraction < 1e-3))
     late = slice(start, None) if start > 0 else slice(len(tr.t) // 2, None)
-    t, angle = tr.t[late], tr.tip_angle[late] - rest_angle
+    t, angle = tr.t[late], swing[late]
     crossings = t[1:][(angle[:-1] < 0) & (angle[1:] >= 0)]
     f_measured = (len(crossings) - 1) / (crossings[-1] - crossings[0]) if len(crossings) > 2 else float("nan")
     peaks = [np.max(angle[(t >= a) & (t < b)]) for a, b in zip(crossings[:-1], crossings[1:])]
@@ -112,11 +125,14 @@ def _decay(tr, fraction: np.ndarray, f1: float, zeta: float, rest_angle: float) 
 
 
 def cases(quick: bool) -> list[Case]:
+    spatial = f"3-D, E_eff, damped ζ1 = {DAMPING_RATIO:g}, bent across gravity"
     if quick:
         return [Case("undamped", "E_eff, undamped", EFFECTIVE_MODULUS, 0.0, 0.03),
-                Case("damped", f"E_eff, damped ζ1 = {DAMPING_RATIO:g}", EFFECTIVE_MODULUS, DAMPING_RATIO, 0.15)]
+                Case("damped", f"E_eff, damped ζ1 = {DAMPING_RATIO:g}", EFFECTIVE_MODULUS, DAMPING_RATIO, 0.15),
+                Case("3d-damped", spatial, EFFECTIVE_MODULUS, DAMPING_RATIO, 0.15, spatial=True)]
     return [Case("undamped", "E_eff, undamped", EFFECTIVE_MODULUS, 0.0, 10.0),
             Case("damped", f"E_eff, damped ζ1 = {DAMPING_RATIO:g}", EFFECTIVE_MODULUS, DAMPING_RATIO, 10.0),
+            Case("3d-damped", spatial, EFFECTIVE_MODULUS, DAMPING_RATIO, 10.0, spatial=True),
             Case("19GPa-undamped", "19 GPa, undamped", SEED_MODULUS, 0.0, 0.05),
             Case("19GPa-damped", f"19 GPa, damped ζ1 = {DAMPING_RATIO:g}", SEED_MODULUS, DAMPING_RATIO, 0.05)]
 
@@ -144,11 +160,12 @@ def run(quick: bool = False, progress_every: float | None = None) -> Result:
     tables = []
     for r in results:
         tr, idx = r["trajectory"], _thin(len(r["trajectory"].t))
+        tip = tr.tip if r["case"].spatial else np.column_stack([np.zeros(len(tr.t)), tr.tip])  # x, y, z
         rows = np.column_stack([tr.t, tr.elastic, tr.kinetic, tr.gravitational, tr.total, r["fraction"],
-                                tr.tip[:, 0], tr.tip[:, 1], np.degrees(tr.tip_angle)])[idx]
+                                tip, np.degrees(tr.tip_angle)])[idx]
         tables.append(Table(f"energy-{r['case'].key}",
                             ["t_s", "elastic_mJ", "kinetic_mJ", "gravitational_mJ", "total_mJ",
-                             "releasable_fraction", "tip_y_mm", "tip_z_mm", "tip_angle_deg"], rows))
+                             "releasable_fraction", "tip_x_mm", "tip_y_mm", "tip_z_mm", "tip_angle_deg"], rows))
     tables.append(Table("energy-cases", ["case", "modulus_N_per_mm2", "damping_ratio", "duration_s", "steps",
                                          "dt_min_s", "dt_max_s", "newton_per_step", "wall_s", "releasable_mJ",
                                          "relative_energy_error", "f1_model_Hz", "f1_euler_bernoulli_Hz"],
@@ -159,7 +176,7 @@ def run(quick: bool = False, progress_every: float | None = None) -> Result:
                           r["releasable"], r["drift"] if r["case"].damping_ratio == 0 else "",
                           r["f1_model"], r["f1_euler_bernoulli"]] for r in results]))
 
-    figures = _figures(results, und, dam)
+    figures = _figures(results, und, dam, by_key.get("3d-damped"))
     numbers = _numbers(results, und, dam, wall)
     return Result("energy", _summary(results, und, dam, numbers, quick), tables, figures, numbers)
 
@@ -177,7 +194,7 @@ def _window(r: dict, t_end: float, limit: int = MAX_ROWS) -> np.ndarray:
     return _thin(n, limit)
 
 
-def _figures(results, und, dam) -> list[Figure]:
+def _figures(results, und, dam, spatial) -> list[Figure]:
     tu, td = und["trajectory"], dam["trajectory"]
     periods = 3.0 / und["f1_model"]  # the first three first-mode periods
     iu = _window(und, periods)
@@ -197,13 +214,16 @@ def _figures(results, und, dam) -> list[Figure]:
     ]
     ia, ib = _thin(len(tu.t)), _thin(len(td.t))
     fit_rate, fit_amp = dam["decay_rate"], dam["decay_amplitude"]
+    total = [Series("undamped", tu.t[ia], und["fraction"][ia], width=3)]
+    if spatial:  # under the planar damped curve, which it follows: drawn wider
+        t3 = spatial["trajectory"]
+        i3 = _thin(len(t3.t))
+        total.append(Series("damped, 3-D, across gravity", t3.t[i3], spatial["fraction"][i3], width=6))
+    total += [Series("damped", td.t[ib], dam["fraction"][ib], width=2),
+              Series(f"{fit_amp:.2f}·exp(−{fit_rate:.2f} t), fitted after 5 periods", td.t[ib],
+                     fit_amp * np.exp(-fit_rate * td.t[ib]), width=1)]
     figs.append(Figure("energy-total", "Releasable energy (E − E_min)/(E(0) − E_min): constant undamped, "
-                       "decaying damped", "time (s)", "fraction of the releasable energy",
-                       [Series("undamped", tu.t[ia], und["fraction"][ia], width=3),
-                        Series("damped", td.t[ib], dam["fraction"][ib], width=2),
-                        Series(f"{fit_amp:.2f}·exp(−{fit_rate:.2f} t), fitted after 5 periods", td.t[ib],
-                               fit_amp * np.exp(-fit_rate * td.t[ib]), width=1)],
-                       y_si_prefix=False))
+                       "decaying damped", "time (s)", "fraction of the releasable energy", total, y_si_prefix=False))
     err = []
     for r in results:
         if r["case"].damping_ratio == 0:
@@ -223,6 +243,20 @@ def _figures(results, und, dam) -> list[Figure]:
                         Series("tip, damped", td.tip[id2, 1], td.tip[id2, 0], width=1),
                         Series("tip, damped, last 2 periods", td.tip[il, 1], td.tip[il, 0], kind="scatter", width=4)],
                        equal_aspect=True, y_si_prefix=False))
+    if spatial:  # seen from above: the drive bent it toward +x, across gravity (−y)
+        t3 = spatial["trajectory"]
+        i_first = _window(spatial, 2 / spatial["f1_model"])
+        i_last = slice(int(np.searchsorted(t3.t, t3.t[-1] - 2 / spatial["f1_model"])), None)
+        figs.append(Figure("energy-3d-tip", "3-D: bent across gravity and released; the tip seen from above over "
+                           "the first 2 periods (x: across, z: along the clamp)", "z (mm)", "x (mm)",
+                           [Series("rod at t = 0 (drive + gravity)", spatial["bent"][:, 2], spatial["bent"][:, 0],
+                                   color="k", width=3),
+                            Series("rod at rest (gravity)", spatial["rest"][:, 2], spatial["rest"][:, 0],
+                                   color="#7f7f7f", width=3),
+                            Series("tip, damped", t3.tip[i_first, 2], t3.tip[i_first, 0], width=2),
+                            Series("tip, last 2 periods", t3.tip[i_last, 2], t3.tip[i_last, 0], kind="scatter",
+                                   width=4)],
+                           equal_aspect=True, y_si_prefix=False))
     return figs
 
 
@@ -265,7 +299,7 @@ def _summary(results, und, dam, numbers, quick) -> str:
         "The seed bends the 50 mm, Ø 5.2 mm section to 130° with the drive, releases it and watches the energy "
         "under gravity for 10 s: constant without damping, decaying with it. Here: a planar Cosserat rod "
         f"({ELEMENTS} elements, shear and stretch), energy-conserving discrete-gradient steps, Kelvin–Voigt damping; "
-        "axis horizontal, bend upward, gravity in the bending plane.",
+        "axis horizontal, bend upward, gravity in the bending plane; and the 3-D rod bent across gravity.",
         "",
         "Relative energy error = max |E(t) − E(0)| / (E(0) − E_min), E_min the energy at rest under gravity alone.",
         "",
@@ -294,6 +328,13 @@ def _summary(results, und, dam, numbers, quick) -> str:
         f"Initial static bend vs backend_sim.rod.solve (drive + gravity): tip {und['bent_tip_vs_rod_solve_mm']:.3f} mm "
         f"apart (the {ELEMENTS}-element mesh).",
     ]
+    if "3d-damped" in numbers:
+        r3 = next(r for r in results if r["case"].key == "3d-damped")
+        lines += ["", f"In 3-D (backend_sim.rod_dynamics_3d, {ELEMENTS} elements): the drive bends the section by 130° "
+                  "toward +x, across gravity (a scope rolled by 90°), and lets go. Releasable energy left "
+                  + ", ".join(f"{v:.3g} at {t:g} s" for t, v in r3["fraction_at"].items())
+                  + f"; fitted decay rate {r3['decay_rate']:.3f} /s (2ζ1ω1 = {r3['decay_rate_linear']:.3f} /s); the "
+                  f"static bend's tip {r3['bent_tip_vs_rod_solve_mm']:.3f} mm from backend_sim.rod.solve's."]
     if "19GPa-undamped" in numbers:
         s = numbers["19GPa-undamped"]
         span = s["duration_s"]

@@ -187,9 +187,10 @@ def test_the_energy_studys_worker_processes_log_their_progress_to_stderr(caplog,
     caplog.set_level("INFO")  # the workers take the parent's level
     energy.run(quick=True, progress_every=0.0)
     err = capfd.readouterr().err
-    for key, duration in (("undamped", 0.03), ("damped", 0.15)):  # written by the workers, formatted
-        lines = [line for line in err.splitlines() if f"of {duration:g} s simulated" in line]
-        assert lines and all(f" INFO backend_sim.rod_dynamics: energy {key}: " in line for line in lines), err[-2000:]
+    for key, duration in (("undamped", 0.03), ("damped", 0.15), ("3d-damped", 0.15)):  # by the workers, formatted
+        lines = [line for line in err.splitlines() if f"energy {key}: " in line]
+        assert lines and all(f" INFO backend_sim.rod_dynamics: energy {key}: " in line
+                             and f"of {duration:g} s simulated" in line for line in lines), err[-2000:]
     assert "energy: undamped done" in caplog.text and "energy: damped done" in caplog.text  # the parent's lines
 
 
@@ -200,17 +201,21 @@ def test_experiment_energy_cli_writes_csv_summary_and_plots(tmp_path):
                           env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     # it says what it is doing while it runs, one line per case as it ends
-    assert "energy: 2 cases (undamped 0.03 s, damped 0.15 s)" in proc.stderr
-    assert "energy: undamped done (" in proc.stderr and "energy: damped done (" in proc.stderr
-    assert "done (1/2)" in proc.stderr and "done (2/2)" in proc.stderr  # in the order they end
+    assert "energy: 3 cases (undamped 0.03 s, damped 0.15 s, 3d-damped 0.15 s)" in proc.stderr
+    assert "energy: undamped done (" in proc.stderr and "energy: 3d-damped done (" in proc.stderr
+    assert "done (1/3)" in proc.stderr and "done (3/3)" in proc.stderr  # in the order they end
     rows = np.loadtxt(out / "energy-undamped.csv", delimiter=",", skiprows=1)
-    assert rows.shape[1] == 9 and rows[-1, 0] > rows[0, 0]
+    assert rows.shape[1] == 10 and rows[-1, 0] > rows[0, 0]
     assert np.ptp(rows[:, 4]) < 1e-6 * rows[0, 1], "undamped total energy constant in the CSV"
+    assert not rows[:, 6].any()  # planar: no x
+    spatial = np.loadtxt(out / "energy-3d-damped.csv", delimiter=",", skiprows=1)
+    assert spatial[0, 6] > 0.3 * 50 and np.abs(spatial[:, 7]).max() < 1.0  # bent toward +x, across gravity
+    assert (np.diff(spatial[:, 4]) <= 1e-9 * spatial[0, 4]).all()  # damped: the total only falls
     summary = (out / "summary.md").read_text()
     assert "relative energy error" in summary and "Euler–Bernoulli" in summary
     from PySide6.QtGui import QImage
 
-    for name in ("energy-undamped", "energy-damped", "energy-total", "energy-error", "energy-tip"):
+    for name in ("energy-undamped", "energy-damped", "energy-total", "energy-error", "energy-tip", "energy-3d-tip"):
         img = QImage(str(out / f"{name}.png"))
         assert img.width() > 500
         # non-blank: plenty of pixels differ from the white background

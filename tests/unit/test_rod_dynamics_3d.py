@@ -126,12 +126,14 @@ def test_the_compiled_step_refuses_bad_arrays_and_says_when_it_fails():
         r.step(r.equilibrium(bend_toward(math.radians(60))), 5e-3, max_iter=1)  # a long step from the bend
     from backend_sim import _dynkernel
     q = r.pack(r.straight())
-    args = [q, np.zeros(r.n_q), np.zeros(24), 1e-4, 0.0, r._constants, r.joint_length, r._mass, r._loads((0, 0, 0)),
-            np.zeros(3), (L, 1.0), (1e-5, 0.1), 40, np.empty(r.n_q), np.empty(r.n_q)]
+    args = [q, np.zeros(r.n_q), np.zeros(36), np.zeros(24), 1e-4, 0.0, r._constants, r.joint_length, r._mass,
+            r._loads((0, 0, 0)), np.zeros(3), (L, 1.0), (1e-5, 0.1), 40, np.empty(r.n_q), np.empty(r.n_q)]
     with pytest.raises(ValueError, match="lam: expected 24 values"):
-        _dynkernel.step_spatial(*args[:2], np.zeros(23), *args[3:])
+        _dynkernel.step_spatial(*args[:3], np.zeros(23), *args[4:])
+    with pytest.raises(ValueError, match="a0: expected 36 values"):
+        _dynkernel.step_spatial(*args[:2], np.zeros(35), *args[3:])
     with pytest.raises(ValueError, match="dt > 0"):
-        _dynkernel.step_spatial(*args[:3], 0.0, *args[4:])
+        _dynkernel.step_spatial(*args[:4], 0.0, *args[5:])
     with pytest.raises(ValueError, match="eps: expected 24 values"):
         _dynkernel.strains_spatial(q, r._constants, r.joint_length, np.empty(23))
     eps = np.empty(24)

@@ -1,10 +1,15 @@
-/* Arrays handed to the compiled kernels (_rodkernel.c, _camkernel.c) through the buffer protocol: checked for
-   layout, element format and size, refused with a ValueError that names the argument. */
+/* Arrays handed to the compiled kernels (_rodkernel.c, _dynkernel.c, _camkernel.c) through the buffer protocol:
+   checked for layout, element format and size, refused with a ValueError that names the argument. And the one
+   portability spelling the kernels share. */
 #ifndef BRONCHOCONSOLE_BUFFERS_H
 #define BRONCHOCONSOLE_BUFFERS_H
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <string.h>
+
+#if defined(_MSC_VER) && !defined(__cplusplus) /* MSVC's C before /std:c11 spells it so */
+#define restrict __restrict
+#endif
 
 typedef struct {
     Py_buffer b;

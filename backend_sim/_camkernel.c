@@ -19,9 +19,6 @@ pixel. The exposure and the lens's blur stay in camera.py.
 
 #include "_buffers.h"
 
-#if defined(_MSC_VER) && !defined(__cplusplus) /* MSVC's C before /std:c11 spells it so */
-#define restrict __restrict
-#endif
 #ifndef M_PI
 #define M_PI 3.14159265358979323846
 #endif

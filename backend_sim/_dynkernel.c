@@ -829,7 +829,7 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
     int ok = 1;
     for (int i = 0; i < 10 && ok; i++) ok = take(o[i], &b[i], sizes[i], "d", i == 2 || i == 7 || i == 8, names[i]);
     PyObject *result = NULL;
-    double *work = ok ? malloc(sizeof(double) * (16 * (size_t)n + 40 * (size_t)N)) : NULL;
+    double *work = ok ? malloc(sizeof(double) * (14 * (size_t)n + 36 * (size_t)N)) : NULL; /* the arrays below */
     Elem *E = ok ? malloc(sizeof(Elem) * (size_t)N) : NULL;
     Strain *tape = ok ? malloc(sizeof(Strain) * 12 * (size_t)N) : NULL, *end = tape;
     if (ok && (!work || !E || !tape)) {
@@ -842,8 +842,7 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
         double *q0 = work, *x = q0 + n, *dx = x + n, *trial = dx + n, *F = trial + n,
                *qm = F + n, *solve_work = qm + n, *mass = solve_work + 2 * n, *target = mass + n, *loads = target + n,
                *vb = loads + n, *tmp = vb + n, *g = tmp + 2 * n, *dl = g + 6 * N, *lam_trial = dl + 6 * N,
-               *eps0 = lam_trial + 6 * N, *base = eps0 + 6 * N, *stiff = base + 6 * N, *dummy = stiff + 6 * N;
-        (void)dummy;
+               *eps0 = lam_trial + 6 * N, *base = eps0 + 6 * N, *stiff = base + 6 * N;
         int it = 0, done = 0;
         Py_BEGIN_ALLOW_THREADS
         to_blocks(N, b[0].b.buf, q0);

@@ -419,7 +419,8 @@ def damped_newton(x: np.ndarray, equations, scale: np.ndarray, tol: float, max_i
     Jacobian, is smaller. Converged when the update, over `scale`, is below tol. With `reuse`, a full step in the
     quadratic regime is followed by one correction with the same Jacobian (a simplified Newton step): converged
     when it is below SIMPLIFIED_TOL · tol (it converges linearly, not quadratically), kept if it is smaller than
-    the full step's: most steps of the 3-D rod then need one Jacobian, not two. Returns the solution and the Jacobians evaluated; raises NotConverged."""
+    the full step's: most steps of the 3-D rod then need one Jacobian, not two. Returns the solution and the
+    Jacobians evaluated; raises NotConverged."""
     for it in range(1, max_iter + 1):
         R, J = equations(x, True)
         dx = np.linalg.solve(J, R)

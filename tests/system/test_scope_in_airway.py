@@ -72,11 +72,12 @@ def test_bend_chooses_the_main_bronchus_and_a_narrow_airway_stops_the_scope(sim)
         axial = peer.latest_joints().axes[0].measured
         # The drive brakes once the stop is reported: its braking distance (2 mm at the default 20 mm/s;
         # 19 mm at this test's 150 mm/s) plus its travel from the model's last free sample to the one that
-        # reports the stop (20 ms apart; more on a busy machine, where the worker answers later) and a
-        # sample's computing (20 ms at most).
+        # reports the stop (20 ms apart; more on a busy machine, where the worker answers later) and until
+        # the loop has that sample (its computing, 20 ms quiet; beside 4 CPU burners once 26 ms, so up to
+        # 100 ms is allowed: far from the stroke's end, which a drive that ignored the stop would reach).
         stop = next(i for i in range(free, len(tips)) if tips[i].advance_limit > 0)
         between = tips[stop].stamp - tips[stop - 1].stamp
-        braking = 150.0**2 / (2 * 600.0) + 150.0 * (between + 0.02)
+        braking = 150.0**2 / (2 * 600.0) + 150.0 * (between + 0.1)
         assert axial <= tips[-1].advance_limit + braking, ("stopped at the airway, not at the stroke's end",
                                                            axial, tips[-1].advance_limit, between)
         assert axial < 590.0

@@ -88,8 +88,7 @@ def test_pause_freezes_the_curves_while_recording_goes_on_and_zoom_resets(window
     assert view.paused and view.pause_button.text() == "Resume"
     frozen = [a.copy() for a in view.curve_data("rotation", "measured")]
     recorded, frames = m.history.count, view.redraws
-    pump(500)
-    assert m.history.count >= recorded + 100, "telemetry keeps being recorded"
+    assert wait_until(lambda: m.history.count >= recorded + 100, 10), "telemetry keeps being recorded"
     assert view.redraws == frames
     now = view.curve_data("rotation", "measured")
     assert all(np.array_equal(a, b) for a, b in zip(frozen, now)), "the curves are frozen"

@@ -121,6 +121,8 @@ def test_seek_shows_the_recorded_state_at_that_moment(recording):
             t = int(START * 1e9) + round(seconds * 1e9)
             want = last_at(joints, t)
             wait_for(m, lambda: m.joints is not None and m.joints.seq == want["seq"], 5, f"joints at {seconds} s")
+            # the status comes in the same delivery, after the joints: a busy machine can poll between them
+            wait_for(m, lambda: m.status is not None, 5, f"status at {seconds} s")
             assert m.connected and m.state == "MOVING"
             assert msgspec.to_builtins(m.joints) == want, "the joint state exactly as recorded"
             wait_for(m, lambda: m.tip.seq == last_at(tips, t)["seq"], 2, "tip")

@@ -20,6 +20,9 @@ the motion is the same at both moduli on a clock scaled by √E; gravity holds 1
 
 Damping: Kelvin–Voigt on all strains with a retardation time giving the first bending mode a damping
 ratio ζ1 = 0.2 % (stiffness-proportional: the higher modes get more, ζk = ζ1 ωk/ω1).
+
+Beside the seed's planar setup, one case runs the 3-D rod (backend_sim.rod_dynamics_3d) with the drive bending
+it across gravity (SPATIAL_ROLL), damped, for the same 10 s.
 """
 
 from __future__ import annotations

@@ -872,8 +872,8 @@ static PyObject *py_step_spatial(PyObject *self, PyObject *args) {
         spatial_equations(&s, q0, lam, NULL, NULL, NULL, eps0, qm);
         for (int i = 0; i < 6 * N; i++)
             base[i] = stiff[i] * ((0.5 - k_rate) * eps0[i] - (i >= 3 * N ? kappa0[i % 3] : 0.0));
-        /* the first guess (`_predict`): each frame turned by its angular velocity over dt, the nodes re-chained
-           with the strains kept, each frame made a rotation again */
+        /* the first guess (`_predict`): each frame turned at its mid-step rate (v0 + dt/2 a0) over dt, the nodes
+           re-chained with the strains kept, each frame made a rotation again */
         double node[3] = {0.0, 0.0, 0.0};
         for (int e = 0; e < N; e++) {
             double X0[9], V[9], Q[9], X[9], local[3];

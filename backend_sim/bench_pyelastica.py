@@ -249,7 +249,7 @@ def pyelastica_equilibrium() -> dict:
 RELEASE_BEND_DEG = 30.0  # the dynamic cross-check's pre-bend
 RELEASE_ELEMENTS = (10, 40)  # our planar rod: a coarse mesh, and the energy study's
 RELEASE_STEPS_PER_PERIOD = 500  # our step cap; at 200 the higher modes the release rings add ~0.5 % of L
-RELEASE_ELEMENTS_3D = (10, 40)  # our 3-D rod: a coarse mesh, and the energy study's (numpy, dense: ~2 min)
+RELEASE_ELEMENTS_3D = (10, 40)  # our 3-D rod: a coarse mesh, and the energy study's
 
 
 def _released_tip(ea, si: _Si, bend: float) -> tuple[np.ndarray, np.ndarray, float]:

@@ -16,7 +16,7 @@ scope axis horizontal along +z, the drive bending it upward toward +y, gravity �
 rod is the exact restriction of the 3D Cosserat rod to this experiment, not an approximation.
 With angles as coordinates the mass matrix is constant, which is what makes an exactly
 energy-conserving implicit step simple. backend_sim/rod_dynamics_3d.py is the 3-D rod (frames as
-constrained directors, for the same constant mass matrix), in numpy.
+constrained directors, for the same constant mass matrix).
 
 Integrator: a discrete-gradient (energy-momentum) scheme in the strain form of Simo & Tarnow /
 Romero & Armero. Over a step q0 → q1:
@@ -74,6 +74,13 @@ STANDARD_GRAVITY = 9810.0  # mm/s²
 _BLAS = ThreadpoolController()
 
 
+def checked_kernel(kernel: str) -> str:
+    """`kernel` if this install built it (KERNELS), else a ValueError naming what it has."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel {kernel!r}: this install has {', '.join(KERNELS)}")
+    return kernel
+
+
 def one_blas_thread():
     """A context in which numpy's BLAS runs on one thread: the numpy steps' dense solves (120–720 unknowns)
     are too small to share, and OpenBLAS's threads made a 180-unknown solve 25× slower on a busy machine."""
@@ -124,9 +131,7 @@ class PlanarRod:
 
     def __init__(self, params: RodParams = RodParams(), elements: int = 10, gravity: float = STANDARD_GRAVITY,
                  kernel: str = KERNELS[0]):
-        if kernel not in KERNELS:
-            raise ValueError(f"kernel {kernel!r}: this install has {', '.join(KERNELS)}")
-        self.kernel = kernel
+        self.kernel = checked_kernel(kernel)
         self.params = params
         N = self.elements = elements
         self.ds = params.length / N

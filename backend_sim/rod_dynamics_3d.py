@@ -43,7 +43,7 @@ import numpy as np
 
 from backend_sim.rod import RodParams
 from backend_sim.rod_dynamics import (KERNELS, KG_TO_TONNE, SIMPLIFIED_TOL, STANDARD_GRAVITY, NotConverged, PlanarRod,
-                                      _dynkernel, damped_newton, one_blas_thread)
+                                      _dynkernel, checked_kernel, damped_newton, one_blas_thread)
 
 _NO_FORCE = (0.0, 0.0, 0.0)  # a step's default tip force: the node weights alone, not rebuilt each step
 # The six independent entries of an element's DᵀD − I: (a, b) for d_a·d_b.
@@ -89,9 +89,7 @@ class SpatialRod:
 
     def __init__(self, params: RodParams = RodParams(), elements: int = 10,
                  gravity=(0.0, -STANDARD_GRAVITY, 0.0), kernel: str = KERNELS[0]):
-        if kernel not in KERNELS:
-            raise ValueError(f"kernel {kernel!r}: this install has {', '.join(KERNELS)}")
-        self.kernel = kernel
+        self.kernel = checked_kernel(kernel)
         self.params = params
         N = self.elements = elements
         self.ds = params.length / N

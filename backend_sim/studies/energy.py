@@ -73,11 +73,10 @@ def run_case(case: Case, progress_every: float | None = None) -> dict:
     if case.spatial:
         rod = SpatialRod(params, ELEMENTS)
         bent, rest = rod.equilibrium(bend_toward(BEND, SPATIAL_ROLL)), rod.equilibrium()
-        f1 = rod.first_mode_hz()
     else:
         rod = PlanarRod(params, ELEMENTS)
         bent, rest = rod.equilibrium(BEND), rod.equilibrium(0.0)
-        f1 = rod.modes()[0][0]
+    f1 = rod.first_mode_hz()
     e_min = sum(rod.energy(rest).values())
     tr = simulate(rod, bent, case.duration, rod.retardation_for(case.damping_ratio), progress=f"energy {case.key}",
                   progress_every=progress_every)

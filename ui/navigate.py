@@ -187,8 +187,8 @@ class Navigate(Tour):
         if g.action == gd.STEER:
             if abs(g.rotate_deg) > gd.ROTATE_TOL_DEG / 2:
                 self.hold_axis_to("rotation", self.pos("rotation") + g.rotate_deg, 1.5)
-            elif g.bend_to_deg is not None:
-                self.hold_axis_to("bend", g.bend_to_deg, 1.5)
+            elif g.bend_to_deg is not None:  # to within what the guidance counts as set, or it asks again
+                self.hold_axis_to("bend", g.bend_to_deg, gd.ENTER_MARGIN_DEG)
             else:
                 self.speed("fine")
                 self.hold_until("bend", g.bend_dir or 1, lambda: not same(), 1.0)

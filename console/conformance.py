@@ -504,8 +504,10 @@ class Conformance:
                 continue
             flag = "at_max" if sign > 0 else "at_min"
             t_end = time.monotonic() + reach_s + 5.0
+            states = set()  # what the robot was in while jogged: a stop on the way says why it fell short
             while time.monotonic() < t_end and not getattr(self.axis(info.name), flag):
                 self.a.jog(**{info.name: sign * info.max_speed})
+                states.add(self.state())
                 time.sleep(0.02)
             self.a.jog()  # release
             self.wait(self.at_rest, 3.0)
@@ -513,7 +515,8 @@ class Conformance:
             over = (a.measured - info.max) if sign > 0 else (info.min - a.measured)
             ok = getattr(a, flag) and over <= info.resolution
             self.record(f"soft limit {info.name}", ok, f"jogged at full speed ({info.max_speed:g} {info.unit}/s) to "
-                        f"{a.measured:g} (limit {end:g}; beyond it by {max(over, 0.0):g}; {flag} {getattr(a, flag)})")
+                        f"{a.measured:g} (limit {end:g}; beyond it by {max(over, 0.0):g}; {flag} {getattr(a, flag)}; "
+                        f"states while jogged: {', '.join(sorted(states))})")
 
     def _release(self) -> None:
         for m in (self.a, self.b):
